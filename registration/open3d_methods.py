@@ -23,8 +23,9 @@ thresholds, so both default to 1e-16.
 
 The per-iteration history (the paper's Figs. 14–15) comes from running the
 method one iteration at a time, each call starting from the previous
-estimate, and applying Open3D's own stopping rule between calls: see
-`_run_icp_family` and `_run_ndt`. `history=False` makes one native call
+estimate, and applying Open3D's own stopping rule between calls, plus a stop
+at a fixed point (a step under a nanometre and a nanoradian), which rounding
+can otherwise hide from a rule at 1e-16: see `_run_icp_family` and `_run_ndt`. `history=False` makes one native call
 instead, which is faster but reports no history and no iteration count
 (iterations is −1). Open3D does not say why that call stopped, so there
 `converged` means that one more iteration from the result would pass the
@@ -237,7 +238,9 @@ def _run_icp_family(
     reproduces the native loop. The results agree to rounding (about 1e-15 on
     the test scene), not bit for bit: each call transforms the source from
     scratch where the native loop composes updates, and Open3D's parallel
-    pair search sums in varying order.
+    pair search sums in varying order. That rounding is also why the loop
+    stops at a fixed point too (`_FIXED_POINT_EPSILON`): at the paper's
+    ε_T = 1e-16 the RMSE test alone may never pass.
     """
     started = time.perf_counter()
     start = _start(init)
@@ -249,7 +252,9 @@ def _run_icp_family(
         # to the last bit, so a step of under a nanometre and a nanoradian counts as well.
         probe = iterate(transformation, 1)
         increment = np.array(probe.transformation) @ np.linalg.inv(transformation)
-        converged = probe.fitness > 0 and (_icp_rule(config, native, probe) or _small_increment(increment, 1e-18))
+        converged = probe.fitness > 0 and (
+            _icp_rule(config, native, probe) or _small_increment(increment, _FIXED_POINT_EPSILON)
+        )
         return clouds.result(method, config.max_correspondence_distance, transformation, -1, converged, [], started)
 
     previous = _reg.evaluate_registration(clouds.source, clouds.target, config.max_correspondence_distance, start)
@@ -262,13 +267,24 @@ def _run_icp_family(
         history.append(IterationRecord(transformation, float(step.inlier_rmse)))
         if step.fitness == 0:  # no pairs within d_c: nothing moves, and nothing was aligned
             break
-        if _icp_rule(config, previous, step) or _small_increment(increment, config.transformation_epsilon):
+        if (
+            _icp_rule(config, previous, step)
+            or _small_increment(increment, config.transformation_epsilon)
+            or _small_increment(increment, _FIXED_POINT_EPSILON)
+        ):
             converged = True
             break
         previous = step
     return clouds.result(
         method, config.max_correspondence_distance, transformation, len(history), converged, history, started
     )
+
+
+# A step under a nanometre and a nanoradian: the estimate is at a fixed point to rounding. Open3D's rule at
+# thresholds of 1e-16 asks for an RMSE unchanged to the last bits; the native loop, which composes its
+# updates, gets there, but the stepped loop re-transforms the source on every call, so its RMSE keeps
+# jittering by a few ulps at the fixed point and the rule alone would run to max_iterations.
+_FIXED_POINT_EPSILON = 1e-18
 
 
 def _icp_rule(config: ICPConfig, before: _reg.RegistrationResult, after: _reg.RegistrationResult) -> bool:
@@ -350,7 +366,9 @@ def _ndt_rule(
     if np.array_equal(before, after):
         return False
     increment = after @ np.linalg.inv(before)
-    if np.linalg.norm(_update_twist(increment)) < config.transformation_epsilon or _small_increment(increment, 1e-18):
+    if np.linalg.norm(_update_twist(increment)) < config.transformation_epsilon:
+        return True
+    if _small_increment(increment, _FIXED_POINT_EPSILON):
         return True
     return _relative_change(objective(source, before), objective(source, after)) < config.relative_objective
 

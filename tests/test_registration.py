@@ -206,6 +206,27 @@ def test_one_iteration_at_a_time_reproduces_a_single_native_call(scene, method, 
         assert last_step > 1e-6  # so stopping one iteration early or late would have shown at 1e-9
 
 
+def test_stepped_loop_stops_at_a_fixed_point_even_when_rounding_jitters_the_rmse(scene, monkeypatch):
+    # On large clouds each one-iteration call's RMSE differs from the last in its final bits even at the
+    # fixed point, so Open3D's 1e-16 rule alone never fires. Summing ~10⁵ squared distances in a varying
+    # order leaves about 1e-15 m of jitter on an RMSE of centimetres: that jitter stands in for it here.
+    source, target = scene
+    reference = register(PointCloud(source), PointCloud(target), "gicp")
+    native_icp = o3m._reg.registration_generalized_icp
+    rng = np.random.default_rng(3)
+
+    def jittered(*args):
+        result = native_icp(*args)
+        result.inlier_rmse = result.inlier_rmse + 1e-15 * rng.standard_normal()
+        return result
+
+    monkeypatch.setattr(o3m._reg, "registration_generalized_icp", jittered)
+    stepped = register(PointCloud(source), PointCloud(target), "gicp")
+    assert stepped.converged
+    assert stepped.iterations <= reference.iterations + 2 < o3m.GICPConfig().max_iterations
+    np.testing.assert_allclose(stepped.transformation, reference.transformation, atol=1e-9)
+
+
 def test_transformation_epsilon_stops_icp_early_but_only_in_the_stepped_loop(scene):
     source, target = scene
     plain = register(PointCloud(source), PointCloud(target), "icp")

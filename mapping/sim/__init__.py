@@ -1,5 +1,6 @@
-"""Synthetic scenes with known truth, for testing the mapping stages against exact answers."""
+"""Synthetic scenes with known truth, for testing the mapping and registration stages against exact answers."""
 
 from mapping.sim.parking_lot import ParkingLot, ParkingLotScan
+from mapping.sim.site import Site, SiteScan, laser_scan, vision_cloud
 
-__all__ = ["ParkingLot", "ParkingLotScan"]
+__all__ = ["ParkingLot", "ParkingLotScan", "Site", "SiteScan", "laser_scan", "vision_cloud"]
