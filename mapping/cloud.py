@@ -24,6 +24,7 @@ ATTRIBUTE_DTYPES: dict[str, np.dtype] = {
     "variance": np.dtype(np.float32),  # vertical variance, in the CRS's vertical unit squared
     "classification": np.dtype(np.uint8),  # ASPRS LAS classes: 2 = ground
     "agent": np.dtype(np.uint16),  # index into the agent ids the cloud travels with (registration.fusion.FusedMap)
+    "frame": np.dtype(np.int32),  # sensor frame number (radar); int32: Open3D's PLY writer has no uint32
 }
 SENSOR_CODES = ("unknown", "lidar", "camera", "radar")
 GROUND_CLASS = 2

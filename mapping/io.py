@@ -179,7 +179,7 @@ def _attribute_arrays(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 # extra bytes. LAS intensity is an integer 0..65535; other intensities also go into `intensity_f32`.
 # Fields a cloud lacks are written as zeros, and zeros throughout are read as absent.
 _LAS_POINT_FORMAT = 6
-_LAS_EXTRA = ("snr", "velocity", "variance", "sensor")
+_LAS_EXTRA = ("snr", "velocity", "variance", "sensor", "frame")
 _LAS_FLOAT_INTENSITY = "intensity_f32"
 _LAS_PRECISION_M = 0.001  # the coordinate grid step: a millimetre, whatever the CRS's unit
 _INT32_REACH = 2**31 - 2

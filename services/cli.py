@@ -21,6 +21,8 @@ app = typer.Typer(
 )
 tst_app = typer.Typer(help="Task Specification Trees: schema, validation and drawing.", no_args_is_help=True)
 app.add_typer(tst_app, name="tst")
+from services.radar_cli import radar_app  # noqa: E402  (typer only; its commands import the radar modules)
+app.add_typer(radar_app, name="radar")
 
 
 def _fail(message: str, code: int = 1) -> None:

@@ -1,0 +1,243 @@
+"""`skyfuse radar`: point clouds from TI mmWave UART recordings and DCA1000 raw captures, and the radar simulator.
+
+Thin like services/cli.py: each command checks its options, calls the
+agents.radar function that does the work, prints a summary and writes its
+file whole or not at all. numpy and agents.radar are imported inside the
+commands so that `skyfuse --help` stays instant.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+radar_app = typer.Typer(
+    help="FMCW radar: UART recordings and DCA1000 captures to point clouds, and the raw-ADC simulator.",
+    no_args_is_help=True,
+)
+
+CFAR_CHOICES = ("ca", "caso", "cago", "os")
+LAYOUT_CHOICES = ("four_lane", "two_lane")
+IQ_CHOICES = ("iq", "qi")
+
+
+def _fail(message: str) -> None:
+    from services.cli import _fail as fail  # services.cli imports this module: import it when needed
+
+    fail(message)
+
+
+def _console():
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=120)  # pipes and logs get whole lines
+
+
+def _read_cfg(path: Path):
+    from agents.radar.config import RadarConfigError, read_cfg
+
+    try:
+        return read_cfg(path)
+    except RadarConfigError as exc:
+        _fail(str(exc))
+
+
+def _check_cloud_out(out: Path) -> None:
+    """Refuse an output cloud path before any work: a suffix write_cloud knows and an existing folder."""
+    from mapping.io import supported_suffixes
+
+    if out.suffix.lower() not in supported_suffixes():
+        _fail(f"--out {out}: unknown cloud format {out.suffix or '(no suffix)'!r}; use one of {', '.join(supported_suffixes())}")
+    if not out.parent.is_dir():
+        _fail(f"--out {out}: the folder {out.parent} does not exist")
+
+
+def _choice(value: str, choices: tuple[str, ...], option: str) -> str:
+    if value not in choices:
+        _fail(f"{option} {value!r} is not one of {', '.join(choices)}")
+    return value
+
+
+def _write_cloud(detections, out: Path) -> None:
+    from mapping.io import CloudFileError, write_cloud
+
+    if len(detections) == 0:
+        _fail(f"no points were detected, so {out} was not written")
+    try:
+        write_cloud(detections.to_point_cloud(), out)
+    except CloudFileError as exc:
+        _fail(str(exc))
+
+
+def _points_summary(counts) -> str:
+    import numpy as np
+
+    if len(counts) == 0:
+        return "no frames"
+    counts = np.asarray(counts)
+    return f"points per frame min {counts.min()}, median {np.median(counts):g}, max {counts.max()}"
+
+
+@radar_app.command("uart")
+def uart(
+    recording: Path = typer.Argument(..., metavar="FILE.dat", help="UART capture of the demo's data port (.dat)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."),
+    cfg: Optional[Path] = typer.Option(None, "--cfg", help="The demo .cfg the radar ran: gives SDK 1.x/2.x points their velocity."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="List every frame, not only the first ones."),
+    first: int = typer.Option(5, "--first", min=0, help="Frames listed without --verbose."),
+) -> None:
+    """Decode a TI mmWave UART recording (magic-word framed TLV packets) into a sensor-frame point cloud.
+
+    Prints the frames, the points per frame and the bytes skipped while
+    resynchronising. Without --cfg, SDK 1.x/2.x points have no velocity (NaN).
+
+    Example: skyfuse radar uart ../shared/data/radar/scatterplot_only.dat --cfg ../shared/data/radar/1443config.cfg --out out/scatter.ply
+    """
+    from agents.radar.uart import UartError, read_uart_file
+
+    _check_cloud_out(out)
+    config = _read_cfg(cfg) if cfg else None
+    try:
+        recording_data = read_uart_file(recording, config)
+    except UartError as exc:
+        _fail(str(exc))
+    summary = recording_data.summary
+    frames = recording_data.frames
+    if not frames:
+        _fail(f"{recording}: no TI UART packet found ({summary.skipped_bytes + summary.leading_bytes} bytes, "
+              f"no magic word 02 01 04 03 06 05 08 07 followed by a valid packet)")
+
+    from rich import box
+    from rich.table import Table
+
+    console = _console()
+    counts = [len(frame.detections) for frame in frames]
+    shown = frames if verbose else frames[:first]
+    if shown:
+        table = Table(box=box.SIMPLE_HEAD)
+        for column in ("frame", "points", "TLVs"):
+            table.add_column(column, justify="right" if column != "TLVs" else "left")
+        for frame in shown:
+            tlvs = " ".join(f"{kind}×{n}" if n > 1 else str(kind) for kind, n in sorted(frame.tlv_counts.items()))
+            table.add_row(str(frame.frame_number), str(len(frame.detections)), tlvs)
+        console.print(table)
+        if len(shown) < len(frames):
+            console.print(f"… {len(frames) - len(shown)} more frames (--verbose lists them all)")
+    console.print(f"{recording.name}: {summary.frames} frames, {summary.points} points; {_points_summary(counts)}")
+    console.print(f"skipped bytes {summary.skipped_bytes} (dropped packets {summary.dropped_packets}); "
+                  f"{summary.leading_bytes} bytes before the first magic word")
+    _write_cloud(recording_data.detections, out)
+    console.print(f"wrote {out}")
+
+
+@radar_app.command("raw")
+def raw(
+    capture: Path = typer.Argument(..., metavar="FILE.bin", help="DCA1000 raw ADC capture (.bin)."),
+    cfg: Path = typer.Option(..., "--cfg", help="The demo .cfg the radar ran: chirps, frame, CFAR, peak grouping, MOBF."),
+    out: Path = typer.Option(..., "--out", "-o", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."),
+    cfar: Optional[str] = typer.Option(None, "--cfar", help="CFAR: ca, caso, cago or os (default: the cfg's cfarCfg)."),
+    mobf: Optional[bool] = typer.Option(None, "--mobf/--no-mobf", help="Multi-object beamforming (default: the cfg's)."),
+    azel: bool = typer.Option(False, "--azel", help="2-D azimuth-elevation FFT map with CFAR: several points per cell."),
+    layout: str = typer.Option("four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."),
+    iq_order: str = typer.Option("iq", "--iq-order", help="iq, or qi for a capture with I and Q swapped."),
+) -> None:
+    """Run the host-side chain (range and Doppler FFTs, CFAR, peak grouping, angles) on a DCA1000 capture.
+
+    Example: skyfuse radar raw out/cube.bin --cfg ../shared/data/radar/short_range_3D.cfg --cfar os --mobf --out out/raw.ply
+    """
+    if cfar is not None:
+        _choice(cfar, CFAR_CHOICES, "--cfar")
+    layout = _choice(layout, LAYOUT_CHOICES, "--layout")
+    iq_order = _choice(iq_order, IQ_CHOICES, "--iq-order")
+    _check_cloud_out(out)
+    config = _read_cfg(cfg)
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from agents.radar.chain import RawChainConfig, process_frame
+    from agents.radar.dca1000 import DCA1000Error, read_dca1000
+    from agents.radar.detections import RadarDetections
+
+    overrides = {"cfar_kind": cfar, "mobf": mobf, "azel": azel or None}
+    try:
+        chain = RawChainConfig.from_radar_config(config, **{k: v for k, v in overrides.items() if v is not None})
+    except ValueError as exc:
+        _fail(f"{cfg}: the chain cannot run this config: {exc}")
+    try:
+        frames = read_dca1000(capture, config, layout=layout, iq_order=iq_order)
+    except DCA1000Error as exc:
+        _fail(str(exc))
+
+    parts = []
+    columns = (TextColumn("frames"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=_stderr_console(), transient=True) as progress:
+        for i in progress.track(range(len(frames)), total=len(frames)):
+            parts.append(process_frame(frames[i], config, chain, frame_number=i))
+    detections = RadarDetections.concatenate(parts)
+
+    console = _console()
+    console.print(f"{capture.name}: {len(frames)} frames, {len(detections)} points; "
+                  f"{_points_summary([len(p) for p in parts])}")
+    console.print(f"chain: {chain.cfar_kind} CFAR ({chain.cfar_dimensions}) at {chain.offset_db:g} dB, "
+                  f"peak grouping {'on' if chain.peak_grouping else 'off'}, MOBF {'on' if chain.mobf else 'off'}, "
+                  f"angles {'az-el map' if chain.azel else 'azimuth FFT + elevation phase'}")
+    _write_cloud(detections, out)
+    console.print(f"wrote {out}")
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+@radar_app.command("simulate")
+def simulate(
+    targets: Path = typer.Option(..., "--targets", "-t", help='Targets JSON: [{"range_m": 2.0, "azimuth_rad": 0.1, ...}].'),
+    cfg: Path = typer.Option(..., "--cfg", help="TI demo .cfg giving the chirps, frame and virtual array."),
+    out: Path = typer.Option(..., "--out", "-o", help="DCA1000 capture to write (.bin)."),
+    frames: int = typer.Option(1, "--frames", "-n", min=1, help="Frames, each with its own noise."),
+    snr_db: float = typer.Option(15.0, "--snr-db", help="Per-sample SNR of an rcs-1 target, dB."),
+    seed: int = typer.Option(0, "--seed", help="Noise seed: the same seed gives the same file."),
+    adc_scale: float = typer.Option(1000.0, "--adc-scale", min=1e-9, help="ADC counts per unit amplitude (int16 capture)."),
+    layout: str = typer.Option("four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."),
+    iq_order: str = typer.Option("iq", "--iq-order", help="iq, or qi for a swapped capture."),
+) -> None:
+    """Synthesise the raw ADC frames a config produces for point targets and write them as a DCA1000 .bin.
+
+    Example: skyfuse radar simulate --targets targets.json --cfg ../shared/data/radar/short_range_3D.cfg --out out/cube.bin --frames 4
+    """
+    layout = _choice(layout, LAYOUT_CHOICES, "--layout")
+    iq_order = _choice(iq_order, IQ_CHOICES, "--iq-order")
+    if not out.parent.is_dir():
+        _fail(f"--out {out}: the folder {out.parent} does not exist")
+    config = _read_cfg(cfg)
+
+    from agents.radar.dca1000 import DCA1000Error, write_dca1000
+    from agents.radar.simulate import TargetsFileError, read_targets, simulate_frames
+    from mapping.atomic import replaced_atomically
+
+    try:
+        scene = read_targets(targets)
+    except TargetsFileError as exc:
+        _fail(str(exc))
+    if not scene:
+        _fail(f"{targets}: the list of targets is empty")
+    beyond = [i for i, t in enumerate(scene) if t.range_m > config.max_range_m]
+    cube = simulate_frames(config, scene, snr_db, frames, seed, adc_scale=adc_scale)
+    try:
+        with replaced_atomically(out) as tmp:
+            written = write_dca1000(tmp, cube, config, layout=layout, iq_order=iq_order)
+    except (DCA1000Error, OSError) as exc:
+        _fail(f"{out}: {exc}")
+
+    console = _console()
+    console.print(f"{len(scene)} targets, {frames} frames of {config.num_chirps_per_frame} chirps × {config.num_rx} rx × "
+                  f"{config.num_samples} samples, SNR {snr_db:g} dB per sample, seed {seed}")
+    if beyond:
+        console.print(f"[yellow]warning:[/] targets {', '.join(map(str, beyond))} lie beyond the maximum range "
+                      f"{config.max_range_m:.2f} m and alias")
+    console.print(f"wrote {out} ({written:,} bytes, {layout}, {iq_order})")
