@@ -23,6 +23,10 @@ tst_app = typer.Typer(help="Task Specification Trees: schema, validation and dra
 app.add_typer(tst_app, name="tst")
 from services.radar_cli import radar_app  # noqa: E402  (typer only; its commands import the radar modules)
 app.add_typer(radar_app, name="radar")
+from services.fly_cli import fly_command  # noqa: E402  (typer only; the command imports the agent)
+app.command("fly")(fly_command)
+from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the command imports agents.sitl)
+app.command("sitl")(sitl_command)
 
 
 def _fail(message: str, code: int = 1) -> None:

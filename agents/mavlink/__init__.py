@@ -1,0 +1,51 @@
+"""The MAVLink bridge: link, telemetry → ENU/FLU poses, missions, and flying a leaf (pymavlink, MAVLink 2).
+
+- `link`: connection strings, the reader thread, liveness and reconnection, target_system filtering, signing.
+- `telemetry`: PoseSample and the NED/FRD → ENU/FLU conversion, done once, here.
+- `mission`: waypoints → MISSION_ITEM_INT, the upload/download protocol.
+- `modes`: PX4 and ArduPilot custom modes (the one mode table: the SITL encodes and decodes with it too).
+- `bridge`: MavlinkBridge, which flies a leaf's waypoints and reports progress.
+"""
+
+from agents.mavlink.bridge import (
+    BridgeConfig,
+    BridgeError,
+    CommandError,
+    CommandResult,
+    FlightError,
+    FlightReport,
+    MavlinkBridge,
+    ReachedItem,
+    StartResult,
+    VehicleInfo,
+)
+from agents.mavlink.link import (
+    Endpoint,
+    LinkCounters,
+    LinkError,
+    MavlinkLink,
+    SigningConfig,
+    parse_connection,
+)
+from agents.mavlink.mission import (
+    MissionError,
+    MissionItem,
+    MissionPlan,
+    MissionTransferError,
+    plan_mission,
+)
+from agents.mavlink.modes import ModeError
+from agents.mavlink.telemetry import (
+    Home,
+    PoseSample,
+    PoseStream,
+    PoseTracker,
+    samples_to_trajectory,
+)
+
+__all__ = [
+    "BridgeConfig", "BridgeError", "CommandError", "CommandResult", "Endpoint", "FlightError", "FlightReport",
+    "Home", "LinkCounters", "LinkError", "MavlinkBridge", "MavlinkLink", "MissionError", "MissionItem", "MissionPlan",
+    "MissionTransferError", "ModeError", "PoseSample", "PoseStream", "PoseTracker", "ReachedItem", "SigningConfig",
+    "StartResult", "VehicleInfo", "parse_connection", "plan_mission", "samples_to_trajectory",
+]

@@ -1,0 +1,28 @@
+"""The simulated MAVLink vehicle (SITL): platform kinematics, navigation errors and the MAVLink autopilot side.
+
+`SimulatedVehicle(SitlConfig(...))` runs one vehicle in a thread or in the
+caller; `skyfuse sitl` runs it as a process. `errors` owns the error model
+(truth vs estimate) that the estimation and the agent consume. Mode numbers and names come from the
+bridge's one table, `agents.mavlink.modes`.
+"""
+
+from agents.sitl.errors import (
+    ErrorModel,
+    ErrorState,
+    estimated_pose,
+    gnss_measurements,
+    imu_measurements,
+    sample_truth_ned,
+)
+from agents.sitl.vehicle import (
+    MissionItem,
+    Mode,
+    SimulatedVehicle,
+    SitlConfig,
+    SitlError,
+)
+
+__all__ = [
+    "ErrorModel", "ErrorState", "MissionItem", "Mode", "SimulatedVehicle", "SitlConfig", "SitlError",
+    "estimated_pose", "gnss_measurements", "imu_measurements", "sample_truth_ned",
+]  # fmt: skip

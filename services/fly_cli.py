@@ -1,0 +1,279 @@
+"""`skyfuse fly LEAF.json --mavlink udpin:127.0.0.1:14550 --sensor lidar|camera|radar --out DIR`.
+
+Flies one scan-map-single leaf against a running vehicle (`skyfuse sitl`) with
+`agents.agent.Agent`, and writes what it captured: one LAZ per chunk (or one
+merged cloud.laz), poses.csv (the estimated poses the cloud was georeferenced
+with: the autopilot's, or with --pose-source ins the agent's own INS/GNSS
+filter's at the IMU rate) and flight.json (a summary). Everything is written to a staging
+directory and moved into DIR at the end, so a failed run leaves nothing.
+Heavy modules are imported inside the command, so `skyfuse --help` is instant.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+SENSORS = ("lidar", "camera", "radar")
+POSE_SOURCES = ("autopilot", "ins")
+
+
+def _fail(message: str, code: int = 1) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+
+    Console(stderr=True, highlight=False).print(
+        f"[bold red]error:[/] {escape(message)}", soft_wrap=True
+    )
+    raise typer.Exit(code)
+
+
+def fly_command(
+    leaf_file: Path = typer.Argument(
+        ..., metavar="LEAF", help="A scan-map-single node (.json), or a plan.json tree."
+    ),
+    mavlink: str = typer.Option(
+        "udpin:127.0.0.1:14550", "--mavlink", "-m", help="MAVLink connection string."
+    ),
+    sensor: str = typer.Option(
+        "lidar", "--sensor", "-s", help="Simulated sensor: lidar, camera or radar."
+    ),
+    out: Path = typer.Option(
+        Path("out/fly"),
+        "--out",
+        "-o",
+        help="Directory for the clouds, poses.csv, flight.json.",
+    ),
+    leaf_ref: str | None = typer.Option(
+        None,
+        "--leaf",
+        help="In a plan tree: the leaf's id (or its first 8 hex), name, or agent.",
+    ),
+    merge: bool = typer.Option(
+        False,
+        "--merge",
+        help="Write one merged cloud.laz instead of one LAZ per chunk.",
+    ),
+    chunk_s: float = typer.Option(
+        2.0, "--chunk", help="Vehicle seconds of capture per chunk."
+    ),
+    timeout: float = typer.Option(
+        600.0,
+        "--timeout",
+        help="Wall seconds the flight may take before it is aborted (RTL).",
+    ),
+    heartbeat_timeout: float = typer.Option(
+        10.0, "--heartbeat-timeout", help="Wall seconds to wait for the vehicle."
+    ),
+    seed: int = typer.Option(
+        0, "--seed", help="Seed of the simulated world and sensor noise."
+    ),
+    pose_source: str = typer.Option(
+        "autopilot",
+        "--pose-source",
+        help="Georeference with the autopilot's estimate, or 'ins': the agent's own INS/GNSS filter on the "
+        "vehicle's HIGHRES_IMU and GPS_RAW_INT (aligned at rest before take-off).",
+    ),
+) -> None:
+    """Fly one leaf through the MAVLink bridge, capture it with a simulated sensor, and write the clouds.
+
+    Example: skyfuse sitl --connect udpout:127.0.0.1:14550 --speedup 10 &
+             skyfuse plan examples/motala/goal.json --fleet examples/motala/fleet.yaml --out out/plan
+             skyfuse fly out/plan/plan.json --leaf rmax0 --mavlink udpin:127.0.0.1:14550 --sensor lidar --out out/fly
+    """
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from agents.agent import AgentError, load_leaf
+    from agents.mavlink.link import LinkError, parse_connection
+
+    # Everything the user gave is checked before a socket is opened or a file written.
+    if sensor not in SENSORS:
+        _fail(f"--sensor {sensor!r} is not one of {', '.join(SENSORS)}")
+    if pose_source not in POSE_SOURCES:
+        _fail(f"--pose-source {pose_source!r} is not one of {', '.join(POSE_SOURCES)}")
+    if not chunk_s > 0:
+        _fail(f"--chunk must be a positive number of seconds, got {chunk_s}")
+    try:
+        leaf = load_leaf(leaf_file, ref=leaf_ref)
+        parse_connection(mavlink)
+    except (AgentError, LinkError) as exc:
+        _fail(str(exc))
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out} exists and is not a directory")
+    try:
+        summary = _fly(
+            leaf, mavlink, sensor, out, merge, chunk_s, timeout, heartbeat_timeout, seed,
+            pose_source,
+        )
+    except (AgentError, LinkError) as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        _fail(
+            "interrupted: the flight was aborted (RTL) and nothing was written",
+            code=130,
+        )
+    from rich.console import Console
+
+    Console(highlight=False).print(
+        f"leaf {summary['leaf']}: {summary['items_reached']}/{summary['items_total']} items, "
+        f"{summary['points']} points in {summary['chunks']} chunks → {out}"
+    )
+
+
+def _fly(
+    leaf, mavlink, sensor, out, merge, chunk_s, timeout, heartbeat_timeout, seed,
+    pose_source="autopilot",
+) -> dict:
+    import json
+    import shutil
+    import tempfile
+
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    from agents.agent import Agent, AgentConfig, AgentError, world_for_leaf
+    from agents.mavlink.bridge import BridgeError, MavlinkBridge
+    from delegation.profiles import AgentProfile
+    from mapping.cloud import PointCloud
+    from mapping.io import CloudFileError, write_cloud
+
+    first = leaf.params.path[0]
+    profile = AgentProfile(
+        id=leaf.agent or "fly",
+        platform="rotary-wing",
+        cruise_speed_mps=leaf.params.speed_mps or 5.0,
+        endurance_s=3600.0,
+        start={"lon": first.lon, "lat": first.lat},
+    )
+    config = AgentConfig(
+        sensor=sensor, chunk_s=chunk_s, seed=seed, flight_timeout_s=timeout,
+        pose_source=pose_source,
+    )
+    with MavlinkBridge(mavlink) as bridge:
+        try:
+            info = bridge.wait_heartbeat(heartbeat_timeout)
+            home = bridge.wait_position()
+        except BridgeError as exc:
+            raise AgentError(
+                f"{exc} (is `skyfuse sitl --connect ...` running and sending to {mavlink}?)"
+            ) from None
+        world = world_for_leaf(
+            leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=seed
+        )
+        agent = Agent(profile, config=config, world=world)
+        parent = out.resolve().parent
+        stage = Path(
+            tempfile.mkdtemp(
+                prefix=f".{out.name or 'fly'}.", dir=parent if parent.is_dir() else None
+            )
+        )
+        try:
+            chunks, poses = [], []
+            console = Console(stderr=True)
+            with Progress(
+                TextColumn(f"[bold]sysid {info.system_id}[/] {{task.description}}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn(
+                    "items · {task.fields[points]} points in {task.fields[chunks]} chunks"
+                ),
+                TimeElapsedColumn(),
+                console=console,
+                transient=False,
+            ) as progress:
+                task = progress.add_task(
+                    "flying", total=len(leaf.params.path) + 1, points=0, chunks=0
+                )
+
+                def show(p) -> None:
+                    progress.update(
+                        task,
+                        completed=p.items_reached,
+                        total=p.items_total,
+                        description=p.state,
+                        points=p.points,
+                        chunks=p.chunks,
+                    )
+
+                flight = agent.fly(leaf, bridge, on_progress=show)
+                try:
+                    for chunk in flight:
+                        if merge:
+                            chunks.append(chunk.cloud)
+                        elif len(chunk.cloud):
+                            write_cloud(
+                                chunk.cloud, stage / f"chunk_{chunk.seq:04d}.laz"
+                            )
+                        poses.append(chunk)
+                except CloudFileError as exc:
+                    raise AgentError(str(exc)) from None
+            report = flight.report
+            if report is None or not report.completed:
+                why = report.abort_reason if report is not None else "no report"
+                raise AgentError(
+                    f"the flight did not complete ({why}); nothing was written"
+                )
+            if not poses:
+                raise AgentError(
+                    f"the flight completed but the {sensor} returned nothing: is the leaf's altitude "
+                    f"({leaf.params.path[0].alt:g} m) within its range?"
+                )
+            if merge:
+                write_cloud(PointCloud.concatenate(chunks), stage / "cloud.laz")
+            _write_poses(stage / "poses.csv", poses)
+            summary = {
+                "leaf": str(leaf.id),
+                "agent": profile.id,
+                "sensor": sensor,
+                "pose_source": pose_source,
+                "crs": f"EPSG:{world.crs.to_epsg()}",
+                "time_base": "vehicle seconds (MAVLink time_boot_ms / 1000; simulated on skyfuse sitl)",
+                "items_reached": len(report.reached),
+                "items_total": len(report.mission),
+                "chunks": len(poses),
+                "points": int(sum(len(c) for c in poses)),
+                "vehicle": {"sysid": info.system_id, "autopilot": info.autopilot},
+                "home": {
+                    "lon": home.lon_deg,
+                    "lat": home.lat_deg,
+                    "alt_amsl_m": home.alt_amsl_m,
+                },
+                "chunk_times_s": [[c.t0, c.t1] for c in poses],
+            }
+            (stage / "flight.json").write_text(json.dumps(summary, indent=2))
+            out.mkdir(parents=True, exist_ok=True)
+            for path in sorted(stage.iterdir()):
+                shutil.move(str(path), out / path.name)
+            return summary
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+
+
+def _write_poses(path: Path, chunks) -> None:
+    """The estimated poses of every chunk (deduplicated by time) in the cloud's CRS: time, x, y, z, qw..qz (ENU/FLU)."""
+    import numpy as np
+
+    rows = {}
+    for chunk in chunks:
+        traj = chunk.poses
+        xyz = traj.translations + chunk.origin
+        for t, p, q in zip(traj.times, xyz, traj.rotations_wxyz):
+            rows[float(t)] = (*p, *q)
+    times = np.array(sorted(rows))
+    table = np.array([(t, *rows[t]) for t in times])
+    header = "time_s,x,y,z,qw,qx,qy,qz  # vehicle seconds; x, y, z in the cloud's CRS; q world(ENU grid)-from-body(FLU)"
+    np.savetxt(
+        path,
+        table,
+        delimiter=",",
+        header=header,
+        fmt=["%.6f", "%.4f", "%.4f", "%.4f", "%.8f", "%.8f", "%.8f", "%.8f"],
+    )

@@ -1,0 +1,218 @@
+"""`skyfuse fly LEAF --mavlink ... --sensor ... --out DIR` against `skyfuse sitl` (both real processes)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from mavlink_peers import executable, free_udp_port, log_tail, peer_process
+
+HOME = "58.5,15.0,100"
+
+
+def leaf(
+    path=((15.0003, 58.5002, 25.0), (15.0015, 58.5002, 25.0)), kind="scan-map-single"
+) -> dict:
+    region = {
+        "type": "Polygon",
+        "coordinates": [
+            [
+                [15.0, 58.5],
+                [15.002, 58.5],
+                [15.002, 58.5005],
+                [15.0, 58.5005],
+                [15.0, 58.5],
+            ]
+        ],
+    }
+    return {
+        "kind": kind,
+        "name": "strip",
+        "params": {
+            "region": region,
+            "sensor": "lidar",
+            "speed_mps": 8.0,
+            "path": [{"lon": a, "lat": b, "alt": h} for a, b, h in path],
+        },
+    }
+
+
+def skyfuse() -> str:
+    exe = executable("skyfuse")
+    if exe is None:
+        pytest.skip("the skyfuse console script is not installed in this venv")
+    return exe
+
+
+def run_fly(args, timeout=90):
+    import subprocess
+
+    return subprocess.run(
+        [skyfuse(), "fly", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_path):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    port = free_udp_port()
+    out = tmp_path / "out"
+    sitl = [
+        skyfuse(),
+        "sitl",
+        "--connect",
+        f"udpout:127.0.0.1:{port}",
+        "--speedup",
+        "10",
+        "--home",
+        HOME,
+    ]
+    with peer_process(sitl, tmp_path / "sitl.log"):
+        done = run_fly(
+            [
+                leaf_file,
+                "--mavlink",
+                f"udpin:127.0.0.1:{port}",
+                "--sensor",
+                "lidar",
+                "--out",
+                out,
+                "--timeout",
+                "60",
+            ]
+        )
+    assert done.returncode == 0, done.stderr + log_tail(tmp_path / "sitl.log")
+    assert "items" in done.stderr and "points" in done.stderr  # the progress line
+    summary = json.loads((out / "flight.json").read_text())
+    assert (
+        summary["items_reached"] == summary["items_total"]
+        and summary["crs"] == "EPSG:32633"
+    )
+    chunks = sorted(out.glob("chunk_*.laz"))
+    assert len(chunks) == summary["chunks"] >= 3
+
+    from mapping.io import read_cloud
+
+    clouds = [read_cloud(p) for p in chunks]
+    assert sum(len(c) for c in clouds) == summary["points"]
+    assert all(c.crs.to_epsg() == 32633 and "time" in c.attributes for c in clouds)
+    poses = np.loadtxt(out / "poses.csv", delimiter=",")
+    assert poses.shape[1] == 8 and np.all(np.diff(poses[:, 0]) > 0)
+    t = np.concatenate([c.attributes["time"] for c in clouds])
+    assert (
+        poses[0, 0] <= t.min() and t.max() <= poses[-1, 0]
+    )  # the poses file covers every return
+    assert not list(tmp_path.glob(".out.*")), "the staging directory was left behind"
+
+
+@pytest.mark.parametrize(
+    "content, reason",
+    [
+        ('{"kind": "scan-map-single", ', "not valid JSON"),
+        (json.dumps(leaf(path=())), "empty path"),
+        (json.dumps({"kind": "seq", "children": []}), "not a scan-map-single leaf"),
+    ],
+)
+def test_a_malformed_leaf_exits_1_with_one_clear_line_and_writes_nothing(
+    tmp_path, content, reason
+):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(content)
+    out = tmp_path / "out"
+    done = run_fly(
+        [leaf_file, "--mavlink", f"udpin:127.0.0.1:{free_udp_port()}", "--out", out],
+        timeout=30,
+    )
+    assert done.returncode == 1
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and reason in lines[0], (
+        done.stderr
+    )
+    assert "Traceback" not in done.stderr and not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["leaf.json"]
+
+
+@pytest.mark.parametrize(
+    "connection, reason",
+    [
+        ("udpin:127.0.0.1", "no port"),
+        ("bogus:127.0.0.1:14550", "unknown scheme"),
+        ("udpin:127.0.0.1:99999", "port"),
+    ],
+)
+def test_a_bad_connection_string_exits_1_with_one_clear_line_and_writes_nothing(
+    tmp_path, connection, reason
+):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    out = tmp_path / "out"
+    done = run_fly([leaf_file, "--mavlink", connection, "--out", out], timeout=30)
+    assert done.returncode == 1
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and reason in lines[0], (
+        done.stderr
+    )
+    assert not out.exists()
+
+
+def test_no_vehicle_on_the_link_exits_1_naming_the_link_and_writes_nothing(tmp_path):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    out = tmp_path / "out"
+    done = run_fly(
+        [
+            leaf_file,
+            "--mavlink",
+            f"udpin:127.0.0.1:{free_udp_port()}",
+            "--out",
+            out,
+            "--heartbeat-timeout",
+            "1",
+        ],
+        timeout=30,
+    )
+    assert done.returncode == 1 and "no vehicle HEARTBEAT" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr and not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["leaf.json"]
+
+
+def test_an_unknown_sensor_exits_1(tmp_path):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    done = run_fly(
+        [leaf_file, "--sensor", "sonar", "--out", tmp_path / "out"], timeout=30
+    )
+    assert (
+        done.returncode == 1
+        and "--sensor 'sonar' is not one of lidar, camera, radar" in done.stderr
+    )
+
+
+def test_an_unknown_pose_source_exits_1(tmp_path):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    done = run_fly([leaf_file, "--pose-source", "compass", "--out", tmp_path / "out"], timeout=30)
+    assert done.returncode == 1 and "--pose-source 'compass' is not one of autopilot, ins" in done.stderr
+
+
+def test_fly_with_pose_source_ins_names_the_raw_messages_a_vehicle_does_not_send(tmp_path):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    port = free_udp_port()
+    sitl = [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--home", HOME,
+            "--no-raw-sensors"]  # fmt: skip
+    with peer_process(sitl, tmp_path / "sitl.log"):
+        done = run_fly([leaf_file, "--mavlink", f"udpin:127.0.0.1:{port}", "--pose-source", "ins",
+                        "--out", tmp_path / "out", "--timeout", "60"])  # fmt: skip
+    assert done.returncode == 1, done.stderr
+    assert "HIGHRES_IMU" in done.stderr and "GPS_RAW_INT" in done.stderr and "Traceback" not in done.stderr
+    assert not (tmp_path / "out").exists()

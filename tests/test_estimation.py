@@ -1,0 +1,374 @@
+"""The INS/GNSS error-state Kalman filter (agents.estimation) against a known truth.
+
+The truth is a lawnmower flown in coordinated turns (no sideslip): four 15 s
+north/south legs at 8 m/s joined by alternating 10 s half-turns, with a
+gentle ±2 m climb and descent, 90 s in all. Its IMU samples and GNSS fixes
+come from the SITL's own error model (agents.sitl.errors): a receiver with a
+bias of a few metres, a slow wander and white noise, and a MEMS IMU with
+biases. The truth's exact body rates and specific force (derived from the
+heading, bank and acceleration) check that the generator measures it right.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pydantic
+import pytest
+
+from agents.estimation import (
+    EstimationError,
+    GnssFixes,
+    ImuSamples,
+    InitialState,
+    InsGnssConfig,
+    InsGnssFilter,
+    align_static,
+    quat_from_euler_ned,
+    run_ins_gnss,
+)
+from agents.sitl.errors import ErrorModel, gnss_measurements, imu_measurements, true_imu
+from mapping.pose import quat_conjugate, quat_multiply, quat_rotate
+
+G = 9.80665
+IMU_HZ, GNSS_HZ = 50.0, 20.0
+# The SITL's error model (agents.sitl.errors): a biased receiver with a slow wander, a MEMS IMU with biases.
+VEHICLE = ErrorModel.per_vehicle(seed=11)
+NO_WANDER = VEHICLE.model_copy(
+    update={"gnss_walk_m": 0.0}
+)  # white noise + bias only: the noise is measurable
+UNBIASED = NO_WANDER.model_copy(
+    update={"gnss_bias_m": (0.0, 0.0, 0.0)}
+)  # for consistency checks against truth
+
+
+def lawnmower(
+    rate=IMU_HZ,
+    speed=8.0,
+    leg_s=15.0,
+    turn_s=10.0,
+    legs=4,
+    height=40.0,
+    amp=2.0,
+    nu=0.2,
+    fine=20,
+):
+    """Truth in NED/FRD at `rate`: times, position, velocity, attitude, gyro (rad/s), specific force (m/s²).
+
+    Turns ramp their yaw rate as a raised cosine (so the bank, and the roll
+    rate, are smooth); the position is the velocity integrated on a grid
+    `fine` times denser than the output.
+    """
+    dt = 1.0 / (rate * fine)
+    period = leg_s + turn_s
+    t = np.arange(0.0, legs * leg_s + (legs - 1) * turn_s + 0.5 * dt, dt)
+    leg = np.floor(t / period)
+    tau = np.mod(t, period) - leg_s  # time into the turn; negative on a leg
+    turning = (tau >= 0) & (leg < legs - 1)
+    side = np.where(leg % 2 == 0, 1.0, -1.0)  # right, then left
+    w = 2 * np.pi / turn_s
+    yaw_rate = np.where(turning, side * (np.pi / turn_s) * (1 - np.cos(w * tau)), 0.0)
+    yaw_acc = np.where(turning, side * (np.pi / turn_s) * w * np.sin(w * tau), 0.0)
+    into_turn = np.where(turning, (np.pi / turn_s) * (tau - np.sin(w * tau) / w), 0.0)
+    yaw = np.where(np.minimum(leg, legs - 1) % 2 == 1, np.pi, 0.0) + side * into_turn
+    vn, ve, vd = speed * np.cos(yaw), speed * np.sin(yaw), -amp * nu * np.cos(nu * t)
+    pn = np.concatenate([[0.0], np.cumsum(0.5 * (vn[1:] + vn[:-1]) * dt)])
+    pe = np.concatenate([[0.0], np.cumsum(0.5 * (ve[1:] + ve[:-1]) * dt)])
+    pd = -(height + amp * np.sin(nu * t))
+    accel = np.stack(
+        [
+            -speed * np.sin(yaw) * yaw_rate,
+            speed * np.cos(yaw) * yaw_rate,
+            amp * nu**2 * np.sin(nu * t),
+        ],
+        1,
+    )
+    roll = np.arctan(speed * yaw_rate / G)  # coordinated turn
+    roll_rate = (speed * yaw_acc / G) / (1 + (speed * yaw_rate / G) ** 2)
+    s = slice(None, None, fine)
+    q = np.array([quat_from_euler_ned(r, 0.0, y) for r, y in zip(roll[s], yaw[s])])
+    gyro = np.stack([roll_rate, yaw_rate * np.sin(roll), yaw_rate * np.cos(roll)], 1)[
+        s
+    ]  # body rates, pitch 0
+    force = quat_rotate(quat_conjugate(q), accel[s] - np.array([0.0, 0.0, G]))
+    return (
+        t[s],
+        np.stack([pn, pe, pd], 1)[s],
+        np.stack([vn, ve, vd], 1)[s],
+        q,
+        gyro,
+        force,
+    )
+
+
+TRUTH = lawnmower()
+
+
+def measure(seed, model=VEHICLE):
+    """The vehicle's IMU (50 Hz) and GNSS fixes (20 Hz) along the truth, by the SITL's own error model."""
+    t, p, _, q, _, _ = TRUTH
+    rng = np.random.default_rng(seed)
+    imu = ImuSamples(*imu_measurements(t, p, q, model, rng))
+    fix_times, fixes, sigma = gnss_measurements(p, t, model, rng)
+    gnss = GnssFixes(fix_times, fixes, sigma)
+    truth_at_fixes = np.stack([np.interp(fix_times, t, p[:, k]) for k in range(3)], 1)
+    return imu, gnss, truth_at_fixes
+
+
+def config(model=VEHICLE):
+    return InsGnssConfig.matching(model)
+
+
+def test_the_measurements_are_of_this_truth():
+    t, p, _, q, gyro, force = TRUTH
+    g, f = true_imu(t, p, q)
+    inner = slice(
+        1, -1
+    )  # the generator's one-sided differences at the ends are first order
+    np.testing.assert_allclose(g[inner], gyro[inner], atol=2e-3)
+    np.testing.assert_allclose(f[inner], force[inner], atol=2e-2)
+
+
+def rough_start(seed):
+    """The truth's first state, off by ~1 m, 0.6° of tilt and 3° of heading: what a coarse alignment gives."""
+    _, p, v, q, _, _ = TRUTH
+    rng = np.random.default_rng(seed + 1000)
+    return InitialState(
+        0.0,
+        p[0] + rng.normal(0, 1.0, 3),
+        v[0],
+        quat_multiply(q[0], quat_from_euler_ned(0.01, -0.01, 0.05)),
+    )
+
+
+def attitude_errors(q_est, q_true):
+    """Rotation of the estimate from the truth, in n (NED): tilt (about north/east) and heading (about down), rad."""
+    dq = quat_multiply(
+        q_est, quat_conjugate(q_true)
+    )  # n-frame error: q_est = dq ⊗ q_true
+    dq = dq * np.where(dq[:, :1] < 0, -1.0, 1.0)
+    rotvec = 2 * dq[:, 1:]  # small angles
+    return np.hypot(rotvec[:, 0], rotvec[:, 1]), np.abs(rotvec[:, 2])
+
+
+def rms(x, axis=None):
+    return float(np.sqrt(np.mean(np.square(x), axis=axis)))
+
+
+def test_filter_position_beats_raw_gnss_on_a_lawnmower():
+    imu, gnss, truth_g = measure(seed=1)
+    result = run_ins_gnss(imu, gnss, rough_start(1), config())
+    settled = (
+        result.times >= 10.0
+    )  # after the first half-turn has made the heading observable
+    filt_rmse = rms(np.linalg.norm(result.position_ned - TRUTH[1], axis=1)[settled])
+    gnss_rmse = rms(
+        np.linalg.norm(gnss.position_ned - truth_g, axis=1)[gnss.times >= 10.0]
+    )
+    assert filt_rmse < gnss_rmse, (
+        f"filter position RMSE {filt_rmse:.3f} m is not below raw GNSS {gnss_rmse:.3f} m "
+        f"(receiver bias {VEHICLE.gnss_bias_m} m, wander σ {VEHICLE.gnss_walk_m} m: shared by both)"
+    )
+    assert result.fixes_accepted == len(gnss) and result.fixes_rejected == 0
+
+
+def test_filter_removes_most_of_the_fixes_noise_but_keeps_the_receiver_bias():
+    # The bias is not observable from GNSS and an IMU: filter and fixes both carry it; the noise is what goes.
+    bias = np.asarray(NO_WANDER.gnss_bias_m)
+    imu, gnss, truth_g = measure(seed=2, model=NO_WANDER)
+    result = run_ins_gnss(imu, gnss, rough_start(2), config(NO_WANDER))
+    settled = result.times >= 10.0
+    err = result.position_ned[settled] - TRUTH[1][settled]
+    filt_noise = rms(np.linalg.norm(err - bias, axis=1))
+    gnss_noise = rms(np.linalg.norm(gnss.position_ned - truth_g - bias, axis=1))
+    assert filt_noise < 0.4 * gnss_noise, (
+        f"filter position noise {filt_noise:.3f} m is not below 40% of the raw fixes' {gnss_noise:.3f} m"
+    )
+    offset = np.median(err, axis=0)
+    assert np.all(np.abs(offset - bias) < 0.15), (
+        f"the filter's offset {offset} m is not the receiver bias {bias} m"
+    )
+
+
+def test_filter_attitude_beats_the_course_over_ground_of_raw_gnss():
+    imu, gnss, _ = measure(seed=3)
+    result = run_ins_gnss(imu, gnss, rough_start(3), config())
+    q_true = TRUTH[3]
+    tilt, heading = attitude_errors(result.q_ned_frd, q_true)
+    settled = (
+        result.times >= 30.0
+    )  # two turns in: heading and the accelerometer biases are separated
+    tilt_rms, heading_rms = rms(tilt[settled]), rms(heading[settled])
+    assert tilt_rms < math.radians(0.3), (
+        f"tilt RMS {math.degrees(tilt_rms):.3f}° ≥ 0.3°"
+    )
+    # GNSS alone gives heading only as the course over ground (coordinated flight: course = heading),
+    # here over a 1 s baseline of raw fixes.
+    step = int(GNSS_HZ)
+    d = gnss.position_ned[step:] - gnss.position_ned[:-step]
+    course = np.arctan2(d[:, 1], d[:, 0])
+    mid = 0.5 * (gnss.times[step:] + gnss.times[:-step])
+    yaw_true = np.array(
+        [
+            math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            for w, x, y, z in q_true
+        ]
+    )
+    yaw_at = np.unwrap(yaw_true)
+    course_err = np.angle(np.exp(1j * (course - np.interp(mid, TRUTH[0], yaw_at))))
+    course_rms = rms(course_err[mid >= 30.0])
+    assert heading_rms < course_rms, (
+        f"filter heading RMS {math.degrees(heading_rms):.2f}° is not below the raw GNSS course's "
+        f"{math.degrees(course_rms):.2f}°"
+    )
+    assert heading_rms < math.radians(2.0), (
+        f"heading RMS {math.degrees(heading_rms):.2f}° ≥ 2°"
+    )
+
+
+def test_biases_are_estimated():
+    imu, gnss, _ = measure(seed=4)
+    result = run_ins_gnss(imu, gnss, rough_start(4), config())
+    gyro_err = np.abs(result.gyro_bias[-1] - VEHICLE.gyro_bias_rad_s)
+    accel_err = np.abs(result.accel_bias[-1] - VEHICLE.accel_bias_mps2)
+    assert np.all(gyro_err < 5e-4), (
+        f"gyro bias error {gyro_err} rad/s (true {VEHICLE.gyro_bias_rad_s})"
+    )
+    assert np.all(accel_err < 0.02), (
+        f"accelerometer bias error {accel_err} m/s² (true {VEHICLE.accel_bias_mps2})"
+    )
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_a_gnss_outage_grows_the_error_within_its_sigma_and_the_fixes_pull_it_back(
+    seed,
+):
+    imu, gnss, _ = measure(
+        seed, model=UNBIASED
+    )  # no bias: the filter's σ is about the truth
+    start, stop = 50.0, 58.0  # 8 s without fixes, from the end of a turn into a leg
+    result = run_ins_gnss(
+        imu, gnss.without(start, stop), rough_start(seed), config(UNBIASED)
+    )
+    t, p = result.times, TRUTH[1]
+    err = np.linalg.norm(result.position_ned - p, axis=1)
+    sigma = result.position_sigma_m
+    at = lambda x: int(np.searchsorted(t, x))
+    during = slice(at(start), at(stop))
+    # The filter knows it is dead-reckoning: its σ grows at every step of the outage ...
+    assert np.all(np.diff(np.linalg.norm(sigma[during], axis=1)) > 0)
+    before = err[at(start - 2) : at(start)].mean()
+    end = err[at(stop - 0.5) : at(stop)].mean()
+    assert end > 2 * before, (
+        f"error at the outage's end {end:.2f} m did not grow from {before:.2f} m"
+    )
+    # ... and the error stays within what it claims (3σ per axis), through the outage and after it.
+    axis_err = np.abs(result.position_ned - p)
+    within = np.mean(axis_err[at(10.0) :] <= 3 * sigma[at(10.0) :])
+    assert within > 0.99, f"only {within:.3f} of the position errors lie within 3σ"
+    assert np.all(axis_err[during] <= 3 * sigma[during]), (
+        "an error outside 3σ during the outage"
+    )
+    # Recovery: a few seconds of fixes bring both back to their pre-outage level.
+    after = err[at(stop + 3) : at(stop + 6)].mean()
+    assert after < max(2 * before, 0.5), (
+        f"error {after:.2f} m 3 s after the outage (before: {before:.2f} m)"
+    )
+    assert np.linalg.norm(sigma[at(stop + 5)]) < 1.2 * np.linalg.norm(sigma[at(start)])
+
+
+def test_trajectory_is_enu_flu_about_the_same_origin():
+    imu, gnss, _ = measure(seed=7)
+    result = run_ins_gnss(imu, gnss, rough_start(7), config())
+    traj = result.trajectory()
+    k = len(traj) // 3  # on the second leg (flying south)
+    rotations, translations = traj.at(traj.times[[k]])
+    n, e, d = result.position_ned[k]
+    np.testing.assert_allclose(translations[0], [e, n, -d])
+    forward_enu = rotations[0] @ [1.0, 0.0, 0.0]  # FLU x: the nose
+    v = result.velocity_ned[k]
+    np.testing.assert_allclose(
+        forward_enu[:2] / np.linalg.norm(forward_enu[:2]),
+        [v[1], v[0]] / np.hypot(v[0], v[1]),
+        atol=0.03,
+    )
+    up_enu = rotations[0] @ [0.0, 0.0, 1.0]  # FLU z: the roof, upward in level flight
+    assert up_enu[2] > 0.99
+
+
+def test_static_alignment_levels_on_gravity_and_takes_the_gyro_bias():
+    roll, pitch, yaw = math.radians(2.0), math.radians(-3.0), math.radians(40.0)
+    q = quat_from_euler_ned(roll, pitch, yaw)
+    n = 100
+    rng = np.random.default_rng(7)
+    force = np.tile(
+        quat_rotate(quat_conjugate(q), [0.0, 0.0, -G]), (n, 1)
+    ) + rng.normal(0, 0.01, (n, 3))
+    gyro_bias = np.asarray(VEHICLE.gyro_bias_rad_s)
+    imu = ImuSamples(
+        np.arange(n) / IMU_HZ, gyro_bias + rng.normal(0, 1e-4, (n, 3)), force
+    )
+    gnss = GnssFixes(np.arange(0.0, 2.0, 0.05), np.tile([10.0, -5.0, -1.0], (40, 1)))
+    start = align_static(imu, gnss, yaw_rad=yaw)
+    tilt, heading = attitude_errors(start.q_ned_frd[None], q[None])
+    assert (
+        tilt[0] < math.radians(0.05) and heading[0] < 1e-4
+    )  # heading is given, not estimated
+    np.testing.assert_allclose(start.gyro_bias, gyro_bias, atol=5e-5)
+    np.testing.assert_allclose(start.position_ned, [10.0, -5.0, -1.0])
+    np.testing.assert_array_equal(start.velocity_ned, 0.0)
+
+    moving = ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd + [5.0, 0.0, 0.0])
+    with pytest.raises(EstimationError, match="at rest"):
+        align_static(moving, gnss, yaw_rad=yaw)
+
+
+@pytest.mark.parametrize(
+    "field, value, reason",
+    [
+        ("gyro_noise_density", 0.0, "greater than 0"),
+        ("accel_noise_density", -1e-2, "greater than 0"),
+        ("gnss_position_sigma_m", float("nan"), "finite"),
+        ("gnss_lever_arm_m", (0.1, 0.2), "3 items|at least 3|Field required"),
+        ("gyro_noise", 1e-3, "Extra inputs are not permitted"),
+    ],
+)
+def test_bad_config_is_refused_naming_the_field(field, value, reason):
+    with pytest.raises(pydantic.ValidationError, match=reason) as info:
+        InsGnssConfig(**{field: value})
+    assert field in str(info.value)
+    assert isinstance(info.value, ValueError)
+
+
+def test_bad_measurements_are_refused_with_a_reason():
+    with pytest.raises(EstimationError, match="strictly increasing"):
+        ImuSamples([0.0, 0.02, 0.01], np.zeros((3, 3)), np.zeros((3, 3)))
+    with pytest.raises(EstimationError, match="gyro_frd must be N×3"):
+        ImuSamples([0.0, 0.02], np.zeros((2, 2)), np.zeros((2, 3)))
+    with pytest.raises(EstimationError, match="non-finite"):
+        GnssFixes([0.0], [[0.0, np.nan, 0.0]])
+    with pytest.raises(EstimationError, match="positive σ"):
+        GnssFixes([0.0, 1.0], np.zeros((2, 3)), sigma_m=[1.0, 0.0])
+
+    filt = InsGnssFilter()
+    with pytest.raises(EstimationError, match="initialize it first"):
+        filt.predict_imu(0.0, np.zeros(3), [0.0, 0.0, -G])
+    filt.initialize(InitialState(0.0, np.zeros(3), np.zeros(3), [1.0, 0.0, 0.0, 0.0]))
+    filt.predict_imu(0.02, np.zeros(3), [0.0, 0.0, -G])
+    with pytest.raises(EstimationError, match="older than the filter's state"):
+        filt.predict_imu(0.01, np.zeros(3), [0.0, 0.0, -G])
+    with pytest.raises(EstimationError, match="exceeds max_imu_gap_s"):
+        filt.predict_imu(5.0, np.zeros(3), [0.0, 0.0, -G])
+
+
+def test_a_wild_fix_is_gated_out_and_counted():
+    filt = InsGnssFilter(
+        InsGnssConfig(),
+        InitialState(0.0, np.zeros(3), np.zeros(3), [1.0, 0.0, 0.0, 0.0]),
+    )
+    for k in range(1, 51):  # a second at rest, fixes at the origin
+        filt.predict_imu(k / IMU_HZ, np.zeros(3), [0.0, 0.0, -G])
+        assert filt.update_gnss(k / IMU_HZ, np.zeros(3), 0.5)
+    assert not filt.update_gnss(1.0, [80.0, 0.0, 0.0], 0.5)  # a multipath jump of 80 m
+    assert filt.rejected == 1 and np.linalg.norm(filt.position_ned) < 0.5

@@ -1,0 +1,534 @@
+"""The simulated vehicle over real MAVLink 2 on loopback, driven by a pymavlink ground station written here.
+
+Each test starts its own vehicle (a thread, or `skyfuse sitl` in its own process group) on a free UDP port and
+stops it in a fixture's teardown. Time assertions are on simulated time (time_boot_ms), never on wall time.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from agents.sitl import ErrorModel, SimulatedVehicle, SitlConfig, SitlError
+from agents.sitl.vehicle import MissionItem
+from mavlink_peers import free_udp_port, stop_group
+
+HOME = (58.5, 15.0, 100.0)
+GCS_SYSID, GCS_COMPID = 255, 190
+QUIET = ErrorModel.perfect()
+
+
+class Gcs:
+    """A minimal pymavlink ground station on udpin, talking to one vehicle (sysid 1, compid 1)."""
+
+    def __init__(self, port: int, target: int = 1):
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=GCS_SYSID, source_component=GCS_COMPID)
+        self.target = target
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def wait(self, types, timeout=10.0, condition=lambda m: True):
+        types = [types] if isinstance(types, str) else list(types)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            msg = self.conn.recv_match(type=types, blocking=True, timeout=min(0.5, max(deadline - time.monotonic(), 0.01)))
+            if msg is not None and msg.get_srcSystem() == self.target and condition(msg):
+                return msg
+        raise AssertionError(f"no {types} from sysid {self.target} within {timeout} s")
+
+    def command(self, command, *params, target=None, timeout=5.0, attempts=3):
+        """COMMAND_LONG → its COMMAND_ACK's result, resent with the confirmation count as a GCS does.
+
+        Telemetry at a high speed-up can overrun this Python reader's socket buffer and drop the ACK."""
+        p = list(params) + [0.0] * (7 - len(params))
+        for confirmation in range(attempts):
+            self.conn.mav.command_long_send(target or self.target, 1, command, confirmation, *p)
+            try:
+                return self.wait("COMMAND_ACK", timeout / attempts, lambda m: m.command == command).result
+            except AssertionError:
+                if confirmation == attempts - 1:
+                    raise
+
+    def upload(self, items, mission_type=0):
+        """MISSION_COUNT → answer each MISSION_REQUEST_INT → the final MISSION_ACK's type."""
+        self.conn.mav.mission_count_send(self.target, 1, len(items), mission_type)
+        while True:
+            msg = self.wait(["MISSION_REQUEST_INT", "MISSION_ACK"], 5.0)
+            if msg.get_type() == "MISSION_ACK":
+                return msg.type
+            it = items[msg.seq]
+            self.conn.mav.mission_item_int_send(self.target, 1, it.seq, it.frame, it.command, it.current, it.autocontinue,
+                                                it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, mission_type)  # fmt: skip
+
+    def download(self):
+        self.conn.mav.mission_request_list_send(self.target, 1, 0)
+        count = self.wait("MISSION_COUNT", 5.0).count
+        items = []
+        for seq in range(count):
+            self.conn.mav.mission_request_int_send(self.target, 1, seq, 0)
+            items.append(MissionItem.from_message(self.wait("MISSION_ITEM_INT", 5.0, lambda m, s=seq: m.seq == s)))
+        self.conn.mav.mission_ack_send(self.target, 1, 0, 0)
+        return items
+
+
+def waypoint(seq, north_m, east_m, alt_m, frame=6, command=16, param2=0.0) -> MissionItem:
+    lat = HOME[0] + north_m / 111_195.0
+    lon = HOME[1] + east_m / (111_195.0 * math.cos(math.radians(HOME[0])))
+    return MissionItem(seq, frame, command, 0, 1, 0.0, param2, 0.0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_m)
+
+
+SQUARE = [waypoint(0, 40, 0, 20), waypoint(1, 40, 40, 20), waypoint(2, 0, 40, 25), waypoint(3, 0, 0, 20)]
+
+
+@pytest.fixture
+def link():
+    """A vehicle factory: start(**config) → (vehicle, gcs); everything started is stopped afterwards."""
+    started = []
+
+    def start(clock=time.monotonic, **fields):
+        # This Python ground station reads every datagram; at a speed-up of 40 the default streams (10 Hz of
+        # four telemetry messages, 50 Hz IMU, 20 Hz GNSS, all ×40) overrun its socket buffer and the kernel
+        # drops datagrams, MISSION_ITEM_REACHED among them. Thinner streams here; tests of the rates opt in.
+        fields.setdefault("raw_sensors", False)
+        fields.setdefault("telemetry_rate_hz", 2.0)
+        port = free_udp_port()
+        gcs = Gcs(port)
+        config = SitlConfig(connect=f"udpout:127.0.0.1:{port}", home_lat=HOME[0], home_lon=HOME[1], home_alt_m=HOME[2], **fields)
+        vehicle = SimulatedVehicle(config, clock=clock)
+        started.append((vehicle, gcs))
+        vehicle.start()
+        gcs.wait("HEARTBEAT", 5.0)
+        return vehicle, gcs
+
+    yield start
+    for vehicle, gcs in started:
+        vehicle.stop()
+        gcs.close()
+
+
+def px4_mode(hb) -> tuple[int, int]:
+    return (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
+
+
+# --- heartbeats and modes -------------------------------------------------------------------------------
+
+
+def test_px4_style_heartbeat_and_mode_changes(link):
+    _vehicle, gcs = link(platform="rmax", autopilot="px4", speedup=10)
+    hb = gcs.wait("HEARTBEAT")
+    assert (hb.autopilot, hb.type) == (mavutil.mavlink.MAV_AUTOPILOT_PX4, mavutil.mavlink.MAV_TYPE_HELICOPTER)
+    assert px4_mode(hb) == (4, 3)  # AUTO.LOITER (HOLD)
+    assert hb.base_mode & 1 and not hb.base_mode & 128  # custom modes, disarmed
+    assert gcs.command(176, 1, 3, 0) == 0  # DO_SET_MODE POSCTL
+    assert px4_mode(gcs.wait("HEARTBEAT", condition=lambda m: px4_mode(m) != (4, 3))) == (3, 0)
+    assert gcs.command(176, 1, 4, 6) == 0  # AUTO.LAND
+    assert px4_mode(gcs.wait("HEARTBEAT", condition=lambda m: px4_mode(m) != (3, 0))) == (4, 6)
+    assert gcs.command(176, 1, 4, 4) == 2  # AUTO.MISSION without a mission: denied
+
+
+@pytest.mark.parametrize(("platform", "mav_type", "boot", "guided", "loiter"), [("quad", 2, 0, 4, 5), ("techpod", 1, 0, 15, 12)])
+def test_ardupilot_style_heartbeat_and_mode_numbers(link, platform, mav_type, boot, guided, loiter):
+    _vehicle, gcs = link(platform=platform, autopilot="ardupilot", speedup=10)
+    hb = gcs.wait("HEARTBEAT")
+    assert (hb.autopilot, hb.type, hb.custom_mode) == (mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type, boot)
+    assert gcs.command(176, 1, guided) == 0
+    assert gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode != boot).custom_mode == guided
+    assert gcs.command(176, 1, loiter) == 0
+    assert gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode != guided).custom_mode == loiter
+
+
+# --- the mission protocol and a whole flight ----------------------------------------------------------------
+
+
+def test_px4_flight_upload_download_arm_takeoff_mission_rtl_disarm(link):
+    vehicle, gcs = link(platform="rmax", autopilot="px4", speedup=40, errors=QUIET)
+    assert gcs.upload(SQUARE) == 0  # MAV_MISSION_ACCEPTED
+    downloaded = gcs.download()
+    assert [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in downloaded] == [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in SQUARE]
+
+    assert gcs.command(400, 1) == 0  # arm
+    assert gcs.wait("HEARTBEAT", condition=lambda m: m.base_mode & 128)
+    assert gcs.command(22, 0, 0, 0, float("nan"), 0, 0, HOME[2] + 15.0) == 0  # take off to 15 m (PX4: param7 AMSL)
+    gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 14_000)
+    assert px4_mode(gcs.wait("HEARTBEAT", 10.0, lambda m: px4_mode(m) == (4, 3))) == (4, 3)  # hold after take-off
+
+    assert gcs.command(300, 0, 3) == 0  # MISSION_START
+    reached = [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in SQUARE]
+    assert reached == [0, 1, 2, 3]
+    # each one was reached inside the acceptance radius (checked on the simulator's truth)
+    _times, lat, lon, alt = vehicle.truth_geodetic()
+    for item in SQUARE:
+        north = (lat - item.x * 1e-7) * 111_195.0
+        east = (lon - item.y * 1e-7) * 111_195.0 * math.cos(math.radians(HOME[0]))
+        close = np.hypot(north, east) < vehicle.config.acceptance_radius_m + 0.05
+        assert np.any(close & (np.abs(alt - HOME[2] - item.z) < 1.0))
+
+    assert gcs.command(20) == 0  # RTL: returns, lands, and PX4-style auto-disarms
+    gcs.wait("EXTENDED_SYS_STATE", 60.0, lambda m: m.landed_state == 1)
+    assert gcs.command(400, 0) == 0  # disarm (accepted whether or not auto-disarm came first)
+    assert not gcs.wait("HEARTBEAT", 5.0, lambda m: not m.base_mode & 128).base_mode & 128
+    position = gcs.wait("GLOBAL_POSITION_INT")
+    assert abs(position.lat - HOME[0] * 1e7) < 30 and abs(position.lon - HOME[1] * 1e7) < 60  # home again (< 0.4 m)
+
+
+def test_ardupilot_copter_takes_off_in_guided_and_flies_auto(link):
+    vehicle, gcs = link(platform="quad", autopilot="ardupilot", speedup=40, errors=QUIET)
+    # ArduPilot's convention: seq 0 is home. Whatever is uploaded there is stored as home and never flown.
+    elsewhere = waypoint(0, -60, -60, 20)
+    mission = [elsewhere] + [waypoint(seq, n, e, alt) for seq, n, e, alt in ((1, 40, 0, 20), (2, 40, 40, 20))]
+    assert gcs.upload(mission) == 0
+    downloaded = gcs.download()
+    home = (0, 16, round(HOME[0] * 1e7), round(HOME[1] * 1e7), HOME[2])  # seq, NAV_WAYPOINT, home, altitude AMSL
+    assert [(i.seq, i.command, i.x, i.y, i.z) for i in downloaded] == \
+        [home] + [(i.seq, i.command, i.x, i.y, i.z) for i in mission[1:]]
+    current = gcs.wait("MISSION_CURRENT", condition=lambda m: m.total != 0xFFFF)
+    assert (current.seq, current.total, current.mission_state) == (1, 2, 2)  # starts at 1; home not counted; NOT_STARTED
+    assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 2  # disarmed: denied
+    assert gcs.command(400, 1) == 0
+    assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 4  # not in GUIDED: failed, as ArduCopter does
+    assert gcs.command(176, 1, 4) == 0  # GUIDED
+    assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 0  # ArduPilot: param7 is above home
+    gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 9_000)
+    assert gcs.command(176, 1, 3) == 0  # AUTO
+    assert [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in range(2)] == [1, 2]
+    done = gcs.wait("MISSION_CURRENT", 10.0, lambda m: m.mission_state == 5)  # MISSION_STATE_COMPLETE
+    assert (done.seq, done.total, done.mission_mode) == (2, 2, 1)
+    _, lat, lon, _ = vehicle.truth_geodetic()
+    north = (lat - elsewhere.x * 1e-7) * 111_195.0
+    east = (lon - elsewhere.y * 1e-7) * 111_195.0 * math.cos(math.radians(HOME[0]))
+    assert np.hypot(north, east).min() > 50.0  # it never went to what was uploaded at seq 0
+
+
+def test_fixed_wing_reaches_every_item_within_its_turn_radius_and_never_stalls(link):
+    vehicle, gcs = link(platform="techpod", autopilot="px4", speedup=60, errors=QUIET)
+    mission = [waypoint(0, 0, 0, 40, command=22), waypoint(1, 250, 0, 40), waypoint(2, 250, 250, 50), waypoint(3, 0, 250, 50)]
+    mission[0] = MissionItem(0, 6, 22, 0, 1, 0.0, 0.0, 0.0, float("nan"), 0, 0, 40.0)  # take off here to 40 m
+    assert gcs.upload(mission) == 0
+    assert gcs.command(400, 1) == 0
+    assert gcs.command(300) == 0
+    assert [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in mission] == [0, 1, 2, 3]
+    speeds = []
+    for _ in range(20):  # it loiters after the last item: still flying at or above its stall margin
+        sim = gcs.wait("SIM_STATE")
+        speeds.append(math.hypot(sim.vn, sim.ve))
+    assert min(speeds) >= vehicle.model.min_speed_mps - 0.01
+    trajectory = vehicle.truth
+    assert trajectory.translations[:, 2].max() > 39.0  # it climbed (ENU up)
+    _, lat, lon, _ = vehicle.truth_geodetic()
+    for item in mission[1:]:  # each waypoint was passed within the turn radius (its acceptance radius)
+        north = (lat - item.x * 1e-7) * 111_195.0
+        east = (lon - item.y * 1e-7) * 111_195.0 * math.cos(math.radians(HOME[0]))
+        assert np.hypot(north, east).min() <= vehicle.model.min_turn_radius_m
+
+
+def test_upload_retries_a_lost_request_then_gives_up(link):
+    vehicle, gcs = link(speedup=10, protocol_timeout_s=0.2, protocol_retries=2)
+    gcs.conn.mav.mission_count_send(1, 1, 2, 0)
+    first = gcs.wait("MISSION_REQUEST_INT")
+    again = gcs.wait("MISSION_REQUEST_INT")  # ignored the first: the vehicle asks again after its timeout
+    assert first.seq == again.seq == 0
+    it = SQUARE[0]
+    gcs.conn.mav.mission_item_int_send(1, 1, 0, it.frame, it.command, 0, 1, 0, 0, 0, it.param4, it.x, it.y, it.z, 0)
+    assert gcs.wait("MISSION_REQUEST_INT", condition=lambda m: m.seq == 1).seq == 1
+    ack = gcs.wait("MISSION_ACK", 5.0)  # never answered: cancelled after the retries
+    assert ack.type == mavutil.mavlink.MAV_MISSION_OPERATION_CANCELLED
+    assert vehicle.mission == []
+
+
+def test_clear_all_empties_the_mission(link):
+    _vehicle, gcs = link(speedup=10)
+    assert gcs.upload(SQUARE) == 0
+    gcs.conn.mav.mission_clear_all_send(1, 1, 0)
+    assert gcs.wait("MISSION_ACK").type == 0
+    assert gcs.download() == []
+
+
+# --- refusals ---------------------------------------------------------------------------------------------
+
+
+def test_bad_commands_and_items_are_refused_with_a_reason(link):
+    vehicle, gcs = link(speedup=10)
+    assert gcs.command(22, 0, 0, 0, float("nan"), 0, 0, 120.0) == 2  # take off while disarmed: DENIED
+    assert gcs.command(300) == 2  # start with no mission: DENIED
+    assert gcs.command(20) == 2  # RTL while disarmed: DENIED
+    assert gcs.command(31010) == 3  # an unknown command: UNSUPPORTED
+    assert gcs.command(176, 1, 6, 0) == 3  # OFFBOARD is not simulated: UNSUPPORTED
+    assert gcs.command(512, 9999) == 3  # request an unknown message
+    bad_frame = [waypoint(0, 10, 0, 20, frame=1)]  # MAV_FRAME_LOCAL_NED
+    assert gcs.upload(bad_frame) == mavutil.mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    bad_command = [waypoint(0, 10, 0, 20, command=183)]  # DO_SET_SERVO
+    assert gcs.upload(bad_command) == mavutil.mavlink.MAV_MISSION_UNSUPPORTED
+    assert vehicle.mission == []
+    # in the air, a plain disarm is refused (force needs param2 = 21196)
+    assert gcs.command(400, 1) == 0 and gcs.command(176, 1, 4, 2) == 0  # arm, AUTO.TAKEOFF
+    gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 3_000)
+    assert gcs.command(400, 0) == 2
+    assert vehicle.state.armed
+
+
+def test_messages_for_another_system_are_ignored(link):
+    vehicle, gcs = link(speedup=10)
+    gcs.conn.mav.command_long_send(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm sysid 7
+    with pytest.raises(AssertionError):
+        gcs.wait("COMMAND_ACK", 1.0)
+    assert not vehicle.state.armed and vehicle.counters["ignored_other_target"] >= 1
+
+
+def test_autopilot_version_and_parameters_answer_requests(link):
+    vehicle, gcs = link(speedup=10)
+    assert gcs.command(512, 148) == 0
+    version = gcs.wait("AUTOPILOT_VERSION")
+    assert version.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert version.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    gcs.conn.mav.param_request_read_send(1, 1, b"MIS_TAKEOFF_ALT", -1)
+    assert gcs.wait("PARAM_VALUE").param_value == pytest.approx(vehicle.config.takeoff_alt_m)
+    gcs.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 7.0, 9)
+    assert gcs.wait("PARAM_VALUE", condition=lambda m: m.param_id == "MIS_TAKEOFF_ALT").param_value == 7.0
+    assert gcs.command(400, 1) == 0 and gcs.command(22) == 0  # no altitude given: MIS_TAKEOFF_ALT
+    gcs.wait("HEARTBEAT", 20.0, lambda m: px4_mode(m) == (4, 3))  # the take-off ended in HOLD
+    assert vehicle.state.altitude_m == pytest.approx(7.0, abs=1.1)
+
+
+# --- truth vs estimate --------------------------------------------------------------------------------------
+
+
+def test_reported_position_and_attitude_differ_from_the_truth_by_the_configured_bias(link):
+    bias = (3.0, -2.0, 1.5)
+    attitude_bias = (0.01, -0.02, 0.015)
+    errors = ErrorModel(gnss_bias_m=bias, attitude_bias_rad=attitude_bias, gnss_walk_m=0.0, position_noise_m=0.01,
+                        attitude_noise_rad=0.0, velocity_noise_mps=0.0, seed=3)  # fmt: skip
+    _vehicle, gcs = link(speedup=10, errors=errors)  # on the ground, still: truth is constant
+    truth = gcs.wait("SIM_STATE")
+    local = np.array([[m.x, m.y, m.z] for m in (gcs.wait("LOCAL_POSITION_NED") for _ in range(10))])
+    assert np.allclose(local.mean(axis=0), bias, atol=0.02)  # the truth is home, (0, 0, 0)
+    globals_ = [gcs.wait("GLOBAL_POSITION_INT") for _ in range(10)]
+    north = np.mean([(m.lat * 1e-7 - truth.lat) for m in globals_]) * 111_195.0
+    east = np.mean([(m.lon * 1e-7 - truth.lon) for m in globals_]) * 111_195.0 * math.cos(math.radians(HOME[0]))
+    down = -np.mean([m.alt * 1e-3 - truth.alt for m in globals_])
+    assert np.allclose([north, east, down], bias, atol=0.05)
+    # the attitude: R_est = R_true · R_bias
+    from agents.platforms import euler_from_quat_ned, quat_from_euler_ned
+    from mapping.pose import quat_conjugate, quat_multiply
+
+    estimate = gcs.wait("ATTITUDE_QUATERNION")
+    truth = gcs.wait("SIM_STATE")
+    q_true = np.array([truth.q1, truth.q2, truth.q3, truth.q4])
+    q_est = np.array([estimate.q1, estimate.q2, estimate.q3, estimate.q4])
+    relative = quat_multiply(quat_conjugate(q_true), q_est)
+    assert np.allclose(euler_from_quat_ned(relative), attitude_bias, atol=1e-4)
+    assert np.allclose(quat_from_euler_ned(*attitude_bias), relative * np.sign(relative[0]), atol=1e-4)
+
+
+def test_a_resent_command_gets_the_first_result_again_and_does_not_run_twice(link):
+    vehicle, gcs = link(platform="quad", autopilot="px4", speedup=10, errors=QUIET)
+    gcs.conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 400).result == 0
+    gcs.conn.mav.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)  # disarm on the ground: runs
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 400).result == 0
+    # the same disarm again as a resend (its ACK "lost"): answered, not run; a fresh arm would run
+    gcs.conn.mav.command_long_send(1, 1, 400, 1, 0, 0, 0, 0, 0, 0, 0)
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 400).result == 0
+    assert vehicle.counters["commands_resent"] == 1 and vehicle.counters["commands"] == 2
+    # a resend that does not match the last command is a new command
+    gcs.conn.mav.command_long_send(1, 1, 20, 1, 0, 0, 0, 0, 0, 0, 0)  # RTL while disarmed
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 20).result == 2  # DENIED
+    assert vehicle.counters["commands"] == 3
+
+
+def test_raw_sensors_stream_at_their_rates_in_simulated_time(link):
+    _vehicle, gcs = link(speedup=10, raw_sensors=True)
+    imu = [gcs.wait("HIGHRES_IMU") for _ in range(26)]
+    gps = [gcs.wait("GPS_RAW_INT") for _ in range(11)]
+    assert np.median(np.diff([m.time_usec for m in imu])) == pytest.approx(20_000, abs=1)  # 50 Hz
+    assert np.median(np.diff([m.time_usec for m in gps])) == pytest.approx(50_000, abs=1)  # 20 Hz
+    accel = np.array([[m.xacc, m.yacc, m.zacc] for m in imu])
+    assert accel[:, 2].mean() == pytest.approx(-9.80665, abs=0.2)  # specific force at rest: (0, 0, -g)
+    assert all(m.fix_type == 3 for m in gps)
+
+
+# --- time ---------------------------------------------------------------------------------------------------
+
+
+class FakeClock:
+    """A wall clock that only moves when the test says so."""
+
+    def __init__(self, start: float = 1000.0) -> None:
+        self.now = start
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.mark.parametrize("speedup", [1.0, 25.0])
+def test_speedup_runs_simulated_time_at_speedup_times_the_wall_clock(link, speedup):
+    clock = FakeClock()
+    # (few streams, so a quarter clock second of 25× traffic fits the ground station's socket buffer)
+    vehicle, gcs = link(speedup=speedup, clock=clock, raw_sensors=False, telemetry_rate_hz=2.0)
+    dt = 1.0 / vehicle.config.physics_rate_hz
+    assert vehicle.time_s <= dt + 1e-9  # the clock stands still: so does the vehicle (one step ahead at most)
+    wall, latest_ms = 0.0, gcs.wait("GLOBAL_POSITION_INT").time_boot_ms
+    for _ in range(8):  # K = 2 s of the fake clock, in quarter seconds
+        clock.now += 0.25
+        wall += 0.25
+        assert wait_for(lambda w=wall: vehicle.time_s >= w * speedup - 1e-6)
+        assert vehicle.time_s <= wall * speedup + dt + 1e-6  # caught up, and does not race ahead
+        # and the messages carry that simulated time (the telemetry runs at 2 Hz of it)
+        if latest_ms < 1000 * (wall * speedup - 0.5):
+            latest_ms = gcs.wait("GLOBAL_POSITION_INT", condition=lambda m, w=wall: m.time_boot_ms >= 1000 * (w * speedup - 0.5)).time_boot_ms
+        assert latest_ms / 1000.0 == pytest.approx(wall * speedup, abs=0.51)
+    assert vehicle.time_s == pytest.approx(2.0 * speedup, abs=dt + 1e-6)  # K × speedup simulated seconds
+    # A vehicle more than a clock second behind lets simulated time slip instead of racing to catch up.
+    before = vehicle.time_s
+    clock.now += 30.0
+    assert wait_for(lambda: vehicle.time_s > before)
+    clock.now += 0.25
+    assert wait_for(lambda: vehicle.time_s >= before + 0.25 * speedup)
+    assert vehicle.time_s < before + 0.25 * speedup + 3 * dt + 1e-6  # the 30 s jump was not replayed
+
+
+def wait_for(condition, timeout_s: float = 20.0) -> bool:
+    """Poll `condition` until it holds; a generous bound, as the vehicle thread may be slow under load."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
+
+
+# --- config and the CLI ---------------------------------------------------------------------------------------
+
+
+def test_bad_configs_name_the_field():
+    with pytest.raises(SitlError, match="connect"):
+        SitlConfig.make(connect="udp-out:localhost")
+    with pytest.raises(SitlError, match="speedup"):
+        SitlConfig.make(speedup=0)
+    with pytest.raises(SitlError, match="signing_key_hex"):
+        SitlConfig.make(signing_key_hex="abc")
+
+
+@pytest.fixture
+def sitl_process():
+    """Start `skyfuse sitl ...` in its own process group; SIGTERM the group at the end, then kill."""
+    procs = []
+
+    def start(*args):
+        cmd = [str(Path(sys.executable).parent / "skyfuse"), "sitl", *args]  # the installed entry point
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        stop_group(proc)
+
+
+def test_skyfuse_sitl_cli_flies_prints_state_changes_and_stops_on_sigterm(sitl_process):
+    port = free_udp_port()
+    gcs = Gcs(port, target=4)
+    try:
+        proc = sitl_process("--platform", "quad", "--sysid", "4", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "20",
+                            "--autopilot", "ardupilot", "--home", "58.4,15.6,90", "--gnss-bias", "2,-1,0.5")  # fmt: skip
+        hb = gcs.wait("HEARTBEAT", 10.0)
+        assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == 0  # STABILIZE
+        home = gcs.wait("HOME_POSITION", 10.0)
+        assert (home.latitude, home.longitude, home.altitude) == (584_000_000, 156_000_000, 90_000)
+        truth, local = gcs.wait("SIM_STATE"), gcs.wait("LOCAL_POSITION_NED")
+        assert abs(truth.lat_int - 584_000_000) < 2 and np.allclose([local.x, local.y, local.z], [2, -1, 0.5], atol=0.5)
+        assert gcs.command(400, 1) == 0
+        assert gcs.command(176, 1, 4) == 0  # GUIDED
+        os.killpg(proc.pid, signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        gcs.close()
+    assert proc.returncode == 0, err
+    lines = out.splitlines()
+    assert any(line.endswith("] armed") for line in lines)
+    assert any(line.endswith("] mode GUIDED") for line in lines)
+    assert lines[-1].startswith("stopped at t=")
+
+
+def test_skyfuse_sitl_cli_refuses_bad_flags_without_a_traceback(sitl_process):
+    for args, words in [(("--connect", "serial"), "connect"), (("--platform", "zeppelin"), "--platform"),
+                        (("--home", "58,15"), "--home"), (("--gnss-bias", "1,x,2"), "--gnss-bias")]:  # fmt: skip
+        proc = sitl_process(*args)
+        _out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 1
+        assert words in err and "Traceback" not in err
+
+
+# --- the error model (in-process, as the estimation consumes it) ---------------------------------------------
+
+
+def test_per_vehicle_errors_are_a_few_metres_and_about_a_hundredth_of_a_radian():
+    models = [ErrorModel.per_vehicle(sysid) for sysid in range(1, 21)]
+    horizontal = np.array([math.hypot(*m.gnss_bias_m[:2]) for m in models])
+    assert np.all((horizontal >= 2.0) & (horizontal <= 4.0))
+    attitude = np.abs(np.array([m.attitude_bias_rad for m in models]))
+    assert 0.003 < attitude.mean() < 0.02
+    assert ErrorModel.per_vehicle(5) == ErrorModel.per_vehicle(5) and ErrorModel.per_vehicle(5) != ErrorModel.per_vehicle(6)
+
+
+def test_gnss_measurements_carry_the_bias_and_the_white_noise_at_the_fix_rate():
+    from agents.sitl.errors import gnss_measurements
+
+    model = ErrorModel(gnss_bias_m=(2.0, -3.0, 1.0), gnss_walk_m=0.0, gnss_noise_m=0.5, gnss_noise_vertical_m=1.0)
+    times = np.linspace(0.0, 100.0, 501)
+    truth = np.column_stack([5.0 * times, np.zeros_like(times), -20.0 * np.ones_like(times)])
+    fix_times, fixes, sigma = gnss_measurements(truth, times, model, np.random.default_rng(1))
+    assert len(fix_times) == 2001 and np.allclose(np.diff(fix_times), 0.05)
+    error = fixes - np.column_stack([5.0 * fix_times, np.zeros_like(fix_times), -20.0 * np.ones_like(fix_times)])
+    assert np.allclose(error.mean(axis=0), model.gnss_bias_m, atol=0.1)
+    assert np.allclose(error.std(axis=0), [0.5, 0.5, 1.0], rtol=0.1)
+    assert np.allclose(sigma, [0.5, 0.5, 1.0])
+
+
+def test_imu_measurements_of_a_level_turn_read_its_rate_and_centripetal_force():
+    from agents.platforms import quat_from_euler_ned
+    from agents.sitl.errors import imu_measurements
+
+    radius, speed = 40.0, 12.0
+    omega = speed / radius
+    times = np.arange(0.0, 20.0, 0.02)
+    positions = np.column_stack([radius * np.sin(omega * times), radius * (1 - np.cos(omega * times)), np.full_like(times, -30.0)])
+    quats = np.array([quat_from_euler_ned(0.0, 0.0, omega * t) for t in times])  # nose along the track, wings level
+    _, gyro, accel = imu_measurements(times, positions, quats, ErrorModel.perfect(), np.random.default_rng(0))
+    inner = slice(2, -2)
+    assert np.allclose(gyro[inner], [0.0, 0.0, omega], atol=1e-6)
+    assert np.allclose(accel[inner], [0.0, speed * omega, -9.80665], atol=1e-3)  # to the right, toward the centre
+
+
+def test_the_truth_trajectory_samples_back_to_ned(link):
+    from agents.sitl.errors import sample_truth_ned
+
+    vehicle, gcs = link(platform="quad", speedup=40, errors=QUIET)
+    assert gcs.command(400, 1) == 0 and gcs.command(22, 0, 0, 0, float("nan"), 0, 0, HOME[2] + 12.0) == 0  # take off
+    gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 11_500)
+    vehicle.stop()  # freeze the truth
+    times, positions, quats = sample_truth_ned(vehicle.truth, 50.0)
+    t, lat, _lon, alt = vehicle.truth_geodetic()
+    assert times[0] == 0.0 and np.allclose(np.diff(times), 0.02) and times[-1] == pytest.approx(t[-1], abs=0.02)
+    # NED about home: down is minus the height above home, at the same times; it climbed straight up
+    np.testing.assert_allclose(positions[:, 2], -(np.interp(times, t, alt) - HOME[2]), atol=1e-6)
+    np.testing.assert_allclose(positions[:, 0], (np.interp(times, t, lat) - HOME[0]) * 111_195.0, atol=0.05)
+    assert positions[0, 2] == pytest.approx(0.0, abs=1e-9) and positions[:, 2].min() < -11.0
+    assert np.all(np.abs(positions[:, :2]) < 0.05)
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-9)
+    # NED/FRD attitudes: level while climbing (gravity's axis is the body's z), as in the simulator's own state
+    body_z_in_ned = np.stack([2 * (quats[:, 1] * quats[:, 3] + quats[:, 0] * quats[:, 2]),
+                              2 * (quats[:, 2] * quats[:, 3] - quats[:, 0] * quats[:, 1]),
+                              1 - 2 * (quats[:, 1] ** 2 + quats[:, 2] ** 2)], axis=1)  # fmt: skip
+    assert np.all(body_z_in_ned[:, 2] > 0.99)

@@ -1,0 +1,144 @@
+"""mavsdk_server (PyPI mavsdk-grpc), a ground-station stack no one here wrote, flies `skyfuse sitl`.
+
+It connects, reads position and attitude, uploads a mission with mission_raw, downloads it back, arms, starts
+it, and sees MISSION_ITEM_REACHED for every item (both as raw MAVLink through mavlink_direct and as
+mission_raw's progress). Both processes run in their own process groups and are stopped in the fixture.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib.resources
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mavlink_peers import free_tcp_port, free_udp_port, stop_group
+
+mavsdk_grpc = pytest.importorskip("mavsdk_grpc", reason="PyPI mavsdk-grpc (which bundles mavsdk_server) is not installed")
+
+HOME = (58.5, 15.0, 100.0)
+
+
+def mavsdk_server_binary() -> str:
+    path = importlib.resources.files(mavsdk_grpc.bin) / "mavsdk_server"
+    try:
+        probe = subprocess.run([str(path), "--help"], capture_output=True, timeout=20, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        pytest.skip(f"mavsdk_server cannot run here: {exc}")
+    if b"Usage" not in probe.stdout + probe.stderr:
+        pytest.skip(f"mavsdk_server cannot run here (exit {probe.returncode})")
+    return str(path)
+
+
+
+
+@pytest.fixture
+def sitl_and_server():
+    """`skyfuse sitl` sending to a UDP port on which mavsdk_server listens; yields the gRPC port."""
+    server = mavsdk_server_binary()
+    udp, grpc = free_udp_port(), free_tcp_port()
+    skyfuse = str(Path(sys.executable).parent / "skyfuse")
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [skyfuse, "sitl", "--platform", "rmax", "--sysid", "1", "--connect", f"udpout:127.0.0.1:{udp}",
+             "--speedup", "25", "--home", ",".join(str(v) for v in HOME)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        ))  # fmt: skip
+        procs.append(subprocess.Popen(
+            [server, "-p", str(grpc), f"udpin://127.0.0.1:{udp}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        ))  # fmt: skip
+        yield grpc
+    finally:
+        for proc in procs:
+            stop_group(proc)
+
+
+def square_mission(MissionItem):
+    """Four waypoints 40 m apart at 20 m above home, in MAV_FRAME_GLOBAL_RELATIVE_ALT_INT."""
+    metres_lat = 1.0 / 111_195.0
+    metres_lon = metres_lat / math.cos(math.radians(HOME[0]))
+    corners = [(40, 0), (40, 40), (0, 40), (0, 0)]
+    return [
+        MissionItem(seq, 6, 16, int(seq == 0), 1, 0.0, 0.0, 0.0, float("nan"),
+                    round((HOME[0] + n * metres_lat) * 1e7), round((HOME[1] + e * metres_lon) * 1e7), 20.0, 0)
+        for seq, (n, e) in enumerate(corners)
+    ]  # fmt: skip
+
+
+async def first(stream, condition=lambda _: True):
+    async for value in stream:
+        if condition(value):
+            return value
+
+
+async def fly(grpc_port: int) -> dict:
+    import json
+
+    from mavsdk_grpc import System
+    from mavsdk_grpc.mission_raw import MissionItem
+
+    drone = System(mavsdk_server_address="127.0.0.1", port=grpc_port)
+    await drone.connect()
+    await asyncio.wait_for(first(drone.core.connection_state(), lambda s: s.is_connected), 20)
+    seen: dict = {}
+    seen["position"] = await asyncio.wait_for(first(drone.telemetry.position()), 10)
+    seen["attitude"] = await asyncio.wait_for(first(drone.telemetry.attitude_quaternion()), 10)
+    seen["mode_before"] = str(await asyncio.wait_for(first(drone.telemetry.flight_mode()), 10))
+
+    mission = square_mission(MissionItem)
+    await asyncio.wait_for(drone.mission_raw.upload_mission(mission), 20)
+    seen["downloaded"] = await asyncio.wait_for(drone.mission_raw.download_mission(), 20)
+
+    reached: list[int] = []
+    progress: list[tuple[int, int]] = []
+
+    async def watch_reached():
+        async for message in drone.mavlink_direct.message("MISSION_ITEM_REACHED"):
+            reached.append(json.loads(message.fields_json)["seq"])
+            if len(reached) == len(mission):
+                return
+
+    async def watch_progress():
+        async for p in drone.mission_raw.mission_progress():
+            progress.append((p.current, p.total))
+            if p.current == p.total == len(mission):
+                return
+
+    watchers = [asyncio.ensure_future(watch_reached()), asyncio.ensure_future(watch_progress())]
+    await asyncio.sleep(0.5)  # let the subscriptions reach mavsdk_server before the flight starts
+    await asyncio.wait_for(drone.action.arm(), 10)
+    await asyncio.wait_for(drone.mission_raw.start_mission(), 10)
+    seen["mode_flying"] = str(await asyncio.wait_for(first(drone.telemetry.flight_mode(), lambda m: str(m) == "MISSION"), 10))
+    try:
+        await asyncio.wait_for(asyncio.gather(*watchers), 40)
+    finally:
+        for w in watchers:
+            w.cancel()
+    seen["reached"], seen["progress"], seen["mission"] = reached, progress, mission
+    seen["in_air"] = await asyncio.wait_for(first(drone.telemetry.in_air()), 10)
+    return seen
+
+
+def test_mavsdk_server_flies_a_mission_raw_mission_on_skyfuse_sitl(sitl_and_server):
+    seen = asyncio.run(asyncio.wait_for(fly(sitl_and_server), 90))
+
+    position, attitude = seen["position"], seen["attitude"]
+    assert abs(position.latitude_deg - HOME[0]) < 1e-4 and abs(position.longitude_deg - HOME[1]) < 1e-4  # within the bias
+    assert abs(position.absolute_altitude_m - HOME[2]) < 5.0
+    assert math.isclose(math.sqrt(attitude.w**2 + attitude.x**2 + attitude.y**2 + attitude.z**2), 1.0, abs_tol=1e-4)
+    assert seen["mode_before"] == "HOLD"  # PX4 AUTO.LOITER, as MAVSDK names it
+    assert seen["mode_flying"] == "MISSION"
+
+    sent = [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in seen["mission"]]
+    assert [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in seen["downloaded"]] == sent
+
+    assert seen["reached"] == [0, 1, 2, 3]  # MISSION_ITEM_REACHED for every item, in order
+    assert seen["progress"][-1] == (4, 4)  # mission_raw: finished
+    currents = [c for c, _ in seen["progress"]]
+    assert currents == sorted(currents) and {1, 2, 3, 4} <= set(currents)
+    assert seen["in_air"] is True  # it holds at the last waypoint
