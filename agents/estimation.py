@@ -68,7 +68,15 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from mapping.pose import Trajectory, ned2enu, quat_ned_frd_to_enu_flu, quat_normalize
+from mapping.pose import (
+    Trajectory,
+    ned2enu,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_ned_frd_to_enu_flu,
+    quat_normalize,
+    quat_to_matrix,
+)
 
 STATE_SIZE = 15
 _P, _V, _TH, _BG, _BA = (
@@ -183,42 +191,6 @@ class InsGnssConfig(BaseModel):
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
-def _quat_exp(rotvec: np.ndarray) -> np.ndarray:
-    """Exp of a rotation vector as a unit quaternion (second order below 1e-8 rad)."""
-    angle = math.sqrt(rotvec[0] ** 2 + rotvec[1] ** 2 + rotvec[2] ** 2)
-    if angle < 1e-8:
-        q = np.array([1.0, 0.5 * rotvec[0], 0.5 * rotvec[1], 0.5 * rotvec[2]])
-        return q / math.sqrt(q @ q)
-    s = math.sin(0.5 * angle) / angle
-    return np.array(
-        [math.cos(0.5 * angle), s * rotvec[0], s * rotvec[1], s * rotvec[2]]
-    )
-
-
-def _quat_to_rot(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _rot_exp(rotvec: np.ndarray) -> np.ndarray:
@@ -452,7 +424,7 @@ class InsGnssFilter:
             None  # the last IMU sample (t, gyro, accel)
         )
         # The attitude's initial σ is given as tilt and heading in n; the error state lives in b.
-        r = _quat_to_rot(self._q)
+        r = quat_to_matrix(self._q)
         att_n = np.diag(
             [
                 c.initial_tilt_sigma_rad**2,
@@ -519,7 +491,7 @@ class InsGnssFilter:
 
     def attitude_sigma_rad(self) -> np.ndarray:
         """σ of the attitude error about north, east and down (tilt, tilt, heading)."""
-        r = _quat_to_rot(self._q)
+        r = quat_to_matrix(self._q)
         return np.sqrt(np.diag(r @ self._cov[_TH, _TH] @ r.T))
 
     # --- predict -----------------------------------------------------------
@@ -598,11 +570,11 @@ class InsGnssFilter:
         c = self.config
         omega = gyro - self._bg
         f_b = accel - self._ba
-        r = _quat_to_rot(self._q)
-        q = _quat_mul(self._q, _quat_exp(omega * dt))
+        r = quat_to_matrix(self._q)
+        q = quat_multiply(self._q, quat_from_rotvec(omega * dt))
         q = q / math.sqrt(q @ q)
         if force_at_end:  # the specific force is in the body axes at the interval's end
-            r = _quat_to_rot(q)
+            r = quat_to_matrix(q)
         a_n = r @ f_b + self._g
 
         # Nominal state: strapdown mechanisation in the flat NED frame.
@@ -646,7 +618,7 @@ class InsGnssFilter:
                 f"GNSS fix at t = {time_s!r} s is older than the filter's state (t = {self._time!r} s)"
             )
         c = self.config
-        r = _quat_to_rot(self._q)
+        r = quat_to_matrix(self._q)
         sigma = np.broadcast_to(
             np.asarray(c.gnss_position_sigma_m if sigma_m is None else sigma_m, float),
             (3,),
@@ -699,7 +671,7 @@ class InsGnssFilter:
     def _inject(self, dx: np.ndarray) -> None:
         self._p += dx[_P]
         self._v += dx[_V]
-        q = _quat_mul(self._q, _quat_exp(dx[_TH]))
+        q = quat_multiply(self._q, quat_from_rotvec(dx[_TH]))
         self._q = q / math.sqrt(q @ q)
         self._bg += dx[_BG]
         self._ba += dx[_BA]

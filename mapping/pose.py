@@ -170,6 +170,27 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     )
 
 
+def quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
+    """Unit quaternions of rotation vectors (axis × angle, rad): (..., 3) -> (..., 4); exact near zero too."""
+    rotvec = np.asarray(rotvec, dtype=np.float64)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(θ/2)/θ → 1/2 − θ²/48 as θ → 0: the series keeps small rotations exact without dividing by ~0.
+    small = angle < 1e-4
+    scale = np.where(small, 0.5 - angle**2 / 48.0, np.sin(half) / np.where(small, 1.0, angle))
+    return np.concatenate([np.cos(half), rotvec * scale], axis=-1)
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis × angle, the short way round, |angle| ≤ π) of unit quaternions: (..., 4) -> (..., 3)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    return v * np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Spherical linear interpolation from q0 (u = 0) to q1 (u = 1), the short way round; broadcasting."""
     q0 = np.asarray(q0, dtype=np.float64)

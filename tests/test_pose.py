@@ -18,10 +18,12 @@ from mapping.pose import (
     pose_enu_flu_to_ned_frd,
     pose_ned_frd_to_enu_flu,
     quat_canonical,
-    quat_ned_frd_to_enu_flu,
+    quat_from_rotvec,
     quat_multiply,
+    quat_ned_frd_to_enu_flu,
     quat_rotate,
     quat_to_matrix,
+    quat_to_rotvec,
     slerp,
 )
 
@@ -324,3 +326,14 @@ def test_attitude_arrays_convert_like_single_poses():
     # R' = C · R · D, written with matrices
     C, D = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]]), np.diag([1.0, -1, -1])
     np.testing.assert_allclose(quat_to_matrix(batch), C @ scipy_rotation(q).as_matrix() @ D, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e-5, 1e-3, 0.1, 1.0, 3.0])
+def test_rotation_vectors_and_quaternions_convert_both_ways_as_scipy_does(scale):
+    rng = np.random.default_rng(7)
+    axes = rng.normal(size=(50, 3))
+    rotvec = axes / np.linalg.norm(axes, axis=1, keepdims=True) * scale * rng.uniform(0.5, 1.0, (50, 1))
+    q = quat_from_rotvec(rotvec)
+    np.testing.assert_allclose(q, Rotation.from_rotvec(rotvec).as_quat(scalar_first=True), atol=1e-15)
+    np.testing.assert_allclose(quat_to_rotvec(q), rotvec, atol=1e-15, rtol=1e-12)
+    np.testing.assert_allclose(quat_to_rotvec(-q), rotvec, atol=1e-15, rtol=1e-12)  # the short way, either sign

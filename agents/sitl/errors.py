@@ -32,6 +32,8 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from mapping.pose import quat_conjugate, quat_from_rotvec, quat_multiply, quat_rotate, quat_to_rotvec
+
 GRAVITY = 9.80665  # m/s², as in agents.platforms
 
 Vec3 = tuple[float, float, float]
@@ -95,43 +97,6 @@ class ErrorModel(BaseModel):
     def gnss_sigma_m(self) -> np.ndarray:
         """σ of the fixes' white noise (north, east, down): what a filter's measurement covariance should use."""
         return np.array([self.gnss_noise_m, self.gnss_noise_m, self.gnss_noise_vertical_m])
-
-
-# ------------------------------------------------------------------------------------------------
-# Quaternion helpers (scalar-first, NED-from-FRD), vectorised over a leading axis
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-         aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1,
-    )  # fmt: skip
-
-
-def _qexp(rotvec: np.ndarray) -> np.ndarray:
-    """Quaternion of a rotation vector (axis·angle), (..., 3) → (..., 4)."""
-    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    scale = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
-    return np.concatenate([np.cos(half), rotvec * scale], axis=-1)
-
-
-def _qlog(q: np.ndarray) -> np.ndarray:
-    """Rotation vector of a unit quaternion (shortest way), (..., 4) → (..., 3)."""
-    q = np.where(q[..., :1] < 0, -q, q)
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., :1])
-    return v * np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
-
-
-def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """R(q)ᵀ v: a NED vector in the body frame."""
-    w, u = q[..., :1], -q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
 
 
 def _bias_quat(model: ErrorModel) -> np.ndarray:
@@ -200,8 +165,8 @@ def estimated_pose(
     times = np.broadcast_to(np.asarray(t, dtype=np.float64), (len(p2),))
     rng = state.rng
     position = p2 + np.asarray(model.gnss_bias_m) + state.walk_at(times) + rng.normal(0.0, model.position_noise_m, p2.shape)
-    noise = _qexp(rng.normal(0.0, model.attitude_noise_rad, (len(q2), 3)))
-    quat = _qmul(_qmul(q2, np.broadcast_to(_bias_quat(model), q2.shape)), noise)
+    noise = quat_from_rotvec(rng.normal(0.0, model.attitude_noise_rad, (len(q2), 3)))
+    quat = quat_multiply(quat_multiply(q2, np.broadcast_to(_bias_quat(model), q2.shape)), noise)
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
     quat = np.where(quat[:, :1] < 0, -quat, quat)
     return (position[0], quat[0]) if single else (position, quat)
@@ -263,12 +228,11 @@ def true_imu(times: np.ndarray, positions_ned: np.ndarray, q_ned_frd: np.ndarray
         raise ErrorModelError(f"need ≥ 3 strictly increasing samples with one position and quaternion each; got {len(t)}, {len(p)}, {len(q)}")
     velocity = np.gradient(p, t, axis=0)
     accel = np.gradient(velocity, t, axis=0)
-    conj = q * np.array([1.0, -1.0, -1.0, -1.0])
-    rates = _qlog(_qmul(conj[:-1], q[1:])) / np.diff(t)[:, None]
+    rates = quat_to_rotvec(quat_multiply(quat_conjugate(q[:-1]), q[1:])) / np.diff(t)[:, None]
     gyro = np.empty_like(p)
     gyro[0], gyro[-1] = rates[0], rates[-1]
     gyro[1:-1] = 0.5 * (rates[:-1] + rates[1:])
-    specific_force = _rotate_inverse(q, accel - np.array([0.0, 0.0, GRAVITY]))
+    specific_force = quat_rotate(quat_conjugate(q), accel - np.array([0.0, 0.0, GRAVITY]))  # NED → body
     return gyro, specific_force
 
 

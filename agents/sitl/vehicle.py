@@ -66,6 +66,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported anywhere through this module
 
+from agents.mavlink.link import parse_connection
 from agents.mavlink.modes import custom_mode_of, mode_from_set_mode
 from agents.platforms import (
     GRAVITY,
@@ -81,9 +82,9 @@ from agents.sitl.errors import (
     estimated_pose,
     gnss_fix,
 )
+from mapping.pose import quat_conjugate, quat_multiply, quat_rotate, quat_to_rotvec
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
-_CONNECTION = re.compile(r"^(udpout|udpin|udp|tcp|tcpin):([A-Za-z0-9.\-]+):(\d{1,5})$")
 
 # MAVLink numbers used here (common.xml), named once.
 CMD_NAV_WAYPOINT, CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 16, 20, 21, 22
@@ -184,9 +185,9 @@ class SitlConfig(BaseModel):
     @field_validator("connect")
     @classmethod
     def _connection(cls, value: str) -> str:
-        match = _CONNECTION.match(value)
-        if not match or not 0 < int(match.group(3)) < 65536:
-            raise ValueError(f"{value!r} is not a connection string like udpout:127.0.0.1:14550 (udpout|udpin|tcp|tcpin:HOST:PORT)")
+        endpoint = parse_connection(value)  # the bridge's parser: one grammar for both ends of the link
+        if endpoint.scheme not in ("udpin", "udpout", "tcp", "tcpin"):
+            raise ValueError(f"{value!r}: the simulated vehicle talks over the network (udpout|udpin|tcp|tcpin:HOST:PORT)")
         return value
 
     @field_validator("signing_key_hex")
@@ -446,10 +447,10 @@ class SimulatedVehicle:
         new = step(self.model, before, target, self._dt, speed_mps=speed)
         if self._fixed_wing and target is None and before.loiter_center_ned is None and self._hold_point is not None:
             new = replace(new, loiter_center_ned=self._hold_point.copy())  # orbit the hold point, not a point abeam
-        dq = _qmul(_qconj(before.attitude_ned_frd), new.attitude_ned_frd)
-        self._true_gyro = _qlog(dq) / self._dt
+        dq = quat_multiply(quat_conjugate(before.attitude_ned_frd), new.attitude_ned_frd)
+        self._true_gyro = quat_to_rotvec(dq) / self._dt
         accel = (new.velocity_ned_mps - before.velocity_ned_mps) / self._dt
-        self._true_accel = _rotate_inverse(new.attitude_ned_frd, accel - np.array([0.0, 0.0, GRAVITY]))
+        self._true_accel = quat_rotate(quat_conjugate(new.attitude_ned_frd), accel - np.array([0.0, 0.0, GRAVITY]))
         with self._lock:
             self._state = replace(new, mode=self._mode.value)
             self._truth_t.append(new.time_s)
@@ -1231,7 +1232,7 @@ class SimulatedVehicle:
     def _send_highres_imu(self) -> None:
         s = self._state
         gyro, accel = corrupt_imu(self._true_gyro, self._true_accel, self.errors, self._rng)
-        mag = _rotate_inverse(s.attitude_ned_frd, _EARTH_FIELD_GAUSS)
+        mag = quat_rotate(quat_conjugate(s.attitude_ned_frd), _EARTH_FIELD_GAUSS)
         altitude = self.config.home_alt_m + s.altitude_m
         pressure = 1013.25 * (1.0 - 2.25577e-5 * altitude) ** 5.25588  # hPa, ISA troposphere
         airspeed = s.speed_mps if self._fixed_wing else 0.0
@@ -1285,30 +1286,3 @@ class SimulatedVehicle:
 
 # Earth's magnetic field over southern Sweden, NED, gauss (WMM, roughly): what the magnetometer reads.
 _EARTH_FIELD_GAUSS = np.array([0.16, 0.01, 0.48])
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])  # fmt: skip
-
-
-def _qconj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def _qlog(q: np.ndarray) -> np.ndarray:
-    if q[0] < 0:
-        q = -q
-    s = float(np.linalg.norm(q[1:]))
-    if s < 1e-12:
-        return 2.0 * q[1:]
-    return q[1:] * (2.0 * math.atan2(s, q[0]) / s)
-
-
-def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """R(q)ᵀ v: a NED vector in body axes."""
-    w, u = q[0], -q[1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
