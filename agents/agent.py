@@ -452,6 +452,9 @@ def capture_chunk(
     return cloud, returns
 
 
+_HIGHRES_MAG_BITS = 0x1C0  # HIGHRES_IMU fields_updated: xmag, ymag, zmag (bits 6–8)
+
+
 class InsPoses:
     """The agent's own INS/GNSS poses: the vehicle's raw IMU and GNSS, recorded from the link, filtered as they come.
 
@@ -477,6 +480,12 @@ class InsPoses:
     - **Filter** (`update`): `agents.estimation.InsGnssStream`, 50 Hz predict,
       20 Hz update, holding back 0.2 s of vehicle time so a fix is applied in
       order with the IMU samples around it.
+    - **Magnetometer.** HIGHRES_IMU's xmag/ymag/zmag (gauss, FRD) go to the
+      filter with their IMU sample when its `fields_updated` marks all three
+      valid (bits 6–8; the skyfuse SITL sets 0x1FFF, a noise-free
+      Rᵀ·(0.16, 0.01, 0.48) of its true attitude); the filter fuses them as a
+      heading measurement at `ins.mag_rate_hz` (`InsGnssConfig.mag_fusion`),
+      which holds the heading on straight legs where GNSS alone cannot.
     - **Time.** time_usec / 1e6 must be the vehicle's boot clock, the clock of
       the poses' time_boot_ms (simulated seconds on `skyfuse sitl`); a vehicle
       stamping UNIX time is refused.
@@ -502,8 +511,10 @@ class InsPoses:
         kind = msg.get_type()
         self._seen.add(kind)
         if kind == "HIGHRES_IMU":
+            updated = getattr(msg, "fields_updated", 0)
+            mag = (msg.xmag, msg.ymag, msg.zmag) if updated & _HIGHRES_MAG_BITS == _HIGHRES_MAG_BITS else None
             self._imu_in.append(
-                (msg.time_usec * 1e-6, (msg.xgyro, msg.ygyro, msg.zgyro), (msg.xacc, msg.yacc, msg.zacc))
+                (msg.time_usec * 1e-6, (msg.xgyro, msg.ygyro, msg.zgyro), (msg.xacc, msg.yacc, msg.zacc), mag)
             )
         elif kind == "GPS_RAW_INT" and msg.fix_type >= 3:
             h_acc, v_acc = getattr(msg, "h_acc", 0), getattr(msg, "v_acc", 0)
@@ -525,8 +536,8 @@ class InsPoses:
 
         imu, self._imu_in = self._imu_in, []
         gnss, self._gnss_in = self._gnss_in, []
-        for t, gyro, accel in imu:
-            self.stream.add_imu(t, gyro, accel)
+        for t, gyro, accel, mag in imu:
+            self.stream.add_imu(t, gyro, accel, mag)
         if gnss and self.home is not None:
             lat, lon, alt = (np.array([g[i] for g in gnss]) for i in (1, 2, 3))
             e, n, u = geodetic2enu(lon, lat, alt, self.home.lon_deg, self.home.lat_deg, self.home.alt_amsl_m)

@@ -44,6 +44,28 @@ f = f_m − b_a, R = R(q)):
 The GNSS antenna may sit at a lever arm l (b) from the IMU: the fix measures
 p + R l, so H = [I, 0, −R [l]×, 0, 0].
 
+Magnetometer (optional: `ImuSamples.mag_frd`, `InsGnssStream.add_imu(mag_frd=)`;
+HIGHRES_IMU's xmag/ymag/zmag, gauss, body FRD). Without it the heading is
+observable only through horizontal acceleration (the turns): on a straight
+leg it drifts on the gyro. A reading is m_b = R_trueᵀ m_n, m_n the local Earth
+field in NED (`mag_field_ned_gauss`; the default is the SITL's, southern
+Sweden, WMM); with q_true = q ⊗ Exp(δθ), m_b = Exp(−δθ) h ≈ h + [h]× δθ for
+h = Rᵀ m_n, so the full-vector model has H_θ = [h]× (`mag_fusion = "vector"`).
+
+By default it is fused *heading-only* (`mag_fusion = "heading"`): the reading,
+rotated into n with the estimated attitude, is projected on u = d̂ × m̂_h, the
+horizontal unit vector perpendicular to the horizontal field: z = uᵀ R m_b,
+predicted uᵀ m_n = 0, H_θ = uᵀ R [h]× (≈ −|m_h| δψ plus a small tilt term).
+Why: u is horizontal and ⊥ m_n, so an error in the assumed field's vertical
+component or magnitude (inclination over a large survey, a wrong WMM value,
+soft iron) does not bias the innovation (it only scales the tilt term of H),
+and a single scalar per reading cannot drag roll and pitch, which gravity and
+GNSS determine better than a magnetometer. Readings are decimated to
+`mag_rate_hz` (10 Hz by default): a real magnetometer's errors are
+correlated (hard/soft iron, motor currents), so fusing every 50 Hz sample as
+independent would make the heading overconfident. Magnetometer updates are
+counted apart from GNSS fixes (`mag_accepted`, `mag_rejected`).
+
 The GNSS's own bias (a few metres for an uncorrected receiver) is not
 observable from GNSS and an IMU alone: the filter's position follows the
 GNSS frame, bias included, and removes only the noise. That residual offset
@@ -159,6 +181,27 @@ class InsGnssConfig(BaseModel):
         "IMU's Δθ/Δv per Δt, and skyfuse sitl's HIGHRES_IMU), integrated over that interval with the attitude "
         "at its end.",
     )
+    mag_field_ned_gauss: Vector3 = Field(
+        (0.16, 0.01, 0.48),
+        description="The local Earth magnetic field in NED, gauss, that a magnetometer reads rotated into the body: "
+        "the default is skyfuse sitl's (southern Sweden, WMM, roughly); elsewhere take the WMM value at the site.",
+    )
+    mag_sigma_gauss: Positive = Field(
+        0.005,
+        description="σ of a magnetometer reading per axis, gauss (noise plus what calibration leaves), used for the "
+        "heading-only projection (≈ σ/|m_h| rad of heading) or for each component of the vector model.",
+    )
+    mag_fusion: Literal["heading", "vector", "off"] = Field(
+        "heading",
+        description="How magnetometer readings are fused: 'heading', their horizontal component perpendicular to "
+        "the field (heading only; robust to errors in the field's vertical part); 'vector', all three components "
+        "(h = Rᵀ m_n); 'off', ignored.",
+    )
+    mag_rate_hz: Positive = Field(
+        10.0,
+        description="At most this many magnetometer updates per second (readings in between are skipped): their "
+        "errors are correlated in time, so every IMU-rate reading would make the filter overconfident.",
+    )
     max_imu_gap_s: Positive = Field(
         0.5,
         description="Longest interval between IMU samples the mechanisation will bridge, s; longer is an error.",
@@ -253,6 +296,7 @@ class ImuSamples:
     times: np.ndarray  # (N,)
     gyro_frd: np.ndarray  # (N, 3)
     accel_frd: np.ndarray  # (N, 3)
+    mag_frd: np.ndarray | None = None  # (N, 3) gauss; a row of NaN: no reading at that sample
 
     def __post_init__(self) -> None:
         t = _array(self.times, (), "IMU times")
@@ -263,6 +307,13 @@ class ImuSamples:
             raise EstimationError(
                 f"IMU: {len(t)} times, {len(g)} gyro and {len(a)} accel samples; give one of each"
             )
+        if self.mag_frd is not None:
+            m = np.asarray(self.mag_frd, dtype=np.float64)
+            if m.shape != (len(t), 3):
+                raise EstimationError(f"mag_frd must be {len(t)}×3 (one reading per IMU sample), got {m.shape}")
+            if np.any(np.isinf(m)):
+                raise EstimationError("mag_frd has infinite values (NaN marks a missing reading)")
+            object.__setattr__(self, "mag_frd", m)
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "gyro_frd", g)
         object.__setattr__(self, "accel_frd", a)
@@ -407,6 +458,10 @@ class InsGnssFilter:
         self._time: float | None = None
         self.accepted = 0
         self.rejected = 0
+        self.mag_accepted = 0
+        self.mag_rejected = 0
+        self._m_n = np.array(self.config.mag_field_ned_gauss, dtype=np.float64)
+        self._last_mag = -math.inf
         if initial is not None:
             self.initialize(initial)
 
@@ -643,15 +698,71 @@ class InsGnssFilter:
             noise = np.concatenate(
                 [noise, np.broadcast_to(np.asarray(sv, float), (3,)) ** 2]
             )
-        return self._correct(h, y, np.diag(noise))
+        ok = self._correct(h, y, np.diag(noise))
+        if ok:
+            self.accepted += 1
+        else:
+            self.rejected += 1
+        return ok
+
+    def mag_measurement(self, mag_frd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The magnetometer's innovation y, its Jacobian H (k×15) and noise (k×k) at the current state.
+
+        'vector': y = m_b − Rᵀ m_n, H_θ = [Rᵀ m_n]×. 'heading': y = uᵀ R m_b
+        (predicted 0), H_θ = uᵀ R [Rᵀ m_n]×, u = d̂ × m̂_h (horizontal, ⊥ the field).
+        """
+        c = self.config
+        r = quat_to_matrix(self._q)
+        m_b = np.asarray(mag_frd, dtype=np.float64).reshape(3)
+        h_b = r.T @ self._m_n
+        if c.mag_fusion == "vector":
+            h = np.zeros((3, STATE_SIZE))
+            h[:, _TH] = _skew(h_b)
+            return m_b - h_b, h, np.eye(3) * c.mag_sigma_gauss**2
+        horizontal = math.hypot(self._m_n[0], self._m_n[1])
+        if horizontal < 1e-6:
+            raise EstimationError("mag_field_ned_gauss has no horizontal component: it gives no heading")
+        u = np.array([-self._m_n[1], self._m_n[0], 0.0]) / horizontal  # d̂ × m̂_h
+        h = np.zeros((1, STATE_SIZE))
+        h[0, _TH] = u @ r @ _skew(h_b)
+        return np.array([u @ r @ m_b]), h, np.array([[c.mag_sigma_gauss**2]])
+
+    def update_mag(self, time_s: float, mag_frd: np.ndarray) -> bool | None:
+        """Correct with a magnetometer reading (gauss, FRD) at `time_s`, decimated to `mag_rate_hz`.
+
+        None when skipped (fusion off, a NaN reading, or within 1/mag_rate_hz of
+        the last one used); False if the innovation gate refused it.
+        """
+        self._require()
+        c = self.config
+        m = np.asarray(mag_frd, dtype=np.float64).reshape(3)
+        if c.mag_fusion == "off" or not np.all(np.isfinite(m)):
+            return None
+        t = float(time_s)
+        if t < self._last_mag + 1.0 / c.mag_rate_hz - 1e-6:
+            return None
+        if t > self._time:
+            self.propagate_to(t)
+        elif t < self._time - 1e-9:
+            raise EstimationError(
+                f"magnetometer reading at t = {t!r} s is older than the filter's state (t = {self._time!r} s)"
+            )
+        self._last_mag = t
+        y, h, noise = self.mag_measurement(m)
+        ok = self._correct(h, y, noise)
+        if ok:
+            self.mag_accepted += 1
+        else:
+            self.mag_rejected += 1
+        return ok
 
     def _correct(self, h: np.ndarray, y: np.ndarray, noise: np.ndarray) -> bool:
         ph = self._cov @ h.T
         s = h @ ph + noise
         s_inv = np.linalg.inv(s)
         gate = self.config.innovation_gate
-        if gate is not None and float(y[:3] @ np.linalg.solve(s[:3, :3], y[:3])) > gate:
-            self.rejected += 1
+        k_gate = min(3, len(y))  # GNSS: the position's 3 dof; magnetometer: its 1 or 3
+        if gate is not None and float(y[:k_gate] @ np.linalg.solve(s[:k_gate, :k_gate], y[:k_gate])) > gate:
             return False
         k = ph @ s_inv
         dx = k @ y
@@ -665,7 +776,6 @@ class InsGnssFilter:
         g[_TH, _TH] = _I3 - _skew(0.5 * dx[_TH])
         cov = g @ cov @ g.T
         self._cov = 0.5 * (cov + cov.T)
-        self.accepted += 1
         return True
 
     def _inject(self, dx: np.ndarray) -> None:
@@ -695,6 +805,8 @@ class InsGnssResult:
     attitude_sigma_rad: np.ndarray  # (M, 3) about north, east, down
     fixes_accepted: int
     fixes_rejected: int
+    mag_accepted: int = 0
+    mag_rejected: int = 0
 
     def trajectory(self) -> Trajectory:
         """World(local ENU)-from-body(FLU) poses about the fixes' origin, for `mapping.integrate`."""
@@ -748,6 +860,8 @@ def run_ins_gnss(
                 )
             fix += 1
         filt.predict_imu(t, imu.gyro_frd[k], imu.accel_frd[k])
+        if imu.mag_frd is not None:
+            filt.update_mag(t, imu.mag_frd[k])
         out["p"][j], out["v"][j], out["q"][j] = filt._p, filt._v, filt._q
         out["bg"][j], out["ba"][j] = filt._bg, filt._ba
         out["sp"][j], out["sa"][j] = filt.position_sigma_m(), filt.attitude_sigma_rad()
@@ -762,6 +876,8 @@ def run_ins_gnss(
         out["sa"],
         filt.accepted,
         filt.rejected,
+        filt.mag_accepted,
+        filt.mag_rejected,
     )
 
 
@@ -795,7 +911,7 @@ class InsGnssStream:
         self.hold_back_s = float(hold_back_s)
         self.filter: InsGnssFilter | None = None
         self.initial: InitialState | None = None
-        self._imu: list[tuple[float, np.ndarray, np.ndarray]] = []  # pending (t, gyro, accel)
+        self._imu: list[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = []  # pending (t, gyro, accel, mag)
         self._gnss: list[tuple[float, np.ndarray, np.ndarray | None]] = []  # pending (t, position NED, σ)
         self._newest_imu = -math.inf
         self._times: list[float] = []
@@ -810,14 +926,18 @@ class InsGnssStream:
 
     # --- in ---------------------------------------------------------------
 
-    def add_imu(self, time_s: float, gyro_frd, accel_frd) -> None:
+    def add_imu(self, time_s: float, gyro_frd, accel_frd, mag_frd=None) -> None:
+        """An IMU sample; `mag_frd` (gauss, FRD), the magnetometer reading of the same instant, if there is one."""
         t = float(time_s)
         gyro = np.asarray(gyro_frd, dtype=np.float64).reshape(3)
         accel = np.asarray(accel_frd, dtype=np.float64).reshape(3)
         if not (math.isfinite(t) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
             self.dropped_imu += 1
             return
-        self._imu.append((t, gyro, accel))
+        mag = None if mag_frd is None else np.asarray(mag_frd, dtype=np.float64).reshape(3)
+        if mag is not None and not np.all(np.isfinite(mag)):
+            mag = None
+        self._imu.append((t, gyro, accel, mag))
         self._newest_imu = max(self._newest_imu, t)
         self.imu_received += 1
 
@@ -882,13 +1002,15 @@ class InsGnssStream:
         ready_gnss = sorted((s for s in self._gnss if s[0] <= last), key=lambda s: s[0])
         self._gnss = [s for s in self._gnss if s[0] > last]
         fix, used = 0, 0
-        for t, gyro, accel in ready_imu:
+        for t, gyro, accel, mag in ready_imu:
             if t <= filt.time_s:
                 self.dropped_imu += 1  # a repeat, or older than the state
                 continue
             fix = self._fixes(filt, ready_gnss, fix, lambda tf: tf < t)  # fixes between samples
             self._bridge(filt, t)
             filt.predict_imu(t, gyro, accel)
+            if mag is not None:
+                filt.update_mag(t, mag)
             fix = self._fixes(filt, ready_gnss, fix, lambda tf: tf <= t)  # a fix at the sample's own time: after it
             self._times.append(t)
             self._p.append(filt._p.copy())

@@ -427,6 +427,12 @@ def test_with_pose_source_ins_the_agent_georeferences_with_its_own_filter_offset
     stream = flight.ins.stream
     # The filter ran at the IMU's 50 Hz on every HIGHRES_IMU of the flight and took the 20 Hz fixes.
     assert stream.filter.accepted > 0.9 * stream.fixes_received and stream.filter.rejected <= 0.01 * stream.fixes_received
+    # HIGHRES_IMU's magnetometer (fields_updated bits 6–8 set by the SITL) was fused as heading at mag_rate_hz.
+    expected_mag = stream.filter.config.mag_rate_hz * (stream.latest_time - stream.first_time)
+    assert stream.filter.mag_accepted > 0.9 * expected_mag and stream.filter.mag_rejected <= 0.01 * expected_mag, (
+        f"{stream.filter.mag_accepted} magnetometer updates taken, {stream.filter.mag_rejected} refused; "
+        f"~{expected_mag:.0f} expected"
+    )
     for chunk in chunks:
         t = chunk.cloud.attributes["time"]
         assert chunk.poses.start <= t.min() and t.max() <= chunk.poses.end

@@ -29,7 +29,13 @@ from agents.estimation import (
     run_ins_gnss,
 )
 from agents.sitl.errors import ErrorModel, gnss_measurements, imu_measurements, true_imu
-from mapping.pose import quat_conjugate, quat_multiply, quat_rotate
+from mapping.pose import (
+    quat_conjugate,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_rotate,
+    quat_to_matrix,
+)
 
 G = 9.80665
 IMU_HZ, GNSS_HZ = 50.0, 20.0
@@ -372,3 +378,99 @@ def test_a_wild_fix_is_gated_out_and_counted():
         assert filt.update_gnss(k / IMU_HZ, np.zeros(3), 0.5)
     assert not filt.update_gnss(1.0, [80.0, 0.0, 0.0], 0.5)  # a multipath jump of 80 m
     assert filt.rejected == 1 and np.linalg.norm(filt.position_ned) < 0.5
+
+
+# ---------------------------------------------------------------------------
+# Magnetometer
+
+# The SITL's field (agents/sitl/vehicle.py _EARTH_FIELD_GAUSS), the config's default.
+EARTH_FIELD_NED = np.array([0.16, 0.01, 0.48])
+MAG_SIGMA = 0.005  # gauss: a calibrated MEMS magnetometer's noise (the SITL's own readings are noise-free)
+
+
+def magnetometer(seed, sigma=MAG_SIGMA):
+    """Magnetometer readings (gauss, FRD) at the truth's IMU samples: Rᵀ(q_true)·m_n plus white noise of σ `sigma`."""
+    q = TRUTH[3]
+    rng = np.random.default_rng(seed + 2000)
+    field = np.broadcast_to(EARTH_FIELD_NED, (len(q), 3))
+    return quat_rotate(quat_conjugate(q), field) + rng.normal(0.0, sigma, (len(q), 3))
+
+
+@pytest.mark.parametrize("fusion", ["heading", "vector"])
+def test_the_magnetometer_jacobian_matches_a_numerical_one(fusion):
+    # The filter's attitude error is local (q_true = q ⊗ Exp(δθ)); the innovation y(δθ) of the reading the true
+    # attitude gives must be H·δθ to first order: central differences of y over δθ against the analytic H.
+    cfg = InsGnssConfig(mag_fusion=fusion)
+    q = quat_from_euler_ned(0.3, -0.2, 2.0)
+    filt = InsGnssFilter(cfg, InitialState(0.0, np.zeros(3), np.zeros(3), q))
+    reading = lambda dth: quat_rotate(quat_conjugate(quat_multiply(q, quat_from_rotvec(dth))), EARTH_FIELD_NED)
+    y0, h, _ = filt.mag_measurement(reading(np.zeros(3)))
+    np.testing.assert_allclose(y0, 0.0, atol=1e-12)  # the predicted reading is the reading of the estimate
+    assert not np.any(np.delete(h, np.s_[6:9], axis=1)), "only the attitude error may enter the magnetometer's H"
+    eps = 1e-6
+    numeric = np.stack(
+        [
+            (filt.mag_measurement(reading(eps * e))[0] - filt.mag_measurement(reading(-eps * e))[0]) / (2 * eps)
+            for e in np.eye(3)
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(h[:, 6:9], numeric, atol=1e-8)
+    if fusion == "heading":  # mostly heading: −|m_h| per rad about down (n), small tilt terms
+        r = quat_to_matrix(q)
+        about_down = h[0, 6:9] @ r.T @ np.array([0.0, 0.0, 1.0])
+        assert about_down == pytest.approx(-math.hypot(*EARTH_FIELD_NED[:2]), rel=1e-9)
+
+
+def test_the_magnetometer_holds_the_heading_on_the_straight_legs():
+    # On a straight, level leg at constant speed the heading is unobservable from position fixes (no horizontal
+    # acceleration): it drifts on the gyro until the next turn. A magnetometer (readings from the truth attitude
+    # + 5 mgauss noise, fused heading-only at 10 Hz) holds it. Measured (seeds 1, 2, 3, 7, 8): heading RMS on the
+    # legs after 10 s 24–28 mrad without, 3–8 mrad with it.
+    t, q_true = TRUTH[0], TRUTH[3]
+    legs = (np.abs(TRUTH[4][:, 2]) < 1e-9) & (t >= 10.0)  # zero yaw rate, after the first leg's start
+    for seed in (1, 2, 3, 7, 8):
+        imu, gnss, _ = measure(seed)
+        without = run_ins_gnss(imu, gnss, rough_start(seed), config())
+        with_mag = ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, magnetometer(seed))
+        result = run_ins_gnss(with_mag, gnss, rough_start(seed), config().model_copy(update={"mag_sigma_gauss": MAG_SIGMA}))
+        before = rms(attitude_errors(without.q_ned_frd, q_true)[1][legs])
+        after = rms(attitude_errors(result.q_ned_frd, q_true)[1][legs])
+        assert after < 0.5 * before and after < 0.010, (
+            f"seed {seed}: heading RMS on the legs {1e3 * after:.1f} mrad with the magnetometer, "
+            f"{1e3 * before:.1f} mrad without (want < 0.5× and < 10 mrad)"
+        )
+        assert result.mag_accepted == pytest.approx(10.0 * (t[-1] - t[0]), abs=2) and result.mag_rejected == 0
+        assert result.fixes_accepted == without.fixes_accepted  # the GNSS counts are the fixes' own
+
+
+def test_the_heading_fusion_ignores_an_error_in_the_fields_vertical_part():
+    # The assumed field's vertical component 0.02 gauss off (4%, a wrong WMM inclination): the heading-only
+    # projection is ⊥ the field and horizontal, so its innovation stays unbiased; the vector model is biased
+    # and the gate refuses many readings. Measured (seed 1): heading 6.3 vs 8.2 mrad, 0 vs ~280 refused.
+    imu, gnss, _ = measure(1)
+    with_mag = ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, magnetometer(1))
+    wrong = (0.16, 0.01, 0.50)
+    out = {}
+    for fusion in ("heading", "vector"):
+        cfg = config().model_copy(update={"mag_fusion": fusion, "mag_field_ned_gauss": wrong})
+        out[fusion] = run_ins_gnss(with_mag, gnss, rough_start(1), cfg)
+    assert out["heading"].mag_rejected == 0 and out["vector"].mag_rejected > 100, (
+        f"refused: heading {out['heading'].mag_rejected}, vector {out['vector'].mag_rejected}"
+    )
+    legs = (np.abs(TRUTH[4][:, 2]) < 1e-9) & (TRUTH[0] >= 10.0)
+    heading = rms(attitude_errors(out["heading"].q_ned_frd, TRUTH[3])[1][legs])
+    assert heading < 0.010, f"heading RMS on the legs {1e3 * heading:.1f} mrad with a 0.02 gauss vertical field error"
+
+
+def test_magnetometer_readings_are_optional_and_checked():
+    imu, gnss, _ = measure(1)
+    with pytest.raises(EstimationError, match="mag_frd"):
+        ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, np.zeros((3, 3)))
+    gaps = magnetometer(1)
+    gaps[::2] = np.nan  # NaN: no reading at that sample
+    result = run_ins_gnss(ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, gaps), gnss, rough_start(1), config())
+    assert result.mag_accepted > 0 and result.mag_rejected == 0
+    off = config().model_copy(update={"mag_fusion": "off"})
+    result = run_ins_gnss(ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, gaps), gnss, rough_start(1), off)
+    assert result.mag_accepted == 0
