@@ -40,9 +40,9 @@ Point times in the clouds are on that clock too.
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
-import math
 import queue
 import threading
 import time
@@ -50,7 +50,7 @@ import weakref
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import pydantic
@@ -58,6 +58,7 @@ import pyproj
 from pydantic import BaseModel, ConfigDict, Field
 
 from agents.estimation import EstimationError, InsGnssConfig, InsGnssStream
+from agents.platforms import euler_from_quat_ned
 from delegation.messages import Bid, CallForProposals, DelegateReply, DelegateRequest
 from delegation.module import DelegationModule
 from delegation.profiles import AgentProfile
@@ -69,7 +70,7 @@ from tst.model import ScanMapSingleNode, node_from_dict
 log = logging.getLogger(__name__)
 
 SensorKind = Literal["lidar", "camera", "radar"]
-SENSOR_KINDS: tuple[str, ...] = ("lidar", "camera", "radar")
+SENSOR_KINDS: tuple[str, ...] = get_args(SensorKind)
 
 
 class AgentError(ValueError):
@@ -112,14 +113,8 @@ def load_leaf(
             n for n in leaves if ref in (str(n.id), n.id.hex[:8], n.name, n.agent)
         ]
         if not chosen:
-            known = (
-                ", ".join(
-                    f"{n.id.hex[:8]} ({n.agent or 'unallocated'})" for n in leaves
-                )
-                or "none"
-            )
             raise LeafError(
-                f"no scan-map-single leaf matches {ref!r}; the tree holds: {known}"
+                f"no scan-map-single leaf matches {ref!r}; the tree holds: {_listing(leaves) or 'none'}"
             )
         leaves = chosen[:1]
     if not leaves:
@@ -127,11 +122,8 @@ def load_leaf(
             f"the node is a {node.kind!r}, not a scan-map-single leaf, and holds none"
         )
     if len(leaves) > 1:
-        known = ", ".join(
-            f"{n.id.hex[:8]} ({n.agent or 'unallocated'})" for n in leaves
-        )
         raise LeafError(
-            f"the tree holds {len(leaves)} scan-map-single leaves ({known}); pick one by id or agent"
+            f"the tree holds {len(leaves)} scan-map-single leaves ({_listing(leaves)}); pick one by id or agent"
         )
     leaf = leaves[0]
     if len(leaf.params.path) < 1:
@@ -139,6 +131,10 @@ def load_leaf(
             f"leaf {leaf.label} has an empty path: plan it (delegation accept) before flying it"
         )
     return leaf
+
+
+def _listing(leaves) -> str:
+    return ", ".join(f"{n.id.hex[:8]} ({n.agent or 'unallocated'})" for n in leaves)
 
 
 def _leaf_data(source) -> Any:
@@ -454,6 +450,12 @@ def capture_chunk(
 
 _HIGHRES_MAG_BITS = 0x1C0  # HIGHRES_IMU fields_updated: xmag, ymag, zmag (bits 6–8)
 
+# MAV_CMD_SET_MESSAGE_INTERVAL (511) and the raw streams' message ids. Interval 0 asks for a stream at its default
+# rate (pose_source="ins" reads them); −1 stops it: an onboard-pose agent does not read them, and at a high
+# --speedup they are most of the link's traffic.
+_SET_MESSAGE_INTERVAL = 511
+_RAW_STREAMS = {"HIGHRES_IMU": 105, "GPS_RAW_INT": 24}
+
 
 class InsPoses:
     """The agent's own INS/GNSS poses: the vehicle's raw IMU and GNSS, recorded from the link, filtered as they come.
@@ -495,8 +497,7 @@ class InsPoses:
     the bias, as its autopilot cloud is.
     """
 
-    MESSAGES = ("HIGHRES_IMU", "GPS_RAW_INT")
-    _IDS = {"HIGHRES_IMU": 105, "GPS_RAW_INT": 24}
+    MESSAGES = tuple(_RAW_STREAMS)
 
     def __init__(self, bridge, config: AgentConfig, to_local: Callable[[np.ndarray], np.ndarray]):
         self.bridge, self.config, self.to_local = bridge, config, to_local
@@ -525,10 +526,7 @@ class InsPoses:
         self._unsubscribe()
 
     def request_streams(self) -> None:
-        for name in self.MESSAGES:
-            result = self.bridge.command(_SET_MESSAGE_INTERVAL, float(self._IDS[name]), 0.0, timeout_s=0.5, retries=1)
-            if not result.accepted:  # the vehicle may send them anyway; missing ones fail in align()
-                log.info("asking for %s at its default rate: %s", name, result.result)
+        _set_raw_streams(self.bridge, 0.0)  # the vehicle may send them anyway; missing ones fail in align()
 
     def _drain(self) -> None:
         """Hand what the reader thread recorded to the filter's buffers (fixes as NED about home)."""
@@ -586,9 +584,7 @@ class InsPoses:
                 f"HIGHRES_IMU time_usec ({first:.1f} s) is not on the vehicle's boot clock "
                 f"(time_boot_ms {pose.time_s:.1f} s): the INS poses could not be matched to the returns"
             )
-        q = quat_enu_flu_to_ned_frd(np.asarray(pose.quaternion_enu_flu))
-        w, x, y, z = q
-        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        _, _, yaw = euler_from_quat_ned(quat_enu_flu_to_ned_frd(np.asarray(pose.quaternion_enu_flu)))
         try:
             self.stream.align(yaw, duration_s=c.ins_align_s)
         except EstimationError as exc:
@@ -702,7 +698,7 @@ class LeafFlight:
                 self.ins.request_streams()
                 self.ins.align()  # on the ground, before the worker arms and takes off
             else:
-                _quiet_raw_streams(bridge)
+                _set_raw_streams(bridge, -1.0)  # best effort: an autopilot that refuses keeps sending; nothing breaks
         except BaseException:
             if self.ins is not None:
                 self.ins.close()
@@ -863,20 +859,12 @@ class LeafFlight:
 # flight, e.g. a mission upload with its retries, finishes its own timeout first).
 _CANCEL_JOIN_S = 15.0
 
-# MAV_CMD_SET_MESSAGE_INTERVAL (511) with interval −1 stops a stream: HIGHRES_IMU (105) and GPS_RAW_INT (24)
-# are what an onboard-pose agent does not read, and at a high --speedup they are most of the link's traffic.
-_SET_MESSAGE_INTERVAL, _RAW_STREAMS = 511, (105, 24)
-
-
-def _quiet_raw_streams(bridge) -> None:
-    for msg_id in _RAW_STREAMS:
-        result = bridge.command(
-            _SET_MESSAGE_INTERVAL, float(msg_id), -1.0, timeout_s=0.5, retries=1
-        )
-        if (
-            not result.accepted
-        ):  # best effort: an autopilot that refuses keeps sending; nothing breaks
-            log.info("stopping stream %d: %s", msg_id, result.result)
+def _set_raw_streams(bridge, interval: float) -> None:
+    """MAV_CMD_SET_MESSAGE_INTERVAL for both raw streams: 0 their default rate, −1 off. Best effort: refusals are logged."""
+    for name, msg_id in _RAW_STREAMS.items():
+        result = bridge.command(_SET_MESSAGE_INTERVAL, float(msg_id), interval, timeout_s=0.5, retries=1)
+        if not result.accepted:
+            log.info("setting %s's interval to %g: %s", name, interval, result.result)
 
 
 def _latest_time(stream) -> float | None:
@@ -889,11 +877,15 @@ def _first_time(stream) -> float:
     return float(samples[0].time_s) if samples else np.inf
 
 
+def _sample_time(sample) -> float:
+    return sample.time_s
+
+
 def _window(samples, t0: float, t1: float, to_local) -> Trajectory | None:
     """The samples within [t0, t1] (and one either side) as a local trajectory; None with fewer than two."""
-    times = np.array([s.time_s for s in samples])
-    lo = max(int(np.searchsorted(times, t0, side="left")) - 1, 0)
-    hi = int(np.searchsorted(times, t1, side="right")) + 1
+    # The stream grows all flight and is in time order: bisect it rather than copy every time per chunk.
+    lo = max(bisect.bisect_left(samples, t0, key=_sample_time) - 1, 0)
+    hi = bisect.bisect_right(samples, t1, key=_sample_time) + 1
     picked = samples[lo:hi]
     if len({s.time_s for s in picked}) < 2:
         return None

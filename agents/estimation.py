@@ -83,6 +83,7 @@ provides no pose.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
@@ -90,6 +91,9 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from agents.platforms import (
+    quat_from_euler_ned,  # also for callers: n(NED)-from-b(FRD) of ZYX Euler angles
+)
 from mapping.pose import (
     Trajectory,
     ned2enu,
@@ -228,42 +232,11 @@ class InsGnssConfig(BaseModel):
 
 
 # ---------------------------------------------------------------------------
-# Small fixed-size rotation helpers on plain (4,) / (3,) arrays: the filter runs them
-# once per sample, where mapping.pose's vectorised forms would cost more in overhead.
+# The one rotation helper the filter needs beyond mapping.pose: the skew matrix [v]×, once per sample.
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _rot_exp(rotvec: np.ndarray) -> np.ndarray:
-    """Rodrigues: the rotation matrix of a rotation vector."""
-    angle = math.sqrt(rotvec @ rotvec)
-    k = _skew(rotvec)
-    if angle < 1e-8:
-        return _I3 + k
-    return (
-        _I3
-        + (math.sin(angle) / angle) * k
-        + ((1 - math.cos(angle)) / angle**2) * (k @ k)
-    )
-
-
-def quat_from_euler_ned(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """n(NED)-from-b(FRD) attitude of aerospace (z-y'-x'') Euler angles, rad: R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return quat_normalize(
-        np.array(
-            [
-                cr * cp * cy + sr * sp * sy,
-                sr * cp * cy - cr * sp * sy,
-                cr * sp * cy + sr * cp * sy,
-                cr * cp * sy - sr * sp * cy,
-            ]
-        )
-    )
 
 
 # ---------------------------------------------------------------------------
@@ -495,10 +468,6 @@ class InsGnssFilter:
         p[_BA, _BA] = c.initial_accel_bias_sigma**2 * _I3
         self._cov = p
 
-    @property
-    def initialized(self) -> bool:
-        return self._time is not None
-
     def _require(self) -> None:
         if self._time is None:
             raise EstimationError(
@@ -626,7 +595,8 @@ class InsGnssFilter:
         omega = gyro - self._bg
         f_b = accel - self._ba
         r = quat_to_matrix(self._q)
-        q = quat_multiply(self._q, quat_from_rotvec(omega * dt))
+        step = quat_from_rotvec(omega * dt)
+        q = quat_multiply(self._q, step)
         q = q / math.sqrt(q @ q)
         if force_at_end:  # the specific force is in the body axes at the interval's end
             r = quat_to_matrix(q)
@@ -642,7 +612,7 @@ class InsGnssFilter:
         f[_P, _V] = _I3 * dt
         f[_V, _TH] = -(r @ _skew(f_b)) * dt
         f[_V, _BA] = -r * dt
-        f[_TH, _TH] = _rot_exp(-omega * dt)
+        f[_TH, _TH] = quat_to_matrix(step).T  # Exp(−ω dt) = Exp(ω dt)ᵀ
         f[_TH, _BG] = -_I3 * dt
         cov = f @ self._cov @ f.T
         # White noise densities integrate to variances proportional to dt.
@@ -1052,8 +1022,6 @@ class InsGnssStream:
 
     def trajectory(self, t0: float = -math.inf, t1: float = math.inf) -> Trajectory | None:
         """The filter's poses within [t0, t1] and one either side (ENU/FLU), or None with fewer than two."""
-        import bisect
-
         lo = max(bisect.bisect_left(self._times, t0) - 1, 0)
         hi = min(bisect.bisect_right(self._times, t1) + 1, len(self._times))
         if hi - lo < 2:

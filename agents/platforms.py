@@ -35,6 +35,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from mapping.pose import matrix_to_quat
+
 GRAVITY = 9.80665  # m/s²
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
@@ -188,12 +190,6 @@ def euler_from_quat_ned(q: np.ndarray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
-    from mapping.pose import matrix_to_quat
-
-    return matrix_to_quat(m)
-
-
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
@@ -344,7 +340,7 @@ def _rotor_attitude(model: PlatformModel, accel_ned: np.ndarray, yaw: float) -> 
     y_body = np.cross(z_body, x_course)
     y_body /= np.linalg.norm(y_body)
     x_body = np.cross(y_body, z_body)
-    return _quat_from_matrix(np.column_stack([x_body, y_body, z_body]))
+    return matrix_to_quat(np.column_stack([x_body, y_body, z_body]))
 
 
 def _step_fixed_wing(model: PlatformModel, state: VehicleState, target: np.ndarray | None, dt: float, speed: float) -> VehicleState:
@@ -412,7 +408,7 @@ def _drain(model: PlatformModel, old: VehicleState, new: VehicleState, dt: float
         power = model.idle_power_w
     else:
         climb = -0.5 * float(old.velocity_ned_mps[2] + new.velocity_ned_mps[2])
-        power = model.power_w(new.speed_mps, climb) if not model.can_hover else model.power_w(float(np.hypot(*new.velocity_ned_mps[:2])), climb)
+        power = model.power_w(new.speed_mps, climb)  # speed_mps: the rotorcraft's ground speed, the fixed-wing's airspeed
     fraction = max(0.0, old.battery_fraction - power * dt / (model.battery_wh * 3600.0))
     time_s = old.time_s + dt
     return replace(new, time_s=time_s, battery_fraction=fraction)

@@ -40,8 +40,9 @@ Times are medians over --runs passes over all the frames, after one warm-up
 pass, in ms per frame; the methods take turns within each pass, so the
 machine's load falls on all alike. A second table times each stage alone
 on the previous stage's output (inputs in cache), to show where the time
-goes; the stages add up to less than a whole frame, whose input is new (not in cache). "one core" runs the skyfuse rows again in a child
-process with OMP_NUM_THREADS, OPENBLAS_NUM_THREADS and MKL_NUM_THREADS set to
+goes; the stages add up to less than a whole frame, whose input is new (not
+in cache). "one core" runs the skyfuse rows again in a child process with
+OMP_NUM_THREADS, OPENBLAS_NUM_THREADS and MKL_NUM_THREADS set to
 1 before numpy is imported and the process pinned to one CPU with
 os.sched_setaffinity (threadpoolctl is not installed).
 
@@ -423,8 +424,9 @@ def main() -> None:
         print(f"{name:<24}{ms:>9.2f}{quality}  {note}")
 
     print("\nstages alone, ms (each on the previous stage's output, in cache: they add up to less than a frame)\n")
-    names = [name for name, _ in skyfuse_stages(radar, chain)]
-    ours = stage_breakdown(skyfuse_stages(radar, chain), frames[0], runs)
+    stages = skyfuse_stages(radar, chain)
+    names = [name for name, _ in stages]
+    ours = stage_breakdown(stages, frames[0], runs)
     theirs = stage_breakdown(openradar_stages(dsp, radar, chain), frames[0], runs) if openradar_ms is not None else None
     header = f"{'stage':<24}{'skyfuse':>9}{'OpenRadar':>11}{'ratio':>8}"
     print(header)

@@ -179,9 +179,9 @@ def apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def shifted(transform: np.ndarray, by: np.ndarray) -> np.ndarray:
     """The same rigid motion written in a frame whose origin is at `by`: S⁻¹·T·S."""
-    s = np.eye(4)
-    s[:3, 3] = by
-    return np.linalg.inv(s) @ transform @ s
+    from registration.api import local_from_world
+
+    return local_from_world(transform, by)
 
 
 def synthetic_cases(quick: bool, seed: int) -> list[Case]:

@@ -326,7 +326,7 @@ def voxel_average(cloud: PointCloud, voxel_m: float = 0.5) -> PointCloud:
     frame = MetricFrame.for_cloud(cloud)
     metric = frame.to_metric(cloud.world_xyz)
     cells = np.floor(metric / voxel_m).astype(np.int64)  # ≥ 0: the frame is at the minimum corner
-    voxel, count = _voxel_ids(cells)
+    voxel, count = voxel_ids(cells)
 
     def mean(values: np.ndarray) -> np.ndarray:
         return np.bincount(voxel, weights=values, minlength=len(count)) / count
@@ -344,8 +344,11 @@ def voxel_average(cloud: PointCloud, voxel_m: float = 0.5) -> PointCloud:
     return PointCloud(world - cloud.origin, cloud.crs, cloud.origin, attributes)
 
 
-def _voxel_ids(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel index per point (0..V-1, lexicographic order of the cells) and the points per voxel."""
+def voxel_ids(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel index per point (0..V-1, lexicographic order of the cells) and the points per voxel.
+
+    `cells` are non-negative integer voxel coordinates (N×3), e.g. floor((p − min) / size).
+    """
     extent = cells.max(axis=0) + 1
     if float(np.prod(extent.astype(np.float64))) < 2**62:
         # One int64 key per cell: np.unique on a 1-D array is much faster than on rows.

@@ -52,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from mapping.filters import voxel_ids
 from mapping.frame import checked_metric_xyz
 from registration.metrics import check_transform
 from registration.result import IterationRecord, RegistrationResult
@@ -238,14 +239,7 @@ def voxel_downsample(points: np.ndarray, leaf_size: float) -> np.ndarray:
     """
     if leaf_size <= 0:
         return points
-    cells = np.floor((points - points.min(axis=0)) / leaf_size).astype(np.int64)
-    shape = cells.max(axis=0) + 1
-    if float(np.prod(shape.astype(np.float64))) < 2.0**62:  # one integer key per cell sorts fastest
-        key = np.ravel_multi_index(cells.T, tuple(shape))
-        _, voxel, count = np.unique(key, return_inverse=True, return_counts=True)
-    else:
-        _, voxel, count = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    voxel = voxel.ravel()
+    voxel, count = voxel_ids(np.floor((points - points.min(axis=0)) / leaf_size).astype(np.int64))
     return np.column_stack([np.bincount(voxel, weights=points[:, c]) for c in range(3)]) / count[:, None]
 
 

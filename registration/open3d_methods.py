@@ -45,6 +45,7 @@ import open3d as o3d
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial.transform import Rotation
 
+from mapping.frame import checked_metric_xyz
 from registration.metrics import rotation_error
 from registration.result import IterationRecord, RegistrationResult
 
@@ -160,8 +161,7 @@ def align_icp(
     config = config or ICPConfig()
     clouds = _Clouds.make(source_local, target_local, config.leaf_size)
     estimation = _reg.TransformationEstimationPointToPoint()
-
-    return _run_icp_family("icp", clouds, config, _one_call(_reg.registration_icp, clouds, config, estimation), init)
+    return _run_icp_family("icp", clouds, config, _reg.registration_icp, estimation, init)
 
 
 def align_icp_plane(
@@ -178,8 +178,7 @@ def align_icp_plane(
         o3d.geometry.KDTreeSearchParamHybrid(config.normal_radius, config.normal_max_neighbors)
     )
     estimation = _reg.TransformationEstimationPointToPlane()
-
-    return _run_icp_family("icp-plane", clouds, config, _one_call(_reg.registration_icp, clouds, config, estimation), init)
+    return _run_icp_family("icp-plane", clouds, config, _reg.registration_icp, estimation, init)
 
 
 def align_gicp(
@@ -194,8 +193,7 @@ def align_gicp(
     clouds.source.estimate_normals(neighbours)
     clouds.target.estimate_normals(neighbours)
     estimation = _reg.TransformationEstimationForGeneralizedICP(config.plane_epsilon)
-
-    return _run_icp_family("gicp", clouds, config, _one_call(_reg.registration_generalized_icp, clouds, config, estimation), init)
+    return _run_icp_family("gicp", clouds, config, _reg.registration_generalized_icp, estimation, init)
 
 
 def align_ndt(
@@ -210,29 +208,20 @@ def align_ndt(
 # --------------------------------------------------------------------------- the ICP family's loop
 
 
-def _one_call(register, clouds: _Clouds, config: ICPConfig, estimation) -> Callable[[np.ndarray, int], _reg.RegistrationResult]:
-    """`iterate(start, iterations)`: one Open3D ICP-family call from `start`, capped at `iterations`."""
-
-    def iterate(start: np.ndarray, iterations: int) -> _reg.RegistrationResult:
-        return register(
-            clouds.source, clouds.target, config.max_correspondence_distance, start, estimation, _criteria(config, iterations)
-        )
-
-    return iterate
-
-
 def _run_icp_family(
     method: str,
     clouds: _Clouds,
     config: ICPConfig,
-    iterate: Callable[[np.ndarray, int], _reg.RegistrationResult],
+    register: Callable[..., _reg.RegistrationResult],
+    estimation: _reg.TransformationEstimation,
     init: np.ndarray | None,
 ) -> RegistrationResult:
     """Open3D's ICP loop, one iteration per call, each iteration recorded.
 
-    Open3D's `registration_icp` (and GICP's) evaluates the start, then per
-    iteration: pairs within d_c, the update, the new fitness and RMSE; it
-    stops once both changed by less than relative_fitness and relative_rmse.
+    `register` (Open3D's `registration_icp` or `registration_generalized_icp`,
+    with `estimation`) evaluates the start, then per iteration: pairs within
+    d_c, the update, the new fitness and RMSE; it stops once both changed by
+    less than relative_fitness and relative_rmse.
     `iterate(T, 1)` is exactly one such iteration from T, and returns the
     fitness and RMSE after it, so applying the same test between calls
     reproduces the native loop. The results agree to rounding (about 1e-15 on
@@ -242,6 +231,14 @@ def _run_icp_family(
     stops at a fixed point too (`_FIXED_POINT_EPSILON`): at the paper's
     ε_T = 1e-16 the RMSE test alone may never pass.
     """
+
+    def iterate(start: np.ndarray, iterations: int) -> _reg.RegistrationResult:
+        """One Open3D call from `start`, capped at `iterations`."""
+        return register(
+            clouds.source, clouds.target, config.max_correspondence_distance, start, estimation,
+            _criteria(config, iterations),
+        )
+
     started = time.perf_counter()
     start = _start(init)
     if not config.history:
@@ -495,8 +492,8 @@ class _Clouds:
         if leaf_size > 0:
             self.source = self.full_source.voxel_down_sample(leaf_size)
             self.target = self.full_target.voxel_down_sample(leaf_size)
-        else:
-            self.source, self.target = _o3d_cloud(source), _o3d_cloud(target)
+        else:  # the same clouds: the normals the methods estimate leave evaluate_registration's figures alone
+            self.source, self.target = self.full_source, self.full_target
         self.source_points = np.asarray(self.source.points)
         self.target_points = np.asarray(self.target.points)
 
@@ -529,14 +526,10 @@ class _Clouds:
 
 
 def _checked(xyz: np.ndarray, name: str) -> np.ndarray:
-    points = np.asarray(xyz, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must be an N×3 array, got shape {points.shape}")
+    points = checked_metric_xyz(xyz, name)
     if len(points) == 0:
         raise ValueError(f"{name} has no points")
-    if not np.isfinite(points).all():
-        raise ValueError(f"{name} holds {int((~np.isfinite(points)).any(axis=1).sum())} non-finite points")
-    return np.ascontiguousarray(points)
+    return points
 
 
 def _o3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import typer
 
-SENSORS = ("lidar", "camera", "radar")
 POSE_SOURCES = ("autopilot", "ins")
 
 
@@ -85,12 +84,12 @@ def fly_command(
     import os
 
     os.environ.setdefault("MAVLINK20", "1")
-    from agents.agent import AgentError, load_leaf
+    from agents.agent import SENSOR_KINDS, AgentError, load_leaf
     from agents.mavlink.link import LinkError, parse_connection
 
     # Everything the user gave is checked before a socket is opened or a file written.
-    if sensor not in SENSORS:
-        _fail(f"--sensor {sensor!r} is not one of {', '.join(SENSORS)}")
+    if sensor not in SENSOR_KINDS:
+        _fail(f"--sensor {sensor!r} is not one of {', '.join(SENSOR_KINDS)}")
     if pose_source not in POSE_SOURCES:
         _fail(f"--pose-source {pose_source!r} is not one of {', '.join(POSE_SOURCES)}")
     if not chunk_s > 0:
@@ -261,14 +260,12 @@ def _write_poses(path: Path, chunks) -> None:
     """The estimated poses of every chunk (deduplicated by time) in the cloud's CRS: time, x, y, z, qw..qz (ENU/FLU)."""
     import numpy as np
 
-    rows = {}
-    for chunk in chunks:
-        traj = chunk.poses
-        xyz = traj.translations + chunk.origin
-        for t, p, q in zip(traj.times, xyz, traj.rotations_wxyz):
-            rows[float(t)] = (*p, *q)
-    times = np.array(sorted(rows))
-    table = np.array([(t, *rows[t]) for t in times])
+    times = np.concatenate([c.poses.times for c in chunks])
+    xyz = np.concatenate([c.poses.translations + c.origin for c in chunks])
+    q = np.concatenate([c.poses.rotations_wxyz for c in chunks])
+    _, last = np.unique(times[::-1], return_index=True)  # sorted times, each from the last chunk that has it
+    keep = len(times) - 1 - last
+    table = np.column_stack([times[keep], xyz[keep], q[keep]])
     header = "time_s,x,y,z,qw,qx,qy,qz  # vehicle seconds; x, y, z in the cloud's CRS; q world(ENU grid)-from-body(FLU)"
     np.savetxt(
         path,

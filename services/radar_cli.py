@@ -189,9 +189,10 @@ def raw(
 
 
 def _stderr_console():
-    from rich.console import Console
+    # services.cli imports this module: import it when needed
+    from services.cli import _stderr_console as stderr_console
 
-    return Console(stderr=True)
+    return stderr_console()
 
 
 @radar_app.command("simulate")

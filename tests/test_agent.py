@@ -73,6 +73,11 @@ def capture(world, truth, seed=0):
     return returns, attrs
 
 
+def in_world(world, points_body, times, poses, attrs=None):
+    """`georeference` into the world's CRS about its origin (world = local + origin_utm)."""
+    return georeference(points_body, times, poses, world.origin_utm, world.crs, attrs)
+
+
 def biased(truth: Trajectory, model: ErrorModel) -> Trajectory:
     """The autopilot's estimate of `truth` under the SITL's error model (NED/FRD there, ENU/FLU here)."""
     position, q = estimated_pose(
@@ -90,14 +95,7 @@ def test_with_a_perfect_pose_lidar_points_lie_within_3_sigma_of_the_true_surface
 ):
     truth = two_passes()
     returns, attrs = capture(field_world, truth)
-    cloud = georeference(
-        returns.points_body,
-        returns.times,
-        truth,
-        field_world.origin_utm,
-        field_world.crs,
-        attrs,
-    )
+    cloud = in_world(field_world, returns.points_body, returns.times, truth, attrs)
     assert (
         cloud.crs.equals(field_world.crs) and cloud.crs.to_epsg() == 32633
     )  # the mission's UTM zone
@@ -131,26 +129,12 @@ def icp_offset(cloud, reference) -> np.ndarray:
 def test_a_position_bias_offsets_the_cloud_by_exactly_that_bias(field_world):
     truth = two_passes()
     returns, attrs = capture(field_world, truth, seed=1)
-    reference = georeference(
-        returns.points_body,
-        returns.times,
-        truth,
-        field_world.origin_utm,
-        field_world.crs,
-        attrs,
-    )
+    reference = in_world(field_world, returns.points_body, returns.times, truth, attrs)
     model = ErrorModel.perfect().model_copy(
         update={"gnss_bias_m": ErrorModel.per_vehicle(3).gnss_bias_m}
     )
     estimate = biased(truth, model)
-    cloud = georeference(
-        returns.points_body,
-        returns.times,
-        estimate,
-        field_world.origin_utm,
-        field_world.crs,
-        attrs,
-    )
+    cloud = in_world(field_world, returns.points_body, returns.times, estimate, attrs)
     bias_enu = ned2enu(np.array(model.gnss_bias_m))
     offset = icp_offset(cloud, reference)
     # A pure translation moves every point alike; GICP on ground, roofs and walls recovers it to a few cm.
@@ -164,25 +148,11 @@ def test_the_vehicles_bias_offsets_the_cloud_by_the_bias_within_what_its_attitud
 ):
     truth = two_passes()
     returns, attrs = capture(field_world, truth, seed=2)
-    reference = georeference(
-        returns.points_body,
-        returns.times,
-        truth,
-        field_world.origin_utm,
-        field_world.crs,
-        attrs,
-    )
+    reference = in_world(field_world, returns.points_body, returns.times, truth, attrs)
     model = ErrorModel.per_vehicle(5).model_copy(
         update={"gnss_walk_m": 0.0}
     )  # a bias, 0.01 rad of attitude, noise
-    cloud = georeference(
-        returns.points_body,
-        returns.times,
-        biased(truth, model),
-        field_world.origin_utm,
-        field_world.crs,
-        attrs,
-    )
+    cloud = in_world(field_world, returns.points_body, returns.times, biased(truth, model), attrs)
     bias_enu = ned2enu(np.array(model.gnss_bias_m))
     offset = icp_offset(cloud, reference)
     # An attitude error δθ moves a return at range r by at most r·|δθ| (it rotates about the sensor, not the
@@ -553,10 +523,10 @@ def test_the_filters_poses_georeference_lidar_returns_closer_to_the_truth_than_r
     returns, _ = capture(field_world, truth, seed=3)
     keep = (returns.times >= t0) & (returns.times <= t1)
     body, stamps = returns.points_body[keep], returns.times[keep]
-    exact = georeference(body, stamps, truth, field_world.origin_utm, field_world.crs).world_xyz
+    exact = in_world(field_world, body, stamps, truth).world_xyz
     errors = {}
     for name, poses in (("ins", ins), ("raw gnss", raw)):
-        cloud = georeference(body, stamps, poses, field_world.origin_utm, field_world.crs).world_xyz
+        cloud = in_world(field_world, body, stamps, poses).world_xyz
         error = cloud - exact
         # The common offset is the receiver's bias (+ wander): a rigid shift for registration, the same for
         # both. What blurs the cloud is the scatter about it, point by point. Scored vertically: that is what

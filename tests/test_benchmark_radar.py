@@ -1,20 +1,13 @@
 """The radar benchmark stays runnable: its quick variant prints the table with skyfuse's and OpenRadar's rows."""
 
 import importlib.util
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parent.parent
+from test_benchmarks import run_benchmark
 
 
 def test_radar_pipeline_quick_times_skyfuse_and_openradar_and_scores_both_against_truth():
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "radar_pipeline.py"), "--quick"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+    lines = run_benchmark("radar_pipeline.py", "--quick")
     rows = {line[:24].strip(): line[24:].split() for line in lines
             if line.startswith(("skyfuse ", "OpenRadar "))}
     assert "skyfuse same steps" in rows and "skyfuse full chain" in rows and "skyfuse full, one core" in rows
@@ -24,6 +17,6 @@ def test_radar_pipeline_quick_times_skyfuse_and_openradar_and_scores_both_agains
     assert any(line.startswith("skyfuse full chain on one core:") and "goal < 10 ms" in line for line in lines)
     if importlib.util.find_spec("mmwave") is None:
         pytest.skip("openradar is not installed (pip install -e '.[test]'): the OpenRadar row cannot be checked")
-    assert "OpenRadar same steps" in rows, proc.stdout
+    assert "OpenRadar same steps" in rows, "\n".join(lines)
     assert any(line.startswith("OpenRadar time / skyfuse time, same steps:") and "goal ≥ 3×" in line for line in lines)
     assert any(line.startswith("note: dsp.naive_xyz") for line in lines)  # the angle step's fate is reported

@@ -7,11 +7,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_plan_scale_quick_prints_its_table_with_the_baseline_ratio():
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "plan_scale.py"), "--quick"],
+def run_benchmark(script: str, *args: str) -> list[str]:
+    """Run benchmarks/`script` with `args`; its stdout lines (it must exit 0)."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+    return proc.stdout.splitlines()
+
+
+def test_plan_scale_quick_prints_its_table_with_the_baseline_ratio():
+    lines = run_benchmark("plan_scale.py", "--quick")
     assert any(line.startswith("3 agents, 1 km²       skyfuse") for line in lines)
     assert any(line.startswith("3 agents, 1 km²       strips") for line in lines)
     assert any("ratio" in line and "makespan" in line for line in lines)
@@ -19,10 +24,7 @@ def test_plan_scale_quick_prints_its_table_with_the_baseline_ratio():
 
 
 def test_mapping_throughput_quick_prints_both_sections_with_their_baselines():
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "mapping_throughput.py"), "--quick"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+    lines = run_benchmark("mapping_throughput.py", "--quick")
     for section, method in [("pose", "skyfuse integrate_points"), ("pose", "per-point Python loop"),
                             ("dem", "skyfuse build_dem"), ("dem", "scipy griddata")]:
         assert any(line.startswith(section) and method in line for line in lines), (section, method)
@@ -30,10 +32,7 @@ def test_mapping_throughput_quick_prints_both_sections_with_their_baselines():
 
 
 def test_terrain_accuracy_quick_scores_skyfuse_and_its_baselines_against_truth():
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "terrain_accuracy.py"), "--quick"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+    lines = run_benchmark("terrain_accuracy.py", "--quick")
     for case, method in [("lot lidar", "skyfuse pipeline"), ("lot lidar", "grid average"),
                          ("lot radar", "skyfuse pipeline"), ("lot radar", "grid average")]:
         assert any(line.startswith(case) and method in line for line in lines), (case, method)
@@ -41,10 +40,16 @@ def test_terrain_accuracy_quick_scores_skyfuse_and_its_baselines_against_truth()
 
 
 def test_registration_table_quick_runs_every_method_and_the_peer():
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "registration_table.py"), "--quick", "--no-real"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    rows = [line.split()[0] for line in proc.stdout.splitlines() if line.startswith("        ")]
+    lines = run_benchmark("registration_table.py", "--quick", "--no-real")
+    rows = [line.split()[0] for line in lines if line.startswith("        ")]
     for method in ("ICP", "GICP", "NDT", "IPDA-Gaussian", "IPDA-t", "small_gicp"):
         assert method in rows, method
-    assert "IPDA-t time / Open3D GICP time" in proc.stdout
+    assert any("IPDA-t time / Open3D GICP time" in line for line in lines)
+
+
+def test_estimation_accuracy_scores_the_filter_against_raw_gnss_on_the_truth():
+    lines = run_benchmark("estimation_accuracy.py", "--runs", "1")
+    rows = {line[:36].strip(): line[36:].split() for line in lines if line[:1].isalpha() or line.startswith("  …")}
+    gnss_noise, ins_noise = map(float, rows["position noise (bias removed), m"][:2])
+    assert ins_noise < gnss_noise  # the filter removes the fixes' white noise
+    assert float(rows["… with the magnetometer, mrad"][1]) < float(rows["heading RMS on straight legs, mrad"][1])

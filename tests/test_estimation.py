@@ -28,6 +28,8 @@ from agents.estimation import (
     quat_from_euler_ned,
     run_ins_gnss,
 )
+from agents.platforms import euler_from_quat_ned
+from agents.sim.flights import lawnmower, tilt_heading_errors
 from agents.sitl.errors import ErrorModel, gnss_measurements, imu_measurements, true_imu
 from mapping.pose import (
     quat_conjugate,
@@ -49,66 +51,7 @@ UNBIASED = NO_WANDER.model_copy(
 )  # for consistency checks against truth
 
 
-def lawnmower(
-    rate=IMU_HZ,
-    speed=8.0,
-    leg_s=15.0,
-    turn_s=10.0,
-    legs=4,
-    height=40.0,
-    amp=2.0,
-    nu=0.2,
-    fine=20,
-):
-    """Truth in NED/FRD at `rate`: times, position, velocity, attitude, gyro (rad/s), specific force (m/s²).
-
-    Turns ramp their yaw rate as a raised cosine (so the bank, and the roll
-    rate, are smooth); the position is the velocity integrated on a grid
-    `fine` times denser than the output.
-    """
-    dt = 1.0 / (rate * fine)
-    period = leg_s + turn_s
-    t = np.arange(0.0, legs * leg_s + (legs - 1) * turn_s + 0.5 * dt, dt)
-    leg = np.floor(t / period)
-    tau = np.mod(t, period) - leg_s  # time into the turn; negative on a leg
-    turning = (tau >= 0) & (leg < legs - 1)
-    side = np.where(leg % 2 == 0, 1.0, -1.0)  # right, then left
-    w = 2 * np.pi / turn_s
-    yaw_rate = np.where(turning, side * (np.pi / turn_s) * (1 - np.cos(w * tau)), 0.0)
-    yaw_acc = np.where(turning, side * (np.pi / turn_s) * w * np.sin(w * tau), 0.0)
-    into_turn = np.where(turning, (np.pi / turn_s) * (tau - np.sin(w * tau) / w), 0.0)
-    yaw = np.where(np.minimum(leg, legs - 1) % 2 == 1, np.pi, 0.0) + side * into_turn
-    vn, ve, vd = speed * np.cos(yaw), speed * np.sin(yaw), -amp * nu * np.cos(nu * t)
-    pn = np.concatenate([[0.0], np.cumsum(0.5 * (vn[1:] + vn[:-1]) * dt)])
-    pe = np.concatenate([[0.0], np.cumsum(0.5 * (ve[1:] + ve[:-1]) * dt)])
-    pd = -(height + amp * np.sin(nu * t))
-    accel = np.stack(
-        [
-            -speed * np.sin(yaw) * yaw_rate,
-            speed * np.cos(yaw) * yaw_rate,
-            amp * nu**2 * np.sin(nu * t),
-        ],
-        1,
-    )
-    roll = np.arctan(speed * yaw_rate / G)  # coordinated turn
-    roll_rate = (speed * yaw_acc / G) / (1 + (speed * yaw_rate / G) ** 2)
-    s = slice(None, None, fine)
-    q = np.array([quat_from_euler_ned(r, 0.0, y) for r, y in zip(roll[s], yaw[s])])
-    gyro = np.stack([roll_rate, yaw_rate * np.sin(roll), yaw_rate * np.cos(roll)], 1)[
-        s
-    ]  # body rates, pitch 0
-    force = quat_rotate(quat_conjugate(q), accel[s] - np.array([0.0, 0.0, G]))
-    return (
-        t[s],
-        np.stack([pn, pe, pd], 1)[s],
-        np.stack([vn, ve, vd], 1)[s],
-        q,
-        gyro,
-        force,
-    )
-
-
-TRUTH = lawnmower()
+TRUTH = lawnmower(rate=IMU_HZ)
 
 
 def measure(seed, model=VEHICLE):
@@ -146,16 +89,6 @@ def rough_start(seed):
         v[0],
         quat_multiply(q[0], quat_from_euler_ned(0.01, -0.01, 0.05)),
     )
-
-
-def attitude_errors(q_est, q_true):
-    """Rotation of the estimate from the truth, in n (NED): tilt (about north/east) and heading (about down), rad."""
-    dq = quat_multiply(
-        q_est, quat_conjugate(q_true)
-    )  # n-frame error: q_est = dq ⊗ q_true
-    dq = dq * np.where(dq[:, :1] < 0, -1.0, 1.0)
-    rotvec = 2 * dq[:, 1:]  # small angles
-    return np.hypot(rotvec[:, 0], rotvec[:, 1]), np.abs(rotvec[:, 2])
 
 
 def rms(x, axis=None):
@@ -201,7 +134,7 @@ def test_filter_attitude_beats_the_course_over_ground_of_raw_gnss():
     imu, gnss, _ = measure(seed=3)
     result = run_ins_gnss(imu, gnss, rough_start(3), config())
     q_true = TRUTH[3]
-    tilt, heading = attitude_errors(result.q_ned_frd, q_true)
+    tilt, heading = tilt_heading_errors(result.q_ned_frd, q_true)
     settled = (
         result.times >= 30.0
     )  # two turns in: heading and the accelerometer biases are separated
@@ -215,12 +148,7 @@ def test_filter_attitude_beats_the_course_over_ground_of_raw_gnss():
     d = gnss.position_ned[step:] - gnss.position_ned[:-step]
     course = np.arctan2(d[:, 1], d[:, 0])
     mid = 0.5 * (gnss.times[step:] + gnss.times[:-step])
-    yaw_true = np.array(
-        [
-            math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-            for w, x, y, z in q_true
-        ]
-    )
+    yaw_true = np.array([euler_from_quat_ned(q)[2] for q in q_true])
     yaw_at = np.unwrap(yaw_true)
     course_err = np.angle(np.exp(1j * (course - np.interp(mid, TRUTH[0], yaw_at))))
     course_rms = rms(course_err[mid >= 30.0])
@@ -317,7 +245,7 @@ def test_static_alignment_levels_on_gravity_and_takes_the_gyro_bias():
     )
     gnss = GnssFixes(np.arange(0.0, 2.0, 0.05), np.tile([10.0, -5.0, -1.0], (40, 1)))
     start = align_static(imu, gnss, yaw_rad=yaw)
-    tilt, heading = attitude_errors(start.q_ned_frd[None], q[None])
+    tilt, heading = tilt_heading_errors(start.q_ned_frd[None], q[None])
     assert (
         tilt[0] < math.radians(0.05) and heading[0] < 1e-4
     )  # heading is given, not estimated
@@ -434,8 +362,8 @@ def test_the_magnetometer_holds_the_heading_on_the_straight_legs():
         without = run_ins_gnss(imu, gnss, rough_start(seed), config())
         with_mag = ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, magnetometer(seed))
         result = run_ins_gnss(with_mag, gnss, rough_start(seed), config().model_copy(update={"mag_sigma_gauss": MAG_SIGMA}))
-        before = rms(attitude_errors(without.q_ned_frd, q_true)[1][legs])
-        after = rms(attitude_errors(result.q_ned_frd, q_true)[1][legs])
+        before = rms(tilt_heading_errors(without.q_ned_frd, q_true)[1][legs])
+        after = rms(tilt_heading_errors(result.q_ned_frd, q_true)[1][legs])
         assert after < 0.5 * before and after < 0.010, (
             f"seed {seed}: heading RMS on the legs {1e3 * after:.1f} mrad with the magnetometer, "
             f"{1e3 * before:.1f} mrad without (want < 0.5× and < 10 mrad)"
@@ -459,7 +387,7 @@ def test_the_heading_fusion_ignores_an_error_in_the_fields_vertical_part():
         f"refused: heading {out['heading'].mag_rejected}, vector {out['vector'].mag_rejected}"
     )
     legs = (np.abs(TRUTH[4][:, 2]) < 1e-9) & (TRUTH[0] >= 10.0)
-    heading = rms(attitude_errors(out["heading"].q_ned_frd, TRUTH[3])[1][legs])
+    heading = rms(tilt_heading_errors(out["heading"].q_ned_frd, TRUTH[3])[1][legs])
     assert heading < 0.010, f"heading RMS on the legs {1e3 * heading:.1f} mrad with a 0.02 gauss vertical field error"
 
 

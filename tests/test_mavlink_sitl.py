@@ -59,6 +59,7 @@ def fly():
     started = []
 
     def start(bridge_config: BridgeConfig | None = None, **fields):
+        fields.setdefault("raw_sensors", False)  # the bridge needs no IMU/GNSS streams here; less UDP traffic
         port = free_udp_port()
         bridge = MavlinkBridge(f"udpin:127.0.0.1:{port}", target_system=SYSID, config=bridge_config)
         events = EventLog()

@@ -1,7 +1,5 @@
 """registration.api: every method through one `register`, in world coordinates, UTM-sized or not."""
 
-import importlib.util
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -20,17 +18,9 @@ from registration.api import (
 from registration.metrics import transform_errors
 
 UTM_SHIFT = np.array([500_000.0, 6_480_000.0, 100.0])
-HAS_IPDA = importlib.util.find_spec("registration.ipda") is not None
 # NDT's default voxel (Table 3's Δr = 1 m) needs 6 target points per 1 m cell; this target has ~4 per m² of surface.
 EASY_CONFIG = {"ndt": {"voxel_size": 2.0}}
-
-
-def _method_param(method: str):
-    reason = "registration.ipda is not written yet"
-    return pytest.param(method, marks=pytest.mark.skipif(method == "ipda" and not HAS_IPDA, reason=reason))
-
-
-ALL_METHODS = [_method_param(m) for m in METHODS]
+ALL_METHODS = list(METHODS)
 
 
 def _surface_samples(rng: np.random.Generator, points_per_m2: float) -> np.ndarray:

@@ -18,11 +18,11 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink is imported
 
 import numpy as np
 import pytest
+from mavlink_peers import free_udp_port, stop_group, wait_until
 from pymavlink import mavutil
 
 from agents.sitl import ErrorModel, SimulatedVehicle, SitlConfig, SitlError
 from agents.sitl.vehicle import MissionItem
-from mavlink_peers import free_udp_port, stop_group
 
 HOME = (58.5, 15.0, 100.0)
 GCS_SYSID, GCS_COMPID = 255, 190
@@ -361,13 +361,18 @@ def test_raw_sensors_stream_at_their_rates_in_simulated_time(link):
 # --- time ---------------------------------------------------------------------------------------------------
 
 
+PATIENT = (20.0, 0.01)  # wait_until's (timeout_s, step_s): a generous bound, the vehicle thread may be slow under load
+
+
 class FakeClock:
     """A wall clock that only moves when the test says so."""
 
     def __init__(self, start: float = 1000.0) -> None:
         self.now = start
+        self.reads = 0  # how often the vehicle has looked at it
 
     def __call__(self) -> float:
+        self.reads += 1
         return self.now
 
 
@@ -382,7 +387,7 @@ def test_speedup_runs_simulated_time_at_speedup_times_the_wall_clock(link, speed
     for _ in range(8):  # K = 2 s of the fake clock, in quarter seconds
         clock.now += 0.25
         wall += 0.25
-        assert wait_for(lambda w=wall: vehicle.time_s >= w * speedup - 1e-6)
+        assert wait_until(lambda w=wall: vehicle.time_s >= w * speedup - 1e-6, *PATIENT)
         assert vehicle.time_s <= wall * speedup + dt + 1e-6  # caught up, and does not race ahead
         # and the messages carry that simulated time (the telemetry runs at 2 Hz of it)
         if latest_ms < 1000 * (wall * speedup - 0.5):
@@ -392,20 +397,14 @@ def test_speedup_runs_simulated_time_at_speedup_times_the_wall_clock(link, speed
     # A vehicle more than a clock second behind lets simulated time slip instead of racing to catch up.
     before = vehicle.time_s
     clock.now += 30.0
-    assert wait_for(lambda: vehicle.time_s > before)
+    assert wait_until(lambda: vehicle.time_s > before, *PATIENT)
+    # The loop reads the clock once after its step (where it lets time slip) and again while it waits: two more
+    # reads mean the slip is taken, so the next quarter second is not swallowed by it.
+    seen = clock.reads
+    assert wait_until(lambda: clock.reads >= seen + 2, *PATIENT)
     clock.now += 0.25
-    assert wait_for(lambda: vehicle.time_s >= before + 0.25 * speedup)
+    assert wait_until(lambda: vehicle.time_s >= before + 0.25 * speedup, *PATIENT)
     assert vehicle.time_s < before + 0.25 * speedup + 3 * dt + 1e-6  # the 30 s jump was not replayed
-
-
-def wait_for(condition, timeout_s: float = 20.0) -> bool:
-    """Poll `condition` until it holds; a generous bound, as the vehicle thread may be slow under load."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
 
 
 # --- config and the CLI ---------------------------------------------------------------------------------------
@@ -528,7 +527,7 @@ def test_the_truth_trajectory_samples_back_to_ned(link):
     assert np.all(np.abs(positions[:, :2]) < 0.05)
     np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-9)
     # NED/FRD attitudes: level while climbing (gravity's axis is the body's z), as in the simulator's own state
-    body_z_in_ned = np.stack([2 * (quats[:, 1] * quats[:, 3] + quats[:, 0] * quats[:, 2]),
-                              2 * (quats[:, 2] * quats[:, 3] - quats[:, 0] * quats[:, 1]),
-                              1 - 2 * (quats[:, 1] ** 2 + quats[:, 2] ** 2)], axis=1)  # fmt: skip
+    from mapping.pose import quat_rotate
+
+    body_z_in_ned = quat_rotate(quats, np.array([0.0, 0.0, 1.0]))
     assert np.all(body_z_in_ned[:, 2] > 0.99)

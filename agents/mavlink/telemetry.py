@@ -41,6 +41,7 @@ from typing import Literal
 
 import numpy as np
 
+from agents.platforms import quat_from_euler_ned
 from mapping.geo import geodetic2enu
 from mapping.pose import (
     Pose,
@@ -88,17 +89,6 @@ class PoseSample:
 
 # ---------------------------------------------------------------------------
 # Conversions (vectorised over leading axes)
-
-
-def quat_from_euler_ned_frd(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """NED-from-FRD quaternions (w, x, y, z) of Z-Y-X Euler angles (yaw, then pitch, then roll), radians."""
-    cr, sr = np.cos(np.asarray(roll) / 2), np.sin(np.asarray(roll) / 2)
-    cp, sp = np.cos(np.asarray(pitch) / 2), np.sin(np.asarray(pitch) / 2)
-    cy, sy = np.cos(np.asarray(yaw) / 2), np.sin(np.asarray(yaw) / 2)
-    return np.stack(
-        [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy],
-        axis=-1,
-    )
 
 
 def enu_about(home: Home, lat_deg, lon_deg, alt_amsl_m) -> np.ndarray:
@@ -157,7 +147,7 @@ class PoseTracker:
             self._q_ned_frd = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
             self._attitude_source = "quaternion"
         elif kind == "ATTITUDE" and self._attitude_source != "quaternion":
-            self._q_ned_frd = quat_from_euler_ned_frd(msg.roll, msg.pitch, msg.yaw)
+            self._q_ned_frd = quat_from_euler_ned(msg.roll, msg.pitch, msg.yaw)
             self._attitude_source = "euler"
         elif kind == "GLOBAL_POSITION_INT":
             sample = self._estimate(msg)
@@ -179,7 +169,7 @@ class PoseTracker:
         if q is None or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
             # No attitude stream: the heading (cdeg from north, UINT16_MAX if unknown) gives yaw only.
             yaw = math.radians(msg.hdg / 100.0) if msg.hdg != 65535 else 0.0
-            q, source = quat_from_euler_ned_frd(0.0, 0.0, yaw), ("heading" if msg.hdg != 65535 else "none")
+            q, source = quat_from_euler_ned(0.0, 0.0, yaw), ("heading" if msg.hdg != 65535 else "none")
         return PoseSample(
             time_s=msg.time_boot_ms / 1000.0,
             received_s=time.monotonic(),

@@ -33,8 +33,8 @@ the other lies wholly outside, and OS takes the same rank fraction k/N of the
 cells present; the offset is not adapted, so the false-alarm rate rises
 slightly within (guard + training) cells of a clipped edge.
 
-Everything is vectorised: CA, CASO and CAGO are box sums from cumulative sums
-(an integral image in 2-D); OS gathers the training cells with
+Everything is vectorised: CA, CASO and CAGO are box sums (by doubling in 1-D,
+from an integral image in 2-D); OS gathers the training cells with
 ``sliding_window_view`` and partitions them. No Python loop runs over cells.
 """
 
@@ -228,11 +228,7 @@ def _box_sums(values: np.ndarray, width: int, axis: int = -1) -> np.ndarray:
 def _window_counts_1d(n: int, g: int, t: int, edge: str) -> tuple[np.ndarray, np.ndarray]:
     """Training cells inside the line, lagging and leading, per cell (all 2·t of them when wrapped); read-only."""
     pad = g + t
-    inside = np.ones(n + 2 * pad)
-    if edge != "wrap":
-        inside[:pad] = 0.0
-        inside[pad + n :] = 0.0
-    box = _box_sums(inside, t)
+    box = _box_sums(_inside(n, pad, edge), t)
     lag, lead = box[:n].copy(), box[pad + g + 1 : pad + g + 1 + n].copy()
     lag.setflags(write=False)
     lead.setflags(write=False)
@@ -241,7 +237,7 @@ def _window_counts_1d(n: int, g: int, t: int, edge: str) -> tuple[np.ndarray, np
 
 def _os_noise_1d(x: np.ndarray, g: int, t: int, edge: str, rank: int) -> np.ndarray:
     pad = g + t
-    values, _ = _padded(x, ((pad, pad),), (edge,), fill=np.nan)
+    values = _padded(x, ((pad, pad),), (edge,), fill=np.nan)
     windows = sliding_window_view(values, 2 * pad + 1, axis=-1)
     keep = np.r_[0:t, t + 2 * g + 1 : 2 * pad + 1]
     return _ordered_statistic(windows[..., keep], rank, 2 * t)
@@ -293,7 +289,7 @@ def cfar_2d(
 
 def _cell_average_noise_2d(x: np.ndarray, g: tuple[int, int], t: tuple[int, int], edges, kind: str) -> np.ndarray:
     p0, p1 = g[0] + t[0], g[1] + t[1]
-    values, _ = _padded(x, ((p0, p0), (p1, p1)), edges)
+    values = _padded(x, ((p0, p0), (p1, p1)), edges)
     sv = _integral_image(values)
     n0, n1 = x.shape
     # cells per axis that lie inside the map (all of them on a wrapped axis): counts are separable
@@ -333,16 +329,21 @@ def _cell_average_noise_2d(x: np.ndarray, g: tuple[int, int], t: tuple[int, int]
 
 def _axis_counts(n: int, pad: int, edge: str) -> np.ndarray:
     """Cumulative count (leading zero) of in-map cells along one padded axis."""
+    return np.concatenate([[0.0], np.cumsum(_inside(n, pad, edge))])
+
+
+def _inside(n: int, pad: int, edge: str) -> np.ndarray:
+    """1 for the cells of an axis of n cells padded by `pad` on each side that lie in the map, else 0."""
     inside = np.ones(n + 2 * pad)
     if edge != "wrap":
         inside[:pad] = 0.0
         inside[pad + n :] = 0.0
-    return np.concatenate([[0.0], np.cumsum(inside)])
+    return inside
 
 
 def _os_noise_2d(x: np.ndarray, g: tuple[int, int], t: tuple[int, int], edges, rank: int) -> np.ndarray:
     p0, p1 = g[0] + t[0], g[1] + t[1]
-    values, _ = _padded(x, ((p0, p0), (p1, p1)), edges, fill=np.nan)
+    values = _padded(x, ((p0, p0), (p1, p1)), edges, fill=np.nan)
     windows = sliding_window_view(values, (2 * p0 + 1, 2 * p1 + 1))
     ring = np.ones((2 * p0 + 1, 2 * p1 + 1), dtype=bool)
     ring[t[0] : t[0] + 2 * g[0] + 1, t[1] : t[1] + 2 * g[1] + 1] = False
@@ -387,26 +388,17 @@ def _ordered_statistic(cells: np.ndarray, rank: int, full: int) -> np.ndarray:
     return np.take_along_axis(ordered, k[..., None], axis=-1)[..., 0]
 
 
-def _padded(x: np.ndarray, pads, edges, fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Pad the trailing axes: wrap copies the other end; clip fills with `fill` and counts zero there.
-
-    The counts cover the trailing axes only; they broadcast against the values.
-    """
+def _padded(x: np.ndarray, pads, edges, fill: float = 0.0) -> np.ndarray:
+    """Pad the trailing axes, in float64: wrap copies the other end; clip fills with `fill`."""
     values = x.astype(np.float64, copy=False)
-    counts = np.ones(x.shape[-len(pads):], dtype=np.float64)
     for i, (pad, edge) in enumerate(zip(pads, edges)):
-        ax = x.ndim - len(pads) + i
         width = [(0, 0)] * values.ndim
-        width[ax] = pad
-        cwidth = [(0, 0)] * counts.ndim
-        cwidth[i] = pad
+        width[x.ndim - len(pads) + i] = pad
         if edge == "wrap":
             values = np.pad(values, width, mode="wrap")
-            counts = np.pad(counts, cwidth, mode="wrap")
         else:
             values = np.pad(values, width, mode="constant", constant_values=fill)
-            counts = np.pad(counts, cwidth, mode="constant", constant_values=0.0)
-    return values, counts
+    return values
 
 
 def _integral_image(a: np.ndarray) -> np.ndarray:

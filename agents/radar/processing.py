@@ -178,15 +178,6 @@ def _range_bins_kept(default: int, available: int, asked: int | None) -> int:
     return keep
 
 
-@lru_cache(maxsize=4)
-def _neighbour_offsets(range_dim: bool, doppler_dim: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(Doppler, range) offsets of the cells a peak competes with; the cell itself is left out."""
-    d_offsets = (-1, 0, 1) if doppler_dim else (0,)
-    r_offsets = (-1, 0, 1) if range_dim else (0,)
-    pairs = np.array([(dd, dr) for dd in d_offsets for dr in r_offsets if (dd, dr) != (0, 0)], dtype=np.int64)
-    return pairs[:, 0], pairs[:, 1]
-
-
 def _fft_in_place(a: np.ndarray, axis: int) -> np.ndarray:
     """scipy's pocketfft on complex64 with overwrite_x: in place, complex64 out, one thread (the one-core goal)."""
     return scipy.fft.fft(a, axis=axis, overwrite_x=True, workers=1)

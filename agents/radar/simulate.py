@@ -125,8 +125,7 @@ class Multipath(BaseModel):
         for t in targets:  # a handful of targets per scene: building the list is not the signal chain
             p = t.position
             mirrored = p - 2.0 * (p @ n + self.height_m) * n
-            ghost = Target.at(mirrored, velocity_mps=t.velocity_mps, rcs=t.rcs * self.reflection)
-            out.append(ghost.model_copy(update={"azimuth_rad": float(np.clip(ghost.azimuth_rad, -np.pi / 2, np.pi / 2))}))
+            out.append(Target.at(mirrored, velocity_mps=t.velocity_mps, rcs=t.rcs * self.reflection))
         return out
 
 

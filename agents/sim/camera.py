@@ -122,7 +122,7 @@ class PhotogrammetryCamera:
     def capture(self, world: World, trajectory: Trajectory, t0: float, t1: float,
                 rng: np.random.Generator | int | None = None) -> SensorReturns:
         c = self.config
-        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        rng = np.random.default_rng(rng)  # a Generator is returned as it is
         exposures = self.exposure_times(trajectory, t0, t1)
         _, centres = trajectory.at(exposures)
         baselines = self._baselines(centres)

@@ -123,7 +123,7 @@ class LineScanLidar:
     def capture(self, world: World, trajectory: Trajectory, t0: float, t1: float,
                 rng: np.random.Generator | int | None = None) -> SensorReturns:
         c = self.config
-        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        rng = np.random.default_rng(rng)  # a Generator is returned as it is
         times, theta, sweep = self.beam_times(t0, t1)
         inside = (times >= trajectory.start) & (times <= trajectory.end)
         if not inside.any():

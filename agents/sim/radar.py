@@ -109,7 +109,7 @@ class FmcwRadar:
 
     def capture(self, world: World, trajectory: Trajectory, t0: float, t1: float,
                 rng: np.random.Generator | int | None = None) -> SensorReturns:
-        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        rng = np.random.default_rng(rng)  # a Generator is returned as it is
         times = self.frame_times(trajectory, t0, t1)
         if len(times) == 0:
             raise RadarSensorError(f"no frame of [{t0}, {t1}) falls on the trajectory [{trajectory.start}, {trajectory.end}]")

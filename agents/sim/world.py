@@ -42,7 +42,7 @@ import pyproj
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from mapping.pose import Pose, matrix_to_quat
-from mapping.sim.site import BARN, CAR, GROUND, HOUSE, TREE, Site
+from mapping.sim.site import BARN, CAR, GROUND, HOUSE, TREE, Site, _merge, _place
 from mapping.sim.site import KIND_NAMES as SITE_KIND_NAMES
 
 LAMPPOST = 5
@@ -128,15 +128,8 @@ class Lamppost:
         lamp = o3d.geometry.TriangleMesh.create_box(0.6, 0.3, 0.15)
         parts.append((np.asarray(lamp.vertices) + [self.arm_m - 0.4, -0.15, base_z + self.height_m - 0.22],
                       np.asarray(lamp.triangles)))
-        vertices, triangles, offset = [], [], 0
-        for v, t in parts:
-            vertices.append(v)
-            triangles.append(t + offset)
-            offset += len(v)
-        v = np.vstack(vertices)
-        c, s = np.cos(self.heading_rad), np.sin(self.heading_rad)
-        xy = np.column_stack([self.centre[0] + c * v[:, 0] - s * v[:, 1], self.centre[1] + s * v[:, 0] + c * v[:, 1]])
-        return np.column_stack([xy, v[:, 2]]), np.vstack(triangles)
+        vertices, triangles = _merge(parts)
+        return _place(vertices, self.centre, self.heading_rad), triangles
 
 
 @dataclass(frozen=True)

@@ -32,9 +32,17 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from mapping.pose import quat_conjugate, quat_from_rotvec, quat_multiply, quat_rotate, quat_to_rotvec
-
-GRAVITY = 9.80665  # m/s², as in agents.platforms
+from agents.platforms import GRAVITY, quat_from_euler_ned
+from mapping.pose import (
+    enu2ned,
+    quat_conjugate,
+    quat_enu_flu_to_ned_frd,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_normalize,
+    quat_rotate,
+    quat_to_rotvec,
+)
 
 Vec3 = tuple[float, float, float]
 _MODEL = ConfigDict(extra="forbid", frozen=True)
@@ -100,8 +108,6 @@ class ErrorModel(BaseModel):
 
 
 def _bias_quat(model: ErrorModel) -> np.ndarray:
-    from agents.platforms import quat_from_euler_ned
-
     return quat_from_euler_ned(*model.attitude_bias_rad)
 
 
@@ -166,9 +172,7 @@ def estimated_pose(
     rng = state.rng
     position = p2 + np.asarray(model.gnss_bias_m) + state.walk_at(times) + rng.normal(0.0, model.position_noise_m, p2.shape)
     noise = quat_from_rotvec(rng.normal(0.0, model.attitude_noise_rad, (len(q2), 3)))
-    quat = quat_multiply(quat_multiply(q2, np.broadcast_to(_bias_quat(model), q2.shape)), noise)
-    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
-    quat = np.where(quat[:, :1] < 0, -quat, quat)
+    quat = quat_normalize(quat_multiply(quat_multiply(q2, np.broadcast_to(_bias_quat(model), q2.shape)), noise))
     return (position[0], quat[0]) if single else (position, quat)
 
 
@@ -261,8 +265,6 @@ def imu_measurements(
 def sample_truth_ned(trajectory, rate_hz: float, t0: float | None = None, t1: float | None = None):
     """Sample a local ENU world-from-body (FLU) `mapping.pose.Trajectory` at `rate_hz` as NED/FRD:
     (times (N,), positions NED (N, 3), q NED-from-FRD (N, 4)), on the grid k / rate_hz within [t0, t1]."""
-    from mapping.pose import enu2ned, quat_enu_flu_to_ned_frd
-
     t0 = trajectory.start if t0 is None else float(t0)
     t1 = trajectory.end if t1 is None else float(t1)
     step = 1.0 / float(rate_hz)

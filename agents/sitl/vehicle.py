@@ -82,7 +82,16 @@ from agents.sitl.errors import (
     estimated_pose,
     gnss_fix,
 )
-from mapping.pose import quat_conjugate, quat_multiply, quat_rotate, quat_to_rotvec
+from mapping.geo import enu2geodetic, geodetic2enu
+from mapping.pose import (
+    Trajectory,
+    ned2enu,
+    quat_conjugate,
+    quat_multiply,
+    quat_ned_frd_to_enu_flu,
+    quat_rotate,
+    quat_to_rotvec,
+)
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
 
@@ -103,6 +112,7 @@ MSG = {
     "SIM_STATE": 108, "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "HOME_POSITION": 242,
     "EXTENDED_SYS_STATE": 245,
 }  # fmt: skip
+_ESTIMATE_MSGS = (MSG["GLOBAL_POSITION_INT"], MSG["LOCAL_POSITION_NED"], MSG["ATTITUDE_QUATERNION"], MSG["ATTITUDE"])
 _PLATFORM_MAV_TYPE = {"rotary": 4, "fixed_wing": 1, "multicopter": 2}  # HELICOPTER, FIXED_WING, QUADROTOR
 _SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000  # gyro acc mag baro gps angular attitude motors AHRS
 _SENSOR_BATTERY = 0x2000000
@@ -357,8 +367,6 @@ class SimulatedVehicle:
     def truth(self):
         """The true trajectory so far: `mapping.pose.Trajectory`, local ENU (about home) world-from-body (FLU),
         at every physics step, times in simulated seconds since boot."""
-        from mapping.pose import Trajectory, ned2enu, quat_ned_frd_to_enu_flu
-
         times, p, q = self._truth_arrays()
         return Trajectory(times, quat_ned_frd_to_enu_flu(q), ned2enu(p))
 
@@ -642,14 +650,14 @@ class SimulatedVehicle:
             return target, None
         target = self._rtl_target(s)
         if s.landed or self._fixed_wing:
-            self._advance_item(s, reached_sent=True)
+            self._advance_item(s)
         return target, None
 
     def _item_reached(self, s: VehicleState) -> None:
         self._send_item_reached(self._mission[self._current].seq)
-        self._advance_item(s, reached_sent=True)
+        self._advance_item(s)
 
-    def _advance_item(self, s: VehicleState, reached_sent: bool = True) -> None:
+    def _advance_item(self, s: VehicleState) -> None:
         item = self._mission[self._current]
         self._item_phase = 0
         if self._current + 1 >= len(self._mission):
@@ -1033,7 +1041,7 @@ class SimulatedVehicle:
                 return value
         raise KeyError(key)
 
-    def _send_param(self, index: int, peer=None) -> None:
+    def _send_param(self, index: int) -> None:
         name = list(self._params)[index]
         _key, scale, value = self._params[name]
         self._conn.mav.param_value_send(name.encode(), float(value * scale), 9, len(self._params), index)  # REAL32
@@ -1043,7 +1051,7 @@ class SimulatedVehicle:
             self._send_param(index)
 
     def _on_param_request_read(self, msg) -> None:
-        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode().rstrip("\x00")
+        name = _param_name(msg)
         names = list(self._params)
         if msg.param_index >= 0 and msg.param_index < len(names):
             self._send_param(msg.param_index)
@@ -1051,7 +1059,7 @@ class SimulatedVehicle:
             self._send_param(names.index(name))  # an unknown name gets no answer, as on PX4
 
     def _on_param_set(self, msg) -> None:
-        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode().rstrip("\x00")
+        name = _param_name(msg)
         if name not in self._params or not math.isfinite(msg.param_value) or msg.param_value <= 0:
             return
         key, scale, _ = self._params[name]
@@ -1102,7 +1110,7 @@ class SimulatedVehicle:
             due.append(MSG["HEARTBEAT"])  # at least 1 Hz of wall time, whatever the speed-up
         estimate = None
         for msgid in due:
-            if msgid in (MSG["GLOBAL_POSITION_INT"], MSG["LOCAL_POSITION_NED"], MSG["ATTITUDE_QUATERNION"], MSG["ATTITUDE"]):
+            if msgid in _ESTIMATE_MSGS:
                 if estimate is None:
                     estimate = self._estimate()
                 self._send_estimate(msgid, *estimate)
@@ -1110,7 +1118,7 @@ class SimulatedVehicle:
                 self._SENDERS[msgid](self)
 
     def _send_requested(self, msgid: int) -> None:
-        if msgid in (MSG["GLOBAL_POSITION_INT"], MSG["LOCAL_POSITION_NED"], MSG["ATTITUDE_QUATERNION"], MSG["ATTITUDE"]):
+        if msgid in _ESTIMATE_MSGS:
             self._send_estimate(msgid, *self._estimate())
         else:
             self._SENDERS[msgid](self)
@@ -1259,20 +1267,16 @@ class SimulatedVehicle:
         MSG["HOME_POSITION"]: _send_home, MSG["AUTOPILOT_VERSION"]: _send_autopilot_version,
         MSG["SIM_STATE"]: _send_sim_state, MSG["HIGHRES_IMU"]: _send_highres_imu, MSG["GPS_RAW_INT"]: _send_gps_raw,
     }  # fmt: skip
-    _REQUESTABLE = set(_SENDERS) | {MSG["GLOBAL_POSITION_INT"], MSG["LOCAL_POSITION_NED"], MSG["ATTITUDE_QUATERNION"], MSG["ATTITUDE"]}
+    _REQUESTABLE = set(_SENDERS) | set(_ESTIMATE_MSGS)
 
     # --- frames ------------------------------------------------------------------------------------------
 
     def _ned_to_lla(self, ned: np.ndarray):
-        from mapping.geo import enu2geodetic
-
         ned = np.asarray(ned, dtype=np.float64)
         lon, lat, h = enu2geodetic(ned[..., 1], ned[..., 0], -ned[..., 2], self.config.home_lon, self.config.home_lat, self.config.home_alt_m)
         return lat, lon, h
 
     def _lla_to_ned(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
-        from mapping.geo import geodetic2enu
-
         e, n, u = geodetic2enu(lon, lat, alt, self.config.home_lon, self.config.home_lat, self.config.home_alt_m)
         return float(n), float(e), -float(u)
 
@@ -1282,6 +1286,12 @@ class SimulatedVehicle:
             p = np.array(self._truth_p)
             q = np.array(self._truth_q)
         return times, p, q
+
+
+def _param_name(msg) -> str:
+    """PARAM_REQUEST_READ / PARAM_SET's param_id as text (pymavlink gives str or bytes, NUL-padded)."""
+    name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+    return name.rstrip("\x00")
 
 
 # Earth's magnetic field over southern Sweden, NED, gauss (WMM, roughly): what the magnetometer reads.
