@@ -22,6 +22,7 @@ radar_app = typer.Typer(
 CFAR_CHOICES = ("ca", "caso", "cago", "os")
 LAYOUT_CHOICES = ("four_lane", "two_lane")
 IQ_CHOICES = ("iq", "qi")
+DOPPLER_WINDOW_CHOICES = ("hann", "hamming", "blackman", "rect")
 
 
 def _fail(message: str) -> None:
@@ -141,6 +142,10 @@ def raw(
     cfar: Optional[str] = typer.Option(None, "--cfar", help="CFAR: ca, caso, cago or os (default: the cfg's cfarCfg)."),
     mobf: Optional[bool] = typer.Option(None, "--mobf/--no-mobf", help="Multi-object beamforming (default: the cfg's)."),
     azel: bool = typer.Option(False, "--azel", help="2-D azimuth-elevation FFT map with CFAR: several points per cell."),
+    doppler_window: str = typer.Option(
+        "hann", "--doppler-window",
+        help="Doppler FFT window: hann, hamming, blackman or rect (rect's sidelobes pass a range-only CFAR as ghosts).",
+    ),
     layout: str = typer.Option("four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."),
     iq_order: str = typer.Option("iq", "--iq-order", help="iq, or qi for a capture with I and Q swapped."),
 ) -> None:
@@ -150,6 +155,7 @@ def raw(
     """
     if cfar is not None:
         _choice(cfar, CFAR_CHOICES, "--cfar")
+    doppler_window = _choice(doppler_window, DOPPLER_WINDOW_CHOICES, "--doppler-window")
     layout = _choice(layout, LAYOUT_CHOICES, "--layout")
     iq_order = _choice(iq_order, IQ_CHOICES, "--iq-order")
     _check_cloud_out(out)
@@ -161,7 +167,7 @@ def raw(
     from agents.radar.dca1000 import DCA1000Error, read_dca1000
     from agents.radar.detections import RadarDetections
 
-    overrides = {"cfar_kind": cfar, "mobf": mobf, "azel": azel or None}
+    overrides = {"cfar_kind": cfar, "mobf": mobf, "azel": azel or None, "doppler_window": doppler_window}
     try:
         chain = RawChainConfig.from_radar_config(config, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as exc:
@@ -182,7 +188,8 @@ def raw(
     console.print(f"{capture.name}: {len(frames)} frames, {len(detections)} points; "
                   f"{_points_summary([len(p) for p in parts])}")
     console.print(f"chain: {chain.cfar_kind} CFAR ({chain.cfar_dimensions}) at {chain.offset_db:g} dB, "
-                  f"peak grouping {'on' if chain.peak_grouping else 'off'}, MOBF {'on' if chain.mobf else 'off'}, "
+                  f"Doppler window {chain.doppler_window}, peak grouping {'on' if chain.peak_grouping else 'off'}, "
+                  f"MOBF {'on' if chain.mobf else 'off'}, "
                   f"angles {'az-el map' if chain.azel else 'azimuth FFT + elevation phase'}")
     _write_cloud(detections, out)
     console.print(f"wrote {out}")

@@ -218,6 +218,18 @@ def test_raw_runs_each_cfar_with_mobf_and_the_azimuth_elevation_map(files, captu
         assert len(read_cloud(files / f"{cfar}.xyz")) >= 3 * len(TARGETS) // 2
 
 
+def test_raw_defaults_to_a_hann_doppler_window_and_takes_another(files, capture):
+    result = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", files / "hann.xyz")
+    assert result.exit_code == 0 and "Doppler window hann" in result.stdout, result.output
+    result = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", files / "rect.xyz",
+                   "--doppler-window", "rect")
+    assert result.exit_code == 0 and "Doppler window rect" in result.stdout, result.output
+    out = files / "cloud.xyz"
+    bad = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", out, "--doppler-window", "kaiser")
+    assert_fails_in_one_line(bad, "--doppler-window", "kaiser")
+    assert not out.exists()
+
+
 def test_raw_of_a_capture_whose_size_does_not_match_the_cfg_fails_and_writes_nothing(files, capture):
     cut = files / "cut.bin"
     cut.write_bytes(capture.read_bytes()[:-1000])

@@ -78,7 +78,7 @@ def test_at_least_95_percent_of_targets_are_detected_at_15_db_snr():
     """
     rng = np.random.default_rng(15)
     chain = CH.RawChainConfig(offset_db=10.0)
-    per_sample = 15.0 - integration_gain_db(SMALL)
+    per_sample = 15.0 - integration_gain_db(SMALL, chain.window, chain.doppler_window)
     hits = total = spurious = 0
     for _ in range(40):
         scene = _random_scene(rng, SMALL)
@@ -95,7 +95,7 @@ def test_at_least_95_percent_of_targets_are_detected_at_15_db_snr():
 
 
 def test_noise_alone_through_simulator_and_ffts_gives_the_design_false_alarm_rate():
-    # one Tx, one Rx and a rectangular window: every range-Doppler cell is exponential noise power,
+    # one Tx, one Rx and rectangular windows: every range-Doppler cell is independent exponential noise power,
     # so the CA factor for the 2-D ring holds exactly; 4 frames × 64 × 512 cells ≈ 1.3·10⁵ cells
     radar = RadarConfig(
         profile=ProfileCfg(num_adc_samples=512, ramp_end_time_us=120.0),
@@ -106,7 +106,8 @@ def test_noise_alone_through_simulator_and_ffts_gives_the_design_false_alarm_rat
     guard, training, pfa = (1, 2), (3, 6), 1e-3
     ring = (2 * 4 + 1) * (2 * 8 + 1) - 3 * 5
     chain = CH.RawChainConfig(
-        window="rect", guard=guard, training=training, offset_db=C.factor_to_offset_db(C.ca_threshold_factor(ring, pfa)),
+        window="rect", doppler_window="rect", guard=guard, training=training,
+        offset_db=C.factor_to_offset_db(C.ca_threshold_factor(ring, pfa)),
         range_cyclic=True,
     )
     rng = np.random.default_rng(99)
@@ -186,11 +187,13 @@ def test_a_moving_target_has_the_right_velocity_sign_and_magnitude_within_one_do
 
 def test_elevation_from_the_phase_has_the_sign_of_tis_code_not_the_papers():
     target = Target(range_m=2.0, azimuth_rad=0.25, elevation_rad=0.2)
-    det = CH.process_frame(simulate_frame(SMALL, [target], None), SMALL)
-    assert det.xyz[0] == pytest.approx(target.position, abs=0.05)
+    frame = simulate_frame(SMALL, [target], snr_db=10.0, rng=1)
+    det = CH.process_frame(frame, SMALL)
+    assert len(det) == 1 and det.xyz[0] == pytest.approx(target.position, abs=0.05)
     # the same P1, P2 with the paper's exp(−2j·w_x) misses the elevation by 4·w_x/π in u
-    products = CH.run_frame(simulate_frame(SMALL, [target], None), SMALL)
-    vectors = CH.channel_vectors(products.doppler_cube, products.doppler_rows, products.range_bins, SMALL, CH.RawChainConfig())
+    products = CH.run_frame(frame, SMALL)
+    vectors = CH.channel_vectors(products.doppler_cube, products.doppler_rows, products.range_bins, products.doppler,
+                                 SMALL, CH.RawChainConfig())
     array = SMALL.virtual_array
     spectrum = A.azimuth_spectrum(vectors, array, 64)
     k = int(np.argmax(np.abs(spectrum[0])))
@@ -203,12 +206,91 @@ def test_elevation_from_the_phase_has_the_sign_of_tis_code_not_the_papers():
     assert abs(paper - np.sin(0.2)) > 0.3
 
 
+# Doppler offsets between bins, in bins: the whole bin is wrong by up to half a bin, which the TDM correction turns
+# into up to 2π·0.5·2/(32·3) rad of motion phase on the elevated slot, about a degree of elevation on SMALL.
+BETWEEN_BINS = (-7.5, -6.75, -3.25, 2.25, 2.5, 5.5, 5.75, 9.4)
+
+
+def test_interpolated_doppler_rows_meet_the_vertex_of_a_log_parabola():
+    rows = np.arange(8)
+    true = 3.3
+    power = np.exp(-((rows - true) ** 2))[:, None]  # a Gaussian lobe: its log is a parabola, vertex at 3.3
+    got = P.interpolated_doppler_rows(power, np.array([3, 4]), np.array([0, 0]))
+    np.testing.assert_allclose(got, [true, true], atol=1e-9)  # from the peak and from the cell beside it
+    log_map = np.log2(power)
+    np.testing.assert_allclose(P.interpolated_doppler_rows(log_map, np.array([3]), np.array([0]), log_map=True), [true])
+    valley = (1.0 + (rows - 3.0) ** 2)[:, None]  # no peak: the cell keeps its row
+    assert P.interpolated_doppler_rows(valley, np.array([3]), np.array([0]))[0] == 3.0
+
+
+@pytest.mark.parametrize("integration", ["power", "log2"])
+def test_a_target_between_doppler_bins_gets_its_fractional_velocity(integration):
+    chain = CH.RawChainConfig(mobf=False, integration=integration, offset_db=10.0)
+    for k in BETWEEN_BINS:
+        target = Target(range_m=2.0, velocity_mps=k * SMALL.velocity_resolution_mps, azimuth_rad=0.1)
+        det = CH.process_frame(simulate_frame(SMALL, [target], snr_db=10.0, rng=3), SMALL, chain)
+        assert len(det) == 1
+        # Hann's lobe is nearly Gaussian: 0.016 bin at worst from the interpolation, the rest noise
+        assert det.velocity[0] / SMALL.velocity_resolution_mps == pytest.approx(k, abs=0.03)
+
+
+@pytest.mark.parametrize("elevation_deg", [12.0, 0.0])
+def test_the_elevation_of_a_target_between_doppler_bins_is_within_half_a_degree(elevation_deg):
+    """The TDM correction uses the fractional Doppler: with the whole bin a 12° target read 11.1–13.0° here.
+
+    (10.0–13.9° on short_range_3D.cfg's 16 loops, the issue's 10.2°; now 11.8–12.2° there.)
+    """
+    errors = []
+    for k in BETWEEN_BINS:
+        for azimuth in (-0.3, 0.1):
+            target = Target(range_m=2.0, velocity_mps=k * SMALL.velocity_resolution_mps, azimuth_rad=azimuth,
+                            elevation_rad=np.radians(elevation_deg))
+            frame = simulate_frame(SMALL, [target], snr_db=10.0, rng=4)
+            det = CH.process_frame(frame, SMALL, CH.RawChainConfig(mobf=False))
+            assert len(det) == 1
+            errors.append(np.degrees(np.arcsin(det.xyz[0, 2] / np.linalg.norm(det.xyz[0]))) - elevation_deg)
+    assert np.max(np.abs(errors)) < 0.5, np.round(errors, 2)
+
+
+@pytest.mark.parametrize("strong_rcs", [5.0, 20.0, 100.0])
+def test_a_strong_and_a_weak_target_on_one_range_give_exactly_two_points(strong_rcs):
+    """Range-only CFAR (TI's xWR14xx cfarCfg): nothing compares Doppler rows, so Doppler sidelobes must be low.
+
+    The strong target sits half-way between bins, where a rectangular window's sidelobes are highest; the
+    weak one is 14, 26 or 40 dB below it at the same range. Hann's sidelobes (−31 dB, falling fast) stay out.
+    """
+    dv = SMALL.velocity_resolution_mps
+    scene = [Target(range_m=2.5, velocity_mps=2.5 * dv, azimuth_rad=0.2, rcs=strong_rcs),
+             Target(range_m=2.5, velocity_mps=-4.0 * dv, azimuth_rad=-0.3, rcs=1.0)]
+    chain = CH.RawChainConfig(cfar_dimensions="range", cfar_kind="caso")
+    for seed in range(3):
+        det = CH.process_frame(simulate_frame(SMALL, scene, snr_db=0.0, rng=seed), SMALL, chain)
+        assert len(det) == 2, np.round(det.velocity / dv, 2)
+        np.testing.assert_allclose(np.sort(det.velocity) / dv, [-4.0, 2.5], atol=0.05)
+
+
+def test_a_rectangular_doppler_window_lets_a_strong_targets_sidelobes_through_as_ghosts():
+    dv = SMALL.velocity_resolution_mps
+    scene = [Target(range_m=2.5, velocity_mps=2.5 * dv, azimuth_rad=0.2, rcs=5.0),
+             Target(range_m=2.5, velocity_mps=-4.0 * dv, azimuth_rad=-0.3, rcs=1.0)]
+    chain = CH.RawChainConfig(cfar_dimensions="range", cfar_kind="caso", doppler_window="rect")
+    det = CH.process_frame(simulate_frame(SMALL, scene, snr_db=0.0, rng=0), SMALL, chain)
+    ghosts = np.min(np.abs(det.velocity[:, None] / dv - np.array([2.5, -4.0])), axis=1) > 1.0
+    assert ghosts.any() and np.all(np.abs(np.linalg.norm(det.xyz[ghosts], axis=1) - 2.5) < SMALL.range_resolution_m)
+
+
+def test_an_unknown_window_name_is_refused_by_the_chain_config():
+    with pytest.raises(ValueError, match="unknown window 'hanning-ish'"):
+        CH.RawChainConfig(doppler_window="hanning-ish")
+
+
 def test_tdm_phase_correction_keeps_a_fast_target_at_its_azimuth():
     # 6 m/s is 14 Doppler bins: slot 1 (Tx2, the row's right half) lags slot 0 by 0.93 rad of motion phase
     target = Target(range_m=2.0, azimuth_rad=0.0, velocity_mps=6.0)
-    frame = simulate_frame(SMALL, [target], None)
+    frame = simulate_frame(SMALL, [target], snr_db=10.0, rng=1)
     corrected = CH.process_frame(frame, SMALL, CH.RawChainConfig(mobf=False))
     raw = CH.process_frame(frame, SMALL, CH.RawChainConfig(mobf=False, tdm_correction=False))
+    assert len(corrected) == len(raw) == 1
     assert abs(_azimuth(corrected.xyz)[0]) < 0.02  # within half an angle-FFT bin
     assert abs(_azimuth(raw.xyz)[0]) > 0.06
 
@@ -232,7 +314,7 @@ def test_peak_grouping_keeps_one_cell_of_a_target_that_spreads_into_its_neighbou
 
 def test_thesis_axes_are_tis_axes_raised_by_the_radar_height():
     target = Target(range_m=3.0, azimuth_rad=-0.3, elevation_rad=0.15)
-    frame = simulate_frame(SMALL, [target], None)
+    frame = simulate_frame(SMALL, [target], snr_db=10.0, rng=1)
     ti = CH.process_frame(frame, SMALL, CH.RawChainConfig())
     thesis = CH.process_frame(frame, SMALL, CH.RawChainConfig(axes="thesis", height_m=1.2))
     np.testing.assert_allclose(thesis.xyz, ti.xyz + [0.0, 0.0, 1.2], atol=1e-9)

@@ -5,7 +5,7 @@ and of the radar paper's on-chip chain (radar-terrain-mapping §3.2):
 
     virtual cube → range FFT → static clutter removal → Doppler FFT →
     non-coherent integration → CFAR → range gate and peak grouping →
-    TDM phase correction → angles (azimuth FFT, elevation phase, MOBF, or the
+    interpolated Doppler → TDM phase correction → angles (azimuth FFT, elevation phase, MOBF, or the
     2-D az-el map) → Cartesian points.
 
 Each step is one call into `processing`, `cfar` or `angles`; `FramePlan`
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from agents.radar import angles, processing
 from agents.radar.cfar import CFARKind, CFARResult, cfar_1d, cfar_2d
@@ -44,7 +44,9 @@ class RawChainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     window: str = Field("hann", description="range FFT window (scipy.signal.get_window name, or 'rect')")
-    doppler_window: str = Field("rect", description="Doppler FFT window")
+    doppler_window: str = Field(
+        "hann", description="Doppler FFT window; 'rect' leaves −13 dB sidelobes, ghosts to a range-only CFAR"
+    )
     clutter_removal: bool = Field(False, description="subtract the mean over loops (removes static returns)")
     integration: processing.Integration = Field("power", description="'power' Σ|X|² or TI's 'log2' Σ log2|X|")
     cfar_kind: CFARKind = Field("ca", description="ca | caso | cago | os")
@@ -74,6 +76,12 @@ class RawChainConfig(BaseModel):
     azel_relative_threshold: float = Field(0.5, gt=0, le=1, description="az-el peaks must exceed this × the map's peak")
     height_m: float = Field(0.0, description="radar height added to z (thesis §4.2.5's h)")
     axes: angles.AxisConvention = Field("ti", description="'ti' radar paper eqs. 4–6, or 'thesis' §4.2.5 spherical")
+
+    @field_validator("window", "doppler_window")
+    @classmethod
+    def _known_window(cls, name: str) -> str:
+        processing.window(name, 8)  # CubeError, a ValueError, names the window scipy does not know
+        return name
 
     @model_validator(mode="after")
     def _ranges(self) -> RawChainConfig:
@@ -124,6 +132,7 @@ class FrameProducts:
     `range_doppler` its integration (num_doppler, num_range_bins); `cfar` the
     detector's mask, threshold and noise over that map; `doppler_rows` and
     `range_bins` the cells left after the range gate and peak grouping;
+    `doppler` their fractional Doppler rows (`processing.interpolated_doppler_rows`);
     `angles` the directions found for them; `detections` the points.
     """
 
@@ -132,6 +141,7 @@ class FrameProducts:
     cfar: CFARResult
     doppler_rows: np.ndarray
     range_bins: np.ndarray
+    doppler: np.ndarray
     angles: angles.AngleEstimates
     detections: RadarDetections
 
@@ -166,10 +176,11 @@ class FramePlan:
         rd_map = spectra.integrate(doppler_cube, mode=chain.integration)
         cfar = detect(rd_map, chain, radar.num_virtual)
         rows, bins = candidate_cells(cfar, rd_map, chain)
-        vectors = channel_vectors(doppler_cube, rows, bins, radar, chain)
+        doppler = processing.interpolated_doppler_rows(rd_map, rows, bins, log_map=chain.integration == "log2")
+        vectors = channel_vectors(doppler_cube, rows, bins, doppler, radar, chain)
         found = find_angles(vectors, radar, chain)
-        detections = to_detections(found, rows, bins, cfar, rd_map, radar, chain, frame_number)
-        return FrameProducts(doppler_cube, rd_map, cfar, rows, bins, found, detections)
+        detections = to_detections(found, rows, bins, doppler, cfar, rd_map, radar, chain, frame_number)
+        return FrameProducts(doppler_cube, rd_map, cfar, rows, bins, doppler, found, detections)
 
     def process_frame(self, frame: np.ndarray, frame_number: int = 0) -> RadarDetections:
         """One ADC frame → its RadarDetections (new arrays, not the plan's)."""
@@ -256,11 +267,14 @@ def candidate_cells(cfar: CFARResult, rd_map: np.ndarray, chain: RawChainConfig)
     return rows, bins
 
 
-def channel_vectors(doppler_cube: np.ndarray, rows: np.ndarray, bins: np.ndarray, radar: RadarConfig, chain: RawChainConfig) -> np.ndarray:
-    """(n, num_virtual) channel values of each detection, with the TDM motion phase removed."""
+def channel_vectors(
+    doppler_cube: np.ndarray, rows: np.ndarray, bins: np.ndarray, doppler: np.ndarray, radar: RadarConfig,
+    chain: RawChainConfig,
+) -> np.ndarray:
+    """(n, num_virtual) channel values of each detection, without the TDM motion phase of its fractional Doppler."""
     vectors = doppler_cube[rows, :, bins]
     if chain.tdm_correction and radar.num_tx > 1:
-        vectors = vectors * processing.tdm_phase_correction(rows, radar)
+        vectors = vectors * processing.tdm_phase_correction(doppler, radar)
     return vectors
 
 
@@ -283,13 +297,14 @@ def to_detections(
     found: angles.AngleEstimates,
     rows: np.ndarray,
     bins: np.ndarray,
+    doppler: np.ndarray,
     cfar: CFARResult,
     rd_map: np.ndarray,
     radar: RadarConfig,
     chain: RawChainConfig,
     frame_number: int,
 ) -> RadarDetections:
-    """Points in the chosen axes, with radial velocity and the CFAR SNR (cell over its noise estimate, dB)."""
+    """Points in the chosen axes, with the fractional Doppler's radial velocity and the CFAR SNR (cell/noise, dB)."""
     r_src, d_src = bins[found.source], rows[found.source]
     range_m = processing.range_of_bin(r_src, radar)
     xyz = angles.to_cartesian(range_m, found.ux, found.uz, convention=chain.axes, height_m=chain.height_m)
@@ -300,7 +315,7 @@ def to_detections(
         snr = (cell - noise) * processing.log2_map_unit_db(radar.num_virtual)
     return RadarDetections(
         xyz=xyz,
-        velocity=processing.velocity_of_bin(d_src, radar),
+        velocity=processing.velocity_of_bin(doppler[found.source], radar),
         snr_db=snr,
         frame=np.full(len(xyz), frame_number, dtype=np.int64),
     )

@@ -23,6 +23,10 @@ Cube conventions (shared by `simulate`, `dca1000`, `chain` and `angles`):
 - `doppler_fft`: FFT along loops with fftshift → (num_doppler, num_virtual,
   num_range_bins); row num_loops // 2 is zero velocity, row d is velocity
   (d − num_loops//2)·velocity_resolution_mps, positive away from the radar.
+  Window Hann by default: a rectangular window's −13 dB sidelobes, along a
+  Doppler axis that a range-only CFAR never compares, pass as ghost points
+  at a strong target's range with the wrong velocity; Hann's are −31 dB and
+  fall off fast.
 - `integrate`: non-coherent integration over channels → the range-Doppler
   map (num_doppler, num_range_bins) float32: Σ|X|² ("power"), or TI's
   detection matrix Σ log2|X| ("log2").
@@ -30,9 +34,12 @@ Cube conventions (shared by `simulate`, `dca1000`, `chain` and `angles`):
 Time-division MIMO: the chirp of slot s starts s·T_chirp after slot 0, so
 a moving target adds a Doppler phase 2π·f_d·s·T_chirp between the Tx slots
 that looks like an angle. `tdm_phase_correction` removes it for a
-detection's Doppler bin (exact inside the unambiguous velocity interval);
-the chain applies it to the channel vectors of its detections before the
-angle FFTs.
+detection's Doppler, which `interpolated_doppler_rows` estimates to a
+fraction of a bin (the whole bin leaves up to half a bin's phase: about a
+degree of elevation at 32 loops). It is only as good as that estimate, and
+assumes the velocity lies inside the unambiguous interval (a target that
+aliased past ±v_max gets the wrong slot phases). The chain applies it to
+the channel vectors of its detections before the angle FFTs.
 """
 
 from __future__ import annotations
@@ -117,7 +124,7 @@ def remove_static_clutter(spectrum: np.ndarray) -> np.ndarray:
     return spectrum - spectrum.mean(axis=0, keepdims=True)
 
 
-def doppler_fft(spectrum: np.ndarray, *, window_name: str = "rect") -> np.ndarray:
+def doppler_fft(spectrum: np.ndarray, *, window_name: str = "hann") -> np.ndarray:
     """FFT along loops (axis 0), zero velocity at row num_loops // 2 (thesis §4.2.2); a new array.
 
     The fftshift is folded into the window (`shifted_doppler_window`), so
@@ -232,7 +239,7 @@ class SpectrumPlan:
         num_samples: int,
         *,
         window_name: str = "hann",
-        doppler_window_name: str = "rect",
+        doppler_window_name: str = "hann",
         complex_sampling: bool = True,
         num_range_bins: int | None = None,
     ) -> None:
@@ -249,7 +256,9 @@ class SpectrumPlan:
         self._map = np.empty((num_loops, keep), dtype=np.float32)
 
     @classmethod
-    def for_config(cls, config: RadarConfig, *, window_name: str = "hann", doppler_window_name: str = "rect") -> SpectrumPlan:
+    def for_config(
+        cls, config: RadarConfig, *, window_name: str = "hann", doppler_window_name: str = "hann"
+    ) -> SpectrumPlan:
         return cls(config.num_loops, config.num_virtual, config.num_samples, window_name=window_name,
                    doppler_window_name=doppler_window_name, complex_sampling=config.complex_sampling,
                    num_range_bins=config.num_range_bins)
@@ -306,12 +315,44 @@ def velocity_of_bin(doppler_rows: np.ndarray, config: RadarConfig) -> np.ndarray
     return signed * config.velocity_resolution_mps
 
 
+def interpolated_doppler_rows(
+    rd_map: np.ndarray, doppler_rows: np.ndarray, range_bins: np.ndarray, *, log_map: bool = False
+) -> np.ndarray:
+    """Fractional Doppler row of each cell: the vertex of a parabola through the log power there and a row either side.
+
+    Gaussian interpolation (Gasior & Gonzalez 2004, "Improving FFT frequency
+    measurement resolution by parabolic and Gaussian spectrum interpolation"):
+    a tapered window's main lobe is close to a Gaussian, whose logarithm a
+    parabola fits. On a 32-loop tone its worst error is 0.016 bin with Hann,
+    0.007 Blackman and 0.17 rect (a sinc's lobe is no Gaussian), against 0.5
+    for the whole bin; fitting the magnitude itself does worse (0.05 with
+    Hann, 0.23 rect). Every channel of a cell
+    has the same Doppler response, so the channel-integrated map serves.
+    `log_map` says the map is logarithmic already (TI's Σ log2|X|). Neighbours
+    wrap around the Doppler axis, as the FFT does. A cell whose rows do not
+    bend down (no peak) keeps its row; the offset is clipped to ±1 bin, so
+    a cell next to the peak (no peak grouping along Doppler) points at it.
+    """
+    d = np.asarray(doppler_rows, dtype=np.int64)
+    r = np.asarray(range_bins, dtype=np.int64)
+    values = rd_map[(d[:, None] + np.arange(-1, 2)) % rd_map.shape[0], r[:, None]].astype(np.float64)
+    if not log_map:
+        values = np.log(np.maximum(values, 1e-30))
+    below, centre, above = values.T
+    curvature = below - 2.0 * centre + above
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(curvature < 0, 0.5 * (below - above) / curvature, 0.0)
+    return d + np.clip(offset, -1.0, 1.0)
+
+
 def tdm_phase_correction(doppler_rows: np.ndarray, config: RadarConfig) -> np.ndarray:
     """(n, num_virtual) unit phasors that undo the Doppler phase between TDM chirp slots.
 
     Slot s transmits s/num_tx of a loop after slot 0, so a target in signed
     Doppler bin k gains 2π·k·s/(num_loops·num_tx) there; multiply the
-    channel vectors by the returned conjugate phase.
+    channel vectors by the returned conjugate phase. Pass the fractional
+    rows of `interpolated_doppler_rows`: an error of δ bins leaves
+    2π·δ·s/(num_loops·num_tx) of motion phase, read as angle.
     """
     k = np.asarray(doppler_rows, dtype=np.float64) - config.num_loops // 2
     slot = np.repeat(np.arange(config.num_tx), config.num_rx)

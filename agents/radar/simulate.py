@@ -188,16 +188,23 @@ def simulate_frames(
     return np.stack([simulate_frame(config, targets, snr_db, gen, **options) for _ in range(num_frames)])
 
 
-def integration_gain_db(config: RadarConfig, window_name: str = "hann") -> float:
-    """SNR gain from one ADC sample to one channel's range-Doppler cell: coherent FFT gains less the window loss.
+def integration_gain_db(config: RadarConfig, window_name: str = "hann", doppler_window_name: str = "rect") -> float:
+    """SNR gain from one ADC sample to one channel's range-Doppler cell: coherent FFT gains less the window losses.
 
-    10·log10(N_samples · N_loops) minus the range window's processing loss
-    (1.76 dB for Hann). The non-coherent sum over channels adds up to
-    10·log10(num_virtual) on top.
+    10·log10(N_samples · N_loops) minus each window's processing loss (1.76
+    dB for Hann). The Doppler window is rect unless named: pass the chain's
+    `doppler_window` (Hann by default) for the cells of `chain.process_frame`.
+    The non-coherent sum over channels adds up to 10·log10(num_virtual) on top.
     """
-    w = window(window_name, config.num_samples).astype(np.float64)
-    loss = (w.sum() ** 2) / (len(w) * np.sum(w * w))
-    return float(10.0 * np.log10(config.num_samples * config.num_loops * loss))
+    efficiency = _window_efficiency(window(window_name, config.num_samples))
+    efficiency *= _window_efficiency(window(doppler_window_name, config.num_loops))
+    return float(10.0 * np.log10(config.num_samples * config.num_loops * efficiency))
+
+
+def _window_efficiency(w: np.ndarray) -> float:
+    """A window's coherent gain on a tone over its noise gain, ≤ 1 (1 for rect)."""
+    w = w.astype(np.float64)
+    return float(w.sum() ** 2 / (len(w) * np.sum(w * w)))
 
 
 def _quantised(frame: np.ndarray, adc_scale: float) -> np.ndarray:
