@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -299,6 +300,190 @@ def test_autopilot_version_and_parameters_answer_requests(link):
     assert gcs.command(400, 1) == 0 and gcs.command(22) == 0  # no altitude given: MIS_TAKEOFF_ALT
     gcs.wait("HEARTBEAT", 20.0, lambda m: px4_mode(m) == (4, 3))  # the take-off ended in HOLD
     assert vehicle.state.altitude_m == pytest.approx(7.0, abs=1.1)
+
+
+# --- what ground stations expect (issue 10) -----------------------------------------------------------------
+
+M = mavutil.mavlink
+
+
+def int_param(msg) -> int:
+    """An INT32 PARAM_VALUE's value as PX4 encodes it: the integer's bytes copied into the float."""
+    return struct.unpack("<i", struct.pack("<f", msg.param_value))[0]
+
+
+def test_sys_status_reports_the_prearm_check_healthy_exactly_when_arming_would_succeed(link):
+    _vehicle, gcs = link(platform="quad", autopilot="ardupilot", speedup=10)
+
+    def prearm_healthy() -> bool:
+        status = gcs.wait("SYS_STATUS")
+        assert status.onboard_control_sensors_present & M.MAV_SYS_STATUS_PREARM_CHECK
+        assert status.onboard_control_sensors_enabled & M.MAV_SYS_STATUS_PREARM_CHECK
+        return bool(status.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK)
+
+    assert prearm_healthy()  # STABILIZE, full battery: armable
+    copter = {name: number for number, name in mavutil.mode_mapping_acm.items()}
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, copter["LAND"]) == M.MAV_RESULT_ACCEPTED
+    gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode == copter["LAND"])
+    gcs.wait("SYS_STATUS")  # (one sent before the mode change may be in flight)
+    assert not prearm_healthy()  # ArduPilot does not arm in LAND ...
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_DENIED  # ... and says so
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, copter["STABILIZE"]) == M.MAV_RESULT_ACCEPTED
+    gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode == copter["STABILIZE"])
+    gcs.wait("SYS_STATUS")
+    assert prearm_healthy()
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+
+
+def test_a_refused_param_set_is_answered_with_the_value_in_force(link):
+    vehicle, gcs = link(speedup=10, sysid=1)
+
+    def param_set(name: bytes, value: float, param_type=M.MAV_PARAM_TYPE_REAL32):
+        gcs.conn.mav.param_set_send(1, 1, name, value, param_type)
+        return gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == name.decode())
+
+    radius = vehicle.config.acceptance_radius_m
+    for refused in (float("nan"), -5.0, 0.0, 5000.0):  # NaN, below and above NAV_ACC_RAD's range
+        assert param_set(b"NAV_ACC_RAD", refused).param_value == pytest.approx(radius)
+    assert param_set(b"NAV_ACC_RAD", 3.5).param_value == pytest.approx(3.5)  # a value in range is taken
+    assert param_set(b"MPC_XY_CRUISE", 99.0).param_value == pytest.approx(vehicle.model.cruise_speed_mps)  # > max
+    # MAV_SYS_ID: an INT32 (PX4's bytewise encoding), read-only here: a set reads back the vehicle's sysid
+    gcs.conn.mav.param_request_read_send(1, 1, b"MAV_SYS_ID", -1)
+    sysid = gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "MAV_SYS_ID")
+    assert sysid.param_type == M.MAV_PARAM_TYPE_INT32 and int_param(sysid) == 1
+    assert int_param(param_set(b"MAV_SYS_ID", struct.unpack("<f", struct.pack("<i", 7))[0], M.MAV_PARAM_TYPE_INT32)) == 1
+    gcs.conn.mav.param_request_list_send(1, 1)
+    listed = {m.param_id: m.param_type for m in (gcs.wait("PARAM_VALUE", 5.0) for _ in range(5))}
+    assert listed["MAV_SYS_ID"] == M.MAV_PARAM_TYPE_INT32 and listed["NAV_ACC_RAD"] == M.MAV_PARAM_TYPE_REAL32
+    gcs.conn.mav.param_set_send(1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32)  # unknown: no answer, as PX4
+    with pytest.raises(AssertionError):
+        gcs.wait("PARAM_VALUE", 1.0, lambda m: m.param_id == "NO_SUCH_PARAM")
+    # the capability that says how integers travel
+    assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+    assert gcs.wait("AUTOPILOT_VERSION").capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+
+
+def test_ardupilot_sends_its_sysid_as_a_cast_int16(link):
+    _vehicle, gcs = link(platform="quad", autopilot="ardupilot", speedup=10)
+    gcs.conn.mav.param_request_read_send(1, 1, b"SYSID_THISMAV", -1)
+    sysid = gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "SYSID_THISMAV")
+    assert sysid.param_type == M.MAV_PARAM_TYPE_INT16 and sysid.param_value == 1.0  # ArduPilot casts (C_CAST)
+    gcs.conn.mav.param_set_send(1, 1, b"WPNAV_SPEED", float("nan"), M.MAV_PARAM_TYPE_REAL32)
+    assert gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "WPNAV_SPEED").param_value == pytest.approx(500.0)  # cm/s
+    assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+    assert gcs.wait("AUTOPILOT_VERSION").capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+
+
+def test_vfr_hud_streams_at_4_hz_and_reads_the_flight(link):
+    rate = SitlConfig().vfr_hud_rate_hz
+    assert rate == 4.0  # the default, as PX4 and ArduPilot stream it
+    vehicle, gcs = link(platform="rmax", speedup=10, errors=QUIET, vfr_hud_rate_hz=rate)
+    # the rate, in simulated time: VFR_HUDs between two GLOBAL_POSITION_INTs (2 Hz here, time-stamped)
+    first = gcs.wait("GLOBAL_POSITION_INT")
+    huds, last = [], None
+    while last is None or last.time_boot_ms - first.time_boot_ms < 5000:
+        msg = gcs.wait(["VFR_HUD", "GLOBAL_POSITION_INT"])
+        if msg.get_type() == "VFR_HUD":
+            huds.append(msg)
+        else:
+            last = msg
+    span_s = (last.time_boot_ms - first.time_boot_ms) / 1000.0
+    assert len(huds) / span_s == pytest.approx(rate, abs=0.5)
+    hud = huds[-1]  # on the ground, disarmed
+    assert hud.throttle == 0 and hud.groundspeed < 0.1 and hud.alt == pytest.approx(HOME[2], abs=0.1)
+    # climbing, then flying north at cruise speed
+    assert gcs.upload([waypoint(0, 120, 0, 15)]) == M.MAV_MISSION_ACCEPTED
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert gcs.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, HOME[2] + 15.0) == M.MAV_RESULT_ACCEPTED
+    climbing = gcs.wait("VFR_HUD", 20.0, lambda m: m.climb > 1.0)
+    assert climbing.throttle > 0 and HOME[2] < climbing.alt < HOME[2] + 15.0
+    gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 14_000)
+    assert gcs.command(M.MAV_CMD_MISSION_START) == M.MAV_RESULT_ACCEPTED
+    cruise = vehicle.model.cruise_speed_mps
+    cruising = gcs.wait("VFR_HUD", 30.0, lambda m: m.groundspeed > cruise - 0.2)  # (after accelerating)
+    assert cruising.groundspeed < cruise + 0.2 and cruising.airspeed == pytest.approx(cruising.groundspeed)
+    assert min(cruising.heading, 360 - cruising.heading) <= 5  # north
+    assert abs(cruising.climb) < 0.5 and cruising.alt == pytest.approx(HOME[2] + 15.0, abs=1.0)
+
+
+def test_vfr_hud_is_requestable_and_its_interval_settable(link):
+    _vehicle, gcs = link(speedup=10)
+    assert gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_VFR_HUD, -1) == M.MAV_RESULT_ACCEPTED  # off
+    time.sleep(0.3)
+    while gcs.conn.recv_match(type="VFR_HUD", blocking=False) is not None:  # drain what was sent before
+        pass
+    with pytest.raises(AssertionError):
+        gcs.wait("VFR_HUD", 1.0)  # 10 simulated seconds: none
+    assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_VFR_HUD) == M.MAV_RESULT_ACCEPTED
+    assert gcs.wait("VFR_HUD", 2.0).alt == pytest.approx(HOME[2], abs=10.0)  # the one asked for
+    assert gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_VFR_HUD, 0) == M.MAV_RESULT_ACCEPTED  # default
+    gcs.wait("VFR_HUD", 2.0)
+
+
+def test_request_protocol_version_is_acked_then_answered(link):
+    from agents.mavlink.protocol_version import MSG_ID, register
+
+    _vehicle, gcs = link(speedup=10)
+    register(gcs.conn.mav)  # pymavlink 2.4.50 no longer knows PROTOCOL_VERSION: teach this ground station
+    # the ACK comes first: waiting for it discards anything else, so a PROTOCOL_VERSION before it would be lost
+    assert gcs.command(M.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1) == M.MAV_RESULT_ACCEPTED
+    answer = gcs.wait("PROTOCOL_VERSION", 5.0)
+    assert (answer.version, answer.min_version, answer.max_version) == (200, 100, 200)
+    assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, MSG_ID) == M.MAV_RESULT_ACCEPTED  # the newer way to ask
+    assert gcs.wait("PROTOCOL_VERSION", 5.0).max_version == 200
+
+
+FLAGS = {"C": M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, "A": M.MAV_MODE_FLAG_AUTO_ENABLED,
+         "G": M.MAV_MODE_FLAG_GUIDED_ENABLED, "S": M.MAV_MODE_FLAG_STABILIZE_ENABLED,
+         "M": M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED, "ARMED": M.MAV_MODE_FLAG_SAFETY_ARMED}  # fmt: skip
+
+
+def flags(*names: str) -> int:
+    return sum(FLAGS[n] for n in names)
+
+
+@pytest.mark.parametrize(
+    ("platform", "autopilot", "modes"),
+    [  # (DO_SET_MODE param2, param3) → the base_mode the autopilot's own code sends in that mode
+        ("rmax", "px4", [((4, 3), flags("C", "A", "G", "S")),  # AUTO.LOITER (boot)
+                         ((3, 0), flags("C", "M", "S", "G")),  # POSCTL
+                         ((4, 5), flags("C", "A", "G", "S")),  # AUTO.RTL
+                         ((4, 6), flags("C", "A", "G", "S"))]),  # AUTO.LAND
+        ("quad", "ardupilot", [((0, 0), flags("C", "S", "M")),  # STABILIZE (boot): never AUTO on ArduPilot
+                               ((4, 0), flags("C", "S", "M", "G")),  # GUIDED
+                               ((9, 0), flags("C", "S", "M")),  # LAND
+                               ((5, 0), flags("C", "S", "M", "G"))]),  # LOITER
+        ("techpod", "ardupilot", [((0, 0), flags("C", "S", "M")),  # MANUAL (boot)
+                                  ((11, 0), flags("C", "S", "M", "G")),  # RTL
+                                  ((12, 0), flags("C", "S", "M", "G"))]),  # LOITER (armable: RTL is not)
+    ],
+)  # fmt: skip
+def test_heartbeat_base_mode_is_the_autopilots_for_each_mode(link, platform, autopilot, modes):
+    _vehicle, gcs = link(platform=platform, autopilot=autopilot, speedup=10)
+
+    def custom(p2, p3) -> int:
+        return (p2 << 16 | p3 << 24) if autopilot == "px4" else p2
+
+    for (p2, p3), base in modes:
+        if gcs.wait("HEARTBEAT").custom_mode != custom(p2, p3):
+            assert gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, p3) == M.MAV_RESULT_ACCEPTED
+        hb = gcs.wait("HEARTBEAT", condition=lambda m, c=custom(p2, p3): m.custom_mode == c)
+        assert hb.base_mode == base, f"mode {(p2, p3)}: base_mode {hb.base_mode:#x}, the autopilot sends {base:#x}"
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    armed = gcs.wait("HEARTBEAT", condition=lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert armed.base_mode == modes[-1][1] | FLAGS["ARMED"]
+
+
+def test_base_mode_of_the_manual_modes_the_sitl_does_not_fly():
+    from agents.mavlink.modes import base_mode_of
+
+    # PX4 stabilises MANUAL on rotorcraft only; ArduPlane's MANUAL still says STABILIZE (its training-mode test)
+    assert base_mode_of("px4", M.MAV_TYPE_FIXED_WING, "MANUAL", False) == flags("C", "M")
+    assert base_mode_of("px4", M.MAV_TYPE_QUADROTOR, "MANUAL", True) == flags("C", "M", "S", "ARMED")
+    assert base_mode_of("px4", M.MAV_TYPE_QUADROTOR, "ALTCTL", False) == flags("C", "M", "S")
+    assert base_mode_of("px4", M.MAV_TYPE_QUADROTOR, "OFFBOARD", False) == flags("C", "A", "G", "S")
+    assert base_mode_of("ardupilot", M.MAV_TYPE_FIXED_WING, "FBWA", False) == flags("C", "S", "M")
+    assert base_mode_of("ardupilot", M.MAV_TYPE_FIXED_WING, "INITIALISING", True) == flags("C")
 
 
 # --- truth vs estimate --------------------------------------------------------------------------------------

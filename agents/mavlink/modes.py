@@ -131,3 +131,46 @@ def mission_mode(autopilot: Autopilot) -> str:
 
 def guided_mode(autopilot: Autopilot) -> str:
     return "GUIDED" if autopilot == "ardupilot" else "LOITER"
+
+
+# HEARTBEAT.base_mode of each mode, as the autopilots compute it (flags beyond CUSTOM_MODE_ENABLED and SAFETY_ARMED).
+# PX4 (mavlink_messages.cpp, get_mavlink_navigation_mode): AUTO.* and OFFBOARD set AUTO|GUIDED|STABILIZE; the manual
+# modes set MANUAL_INPUT, with STABILIZE (and POSCTL GUIDED too); MANUAL is stabilised on rotorcraft only.
+_PX4_MANUAL_FLAGS = {
+    "MANUAL": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,  # | STABILIZE on rotorcraft, below
+    "ACRO": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    "RATTITUDE": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    "STABILIZED": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED,
+    "ALTCTL": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED,
+    "POSCTL": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+    | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED,
+}
+_PX4_AUTO_FLAGS = (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+                   | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
+# ArduPilot (GCS_MAVLINK_{Copter,Plane}::base_mode): never AUTO ("the system finds its own goal positions", which it
+# does not claim); STABILIZE and MANUAL_INPUT (stick mixing, on by default) in every mode; GUIDED in the modes that
+# fly to positions. Copter's list is its mode table's (newer releases ask the position controller, which agrees).
+_COPTER_GUIDED = {"AUTO", "AUTO_RTL", "RTL", "LOITER", "AVOID_ADSB", "FOLLOW", "GUIDED", "CIRCLE", "POSHOLD", "BRAKE",
+                  "SMART_RTL"}  # fmt: skip
+_PLANE_GUIDED = {"AUTO", "RTL", "LOITER", "THERMAL", "AVOID_ADSB", "GUIDED", "CIRCLE", "TAKEOFF", "AUTOLAND", "QRTL",
+                 "LOITERALTQLAND"}  # fmt: skip
+
+
+def base_mode_of(autopilot: Autopilot, mav_type: int, name: str, armed: bool) -> int:
+    """HEARTBEAT.base_mode that PX4 or ArduPilot sends in the mode `name` (a name of `mode_name`'s tables)."""
+    flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if armed:
+        flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    key = name.upper()
+    if autopilot == "ardupilot":
+        if is_fixed_wing(mav_type) and key == "INITIALISING":
+            return flags & ~mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        guided = _PLANE_GUIDED if is_fixed_wing(mav_type) else _COPTER_GUIDED
+        flags |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        return flags | (mavlink.MAV_MODE_FLAG_GUIDED_ENABLED if key in guided else 0)
+    if key in _PX4_MANUAL_FLAGS:
+        flags |= _PX4_MANUAL_FLAGS[key]
+        if key == "MANUAL" and not is_fixed_wing(mav_type):
+            flags |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        return flags
+    return flags | _PX4_AUTO_FLAGS

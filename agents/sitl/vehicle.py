@@ -55,6 +55,7 @@ import enum
 import math
 import os
 import re
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -66,8 +67,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported anywhere through this module
 
-from agents.mavlink.link import parse_connection
-from agents.mavlink.modes import custom_mode_of, mode_from_set_mode
+from agents.mavlink.link import mavlink, parse_connection
+from agents.mavlink.modes import base_mode_of, custom_mode_of, mode_from_set_mode
+from agents.mavlink.protocol_version import send_protocol_version
 from agents.platforms import (
     GRAVITY,
     PlatformModel,
@@ -99,6 +101,7 @@ _MODEL = ConfigDict(extra="forbid", frozen=True)
 CMD_NAV_WAYPOINT, CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 16, 20, 21, 22
 CMD_DO_SET_MODE, CMD_DO_CHANGE_SPEED, CMD_MISSION_START, CMD_ARM = 176, 178, 300, 400
 CMD_GET_HOME, CMD_SET_INTERVAL, CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES = 410, 511, 512, 520
+CMD_REQUEST_PROTOCOL_VERSION = mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION
 RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4
 MISSION_ACCEPTED, MISSION_ERROR, MISSION_UNSUPPORTED_FRAME, MISSION_UNSUPPORTED = 0, 1, 2, 3
 MISSION_INVALID_PARAM5_X, MISSION_INVALID_PARAM6_Y, MISSION_INVALID_SEQUENCE, MISSION_CANCELLED = 9, 10, 13, 15
@@ -110,12 +113,17 @@ MSG = {
     "HEARTBEAT": 0, "SYS_STATUS": 1, "GPS_RAW_INT": 24, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31,
     "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33, "MISSION_CURRENT": 42, "HIGHRES_IMU": 105,
     "SIM_STATE": 108, "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "HOME_POSITION": 242,
-    "EXTENDED_SYS_STATE": 245,
+    "EXTENDED_SYS_STATE": 245, "VFR_HUD": 74, "PROTOCOL_VERSION": 300,
 }  # fmt: skip
-_ESTIMATE_MSGS = (MSG["GLOBAL_POSITION_INT"], MSG["LOCAL_POSITION_NED"], MSG["ATTITUDE_QUATERNION"], MSG["ATTITUDE"])
+_ESTIMATE_MSGS = (MSG["GLOBAL_POSITION_INT"], MSG["LOCAL_POSITION_NED"], MSG["ATTITUDE_QUATERNION"], MSG["ATTITUDE"],
+                  MSG["VFR_HUD"])
+# The message each "request" command is answered with (after its COMMAND_ACK).
+_ANSWERS = {CMD_REQUEST_CAPABILITIES: MSG["AUTOPILOT_VERSION"], CMD_GET_HOME: MSG["HOME_POSITION"],
+            CMD_REQUEST_PROTOCOL_VERSION: MSG["PROTOCOL_VERSION"]}  # fmt: skip
 _PLATFORM_MAV_TYPE = {"rotary": 4, "fixed_wing": 1, "multicopter": 2}  # HELICOPTER, FIXED_WING, QUADROTOR
 _SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000  # gyro acc mag baro gps angular attitude motors AHRS
 _SENSOR_BATTERY = 0x2000000
+_PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK  # healthy when arming would be accepted: what MAVSDK's is_armable reads
 _FORCE_DISARM = 21196  # param2 magic of MAV_CMD_COMPONENT_ARM_DISARM
 
 
@@ -180,6 +188,8 @@ class SitlConfig(BaseModel):
     errors: ErrorModel | None = Field(None, description="Navigation errors; None draws ErrorModel.per_vehicle(sysid).")
     physics_rate_hz: float = Field(50.0, gt=0, le=1000, description="Kinematics step rate (simulated).")
     telemetry_rate_hz: float = Field(10.0, gt=0, le=200, description="Rate of the estimate streams and SIM_STATE (simulated).")
+    vfr_hud_rate_hz: float = Field(4.0, gt=0, le=200, description="Rate of VFR_HUD (simulated): what MAVProxy, QGC "
+                                   "and Mission Planner read speed and climb from. PX4 and ArduPilot send it at 4 Hz.")
     raw_sensors: bool = Field(True, description="Send HIGHRES_IMU and GPS_RAW_INT.")
     takeoff_alt_m: float = Field(10.0, gt=0, description="Take-off altitude above home when a command gives none.")
     rtl_alt_m: float = Field(30.0, gt=0, description="Minimum return altitude above home.")
@@ -263,6 +273,20 @@ class MissionItem:
         if positional and not math.isfinite(self.z):
             return MISSION_ERROR
         return MISSION_ACCEPTED
+
+
+@dataclass
+class _Param:
+    """One parameter: what it drives (`key`), its value in SI units and the range a PARAM_SET may set, and how it
+    travels: wire value = value × scale (ArduPilot's centimetres), as `param_type`."""
+
+    key: str
+    value: float
+    low: float
+    high: float
+    scale: float = 1.0
+    param_type: int = mavlink.MAV_PARAM_TYPE_REAL32
+    writable: bool = True
 
 
 @dataclass
@@ -770,8 +794,10 @@ class SimulatedVehicle:
         result = handler(self, p, frame, msg) if handler is not None else RESULT_UNSUPPORTED
         sysid, compid = self._peer(msg)
         self._conn.mav.command_ack_send(command, result, 0, 0, sysid, compid)
-        if result == RESULT_ACCEPTED and command in (CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES, CMD_GET_HOME):
-            self._send_requested(int(p[0]) if command == CMD_REQUEST_MESSAGE else (148 if command == CMD_REQUEST_CAPABILITIES else 242))
+        if result == RESULT_ACCEPTED and command == CMD_REQUEST_MESSAGE:
+            self._send_requested(int(p[0]))
+        elif result == RESULT_ACCEPTED and command in _ANSWERS:
+            self._send_requested(_ANSWERS[command])
         return result
 
     def _cmd_arm(self, p, frame, msg) -> int:
@@ -779,10 +805,8 @@ class SimulatedVehicle:
         if p[0] >= 0.5:
             if s.armed:
                 return RESULT_ACCEPTED
-            if s.battery_fraction <= self.model.reserve_fraction:
+            if self._arm_refusal() is not None:
                 return RESULT_DENIED
-            if self.config.autopilot == "ardupilot" and self._mode in (Mode.MISSION, Mode.RTL, Mode.LAND):
-                return RESULT_DENIED  # ArduPilot: "mode not armable"
             self._set_armed(True)
             return RESULT_ACCEPTED
         if not s.armed:
@@ -791,6 +815,14 @@ class SimulatedVehicle:
             return RESULT_DENIED  # no disarming in the air without the force magic
         self._set_armed(False, "commanded" if s.landed else "forced in flight")
         return RESULT_ACCEPTED
+
+    def _arm_refusal(self) -> str | None:
+        """Why arming would be DENIED now (the pre-arm checks: SYS_STATUS's PREARM_CHECK health), or None."""
+        if self._state.battery_fraction <= self.model.reserve_fraction:
+            return "battery at its reserve"
+        if self.config.autopilot == "ardupilot" and self._mode in (Mode.MISSION, Mode.RTL, Mode.LAND):
+            return "mode not armable"  # ArduPilot's words
+        return None
 
     def _cmd_takeoff(self, p, frame, msg) -> int:
         s = self._state
@@ -897,7 +929,7 @@ class SimulatedVehicle:
         CMD_ARM: _cmd_arm, CMD_NAV_TAKEOFF: _cmd_takeoff, CMD_NAV_LAND: _cmd_land, CMD_NAV_RTL: _cmd_rtl,
         CMD_MISSION_START: _cmd_mission_start, CMD_DO_SET_MODE: _cmd_set_mode, CMD_DO_CHANGE_SPEED: _cmd_change_speed,
         CMD_REQUEST_MESSAGE: _cmd_request_message, CMD_REQUEST_CAPABILITIES: _cmd_ok, CMD_GET_HOME: _cmd_ok,
-        CMD_SET_INTERVAL: _cmd_set_interval,
+        CMD_SET_INTERVAL: _cmd_set_interval, CMD_REQUEST_PROTOCOL_VERSION: _cmd_ok,
     }  # fmt: skip
 
     # --- mission protocol (vehicle side) ---------------------------------------------------------------
@@ -1020,31 +1052,55 @@ class SimulatedVehicle:
 
     # --- parameters -----------------------------------------------------------------------------------
 
-    def _parameter_table(self) -> dict[str, list]:
-        """name -> [key, scale, value]: a few parameters that drive the simulation, in the autopilot's own names."""
+    def _parameter_table(self) -> dict[str, _Param]:
+        """A few parameters that drive the simulation, in the autopilot's own names, with the ranges a PARAM_SET
+        may set (PX4's NAV_ACC_RAD range; the others sensible bounds of this simulation)."""
         c, m = self.config, self.model
+        altitude = {"low": 1.0, "high": 1000.0}
+        table = {
+            "takeoff_alt": _Param("takeoff_alt", c.takeoff_alt_m, **altitude),
+            "rtl_alt": _Param("rtl_alt", c.rtl_alt_m, **altitude),
+            "acceptance": _Param("acceptance", c.acceptance_radius_m, 0.05, 200.0),
+            "cruise": _Param("cruise", m.cruise_speed_mps, m.min_speed_mps or 0.1, m.max_speed_mps),
+            "sysid": _Param("sysid", float(c.sysid), 1.0, 255.0, writable=False),  # fixed for the vehicle's life
+        }
         if c.autopilot == "px4":
             speed = "FW_AIRSPD_TRIM" if self._fixed_wing else "MPC_XY_CRUISE"
-            names = [("MIS_TAKEOFF_ALT", "takeoff_alt", 1.0), ("RTL_RETURN_ALT", "rtl_alt", 1.0),
-                     ("NAV_ACC_RAD", "acceptance", 1.0), (speed, "cruise", 1.0), ("MAV_SYS_ID", "sysid", 1.0)]  # fmt: skip
+            names = {"MIS_TAKEOFF_ALT": "takeoff_alt", "RTL_RETURN_ALT": "rtl_alt", "NAV_ACC_RAD": "acceptance",
+                     speed: "cruise", "MAV_SYS_ID": "sysid"}  # fmt: skip
+            table["sysid"] = replace(table["sysid"], param_type=mavlink.MAV_PARAM_TYPE_INT32)
         else:
-            rtl = ("RTL_ALTITUDE", "rtl_alt", 1.0) if self._fixed_wing else ("RTL_ALT", "rtl_alt", 100.0)
-            names = [("PILOT_TKOFF_ALT", "takeoff_alt", 100.0), rtl, ("WPNAV_RADIUS", "acceptance", 100.0),
-                     ("WPNAV_SPEED", "cruise", 100.0), ("SYSID_THISMAV", "sysid", 1.0)]  # fmt: skip
-        values = {"takeoff_alt": c.takeoff_alt_m, "rtl_alt": c.rtl_alt_m, "acceptance": c.acceptance_radius_m,
-                  "cruise": m.cruise_speed_mps, "sysid": float(c.sysid)}  # fmt: skip
-        return {name: [key, scale, values[key]] for name, key, scale in names}
+            rtl = "RTL_ALTITUDE" if self._fixed_wing else "RTL_ALT"
+            names = {"PILOT_TKOFF_ALT": "takeoff_alt", rtl: "rtl_alt", "WPNAV_RADIUS": "acceptance",
+                     "WPNAV_SPEED": "cruise", "SYSID_THISMAV": "sysid"}  # fmt: skip
+            centimetres = {"takeoff_alt", "acceptance", "cruise"} | ({"rtl_alt"} if not self._fixed_wing else set())
+            for key in centimetres:
+                table[key] = replace(table[key], scale=100.0)
+            table["sysid"] = replace(table["sysid"], param_type=mavlink.MAV_PARAM_TYPE_INT16)  # AP_Int16
+        return {name: table[key] for name, key in names.items()}
 
     def _param(self, key: str) -> float:
-        for k, _, value in self._params.values():
-            if k == key:
-                return value
+        for param in self._params.values():
+            if param.key == key:
+                return param.value
         raise KeyError(key)
+
+    def _wire_value(self, param: _Param) -> float:
+        """PARAM_VALUE.param_value: REAL32 as is; an integer as the autopilot encodes it (its AUTOPILOT_VERSION
+        says which): PX4 copies the int's bytes into the float (PARAM_ENCODE_BYTEWISE), ArduPilot casts it
+        (PARAM_ENCODE_C_CAST)."""
+        value = param.value * param.scale
+        if param.param_type == mavlink.MAV_PARAM_TYPE_REAL32:
+            return float(value)
+        if self.config.autopilot == "px4":
+            return struct.unpack("<f", struct.pack("<i", round(value)))[0]
+        return float(round(value))
 
     def _send_param(self, index: int) -> None:
         name = list(self._params)[index]
-        _key, scale, value = self._params[name]
-        self._conn.mav.param_value_send(name.encode(), float(value * scale), 9, len(self._params), index)  # REAL32
+        param = self._params[name]
+        count = len(self._params)
+        self._conn.mav.param_value_send(name.encode(), self._wire_value(param), param.param_type, count, index)
 
     def _on_param_request_list(self, msg) -> None:
         for index in range(len(self._params)):
@@ -1059,19 +1115,21 @@ class SimulatedVehicle:
             self._send_param(names.index(name))  # an unknown name gets no answer, as on PX4
 
     def _on_param_set(self, msg) -> None:
+        """Set a writable parameter to a finite value within its range. Every PARAM_SET of a known parameter is
+        answered with PARAM_VALUE holding the value now in force, as PX4 and ArduPilot do: a refused one (out
+        of range, NaN, read-only) thus reads back unchanged. An unknown name gets no answer, as on PX4."""
         name = _param_name(msg)
-        if name not in self._params or not math.isfinite(msg.param_value) or msg.param_value <= 0:
+        if name not in self._params:
             return
-        key, scale, _ = self._params[name]
-        if key == "sysid":
-            self._send_param(list(self._params).index(name))  # read-only here
-            return
-        self._params[name][2] = msg.param_value / scale
-        if key == "cruise":
-            speed = float(np.clip(self._params[name][2], self.model.min_speed_mps or 0.1, self.model.max_speed_mps))
-            self._params[name][2] = speed
-            with self._lock:
-                self._state = replace(self._state, speed_setpoint_mps=speed)
+        param = self._params[name]
+        value = msg.param_value / param.scale  # (the only integer parameter is read-only: no decoding needed)
+        if param.writable and math.isfinite(value) and param.low <= value <= param.high:
+            param.value = value
+            if param.key == "cruise":
+                with self._lock:
+                    self._state = replace(self._state, speed_setpoint_mps=value)
+        else:
+            self._event(f"PARAM_SET {name} {msg.param_value:g} refused")
         self._send_param(list(self._params).index(name))
 
     _HANDLERS: ClassVar[dict[str, Callable]] = {
@@ -1094,6 +1152,7 @@ class SimulatedVehicle:
             MSG["MISSION_CURRENT"]: 1.0, MSG["HOME_POSITION"]: 5.0, MSG["GLOBAL_POSITION_INT"]: telemetry,
             MSG["LOCAL_POSITION_NED"]: telemetry, MSG["ATTITUDE_QUATERNION"]: telemetry, MSG["ATTITUDE"]: telemetry,
             MSG["SIM_STATE"]: telemetry, MSG["HIGHRES_IMU"]: imu, MSG["GPS_RAW_INT"]: gnss,
+            MSG["VFR_HUD"]: 1.0 / self.config.vfr_hud_rate_hz,
         }  # fmt: skip
 
     def _send_streams(self, force: bool = False) -> None:
@@ -1125,23 +1184,23 @@ class SimulatedVehicle:
 
     def _send_heartbeat(self) -> None:
         s = self._state
-        base = 1 | 16 | 8 | 4  # CUSTOM_MODE_ENABLED, STABILIZE, GUIDED, AUTO
-        if s.armed:
-            base |= 128  # SAFETY_ARMED
+        name = self._mode_name(self._mode)
+        base = base_mode_of(self.config.autopilot, self._mav_type, name, s.armed)  # the autopilot's flags for the mode
         autopilot = 12 if self.config.autopilot == "px4" else 3  # MAV_AUTOPILOT_PX4, _ARDUPILOTMEGA
         status = 4 if s.armed else 3  # ACTIVE, STANDBY
         if s.armed and s.battery_fraction < self.model.reserve_fraction:
             status = 5  # CRITICAL
-        self._conn.mav.heartbeat_send(self._mav_type, autopilot, base,
-                                      custom_mode_of(self.config.autopilot, self._mav_type, self._mode_name(self._mode)), status)  # fmt: skip
+        custom = custom_mode_of(self.config.autopilot, self._mav_type, name)
+        self._conn.mav.heartbeat_send(self._mav_type, autopilot, base, custom, status)
         self._last_heartbeat_wall = self._clock()
 
     def _send_sys_status(self) -> None:
         s = self._state
         volts = self.model.battery_voltage_v(s.battery_fraction)
         amps = self._power_w(s) / volts
-        sensors = _SENSORS | _SENSOR_BATTERY
-        self._conn.mav.sys_status_send(sensors, sensors, sensors, 200, int(volts * 1000), int(amps * 100),
+        sensors = _SENSORS | _SENSOR_BATTERY | _PREARM
+        healthy = sensors if s.armed or self._arm_refusal() is None else sensors & ~_PREARM
+        self._conn.mav.sys_status_send(sensors, sensors, healthy, 200, int(volts * 1000), int(amps * 100),
                                        round(100 * s.battery_fraction), 0, 0, 0, 0, 0, 0)  # fmt: skip
 
     def _power_w(self, s: VehicleState) -> float:
@@ -1197,6 +1256,8 @@ class SimulatedVehicle:
 
     def _send_autopilot_version(self) -> None:
         capabilities = 1 | 2 | 4 | 8 | 8192  # MAV_PROTOCOL_CAPABILITY_ MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT, MAVLINK2
+        capabilities |= (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.config.autopilot == "px4"
+                         else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)  # how integer parameters travel
         version = (1 << 24) | (14 << 16) | (0 << 8) | 255  # 1.14.0 "official" (PX4's encoding); a fake but sensible number
         uid = 0x5F5F000000000000 | self.config.sysid
         self._conn.mav.autopilot_version_send(capabilities, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x534B, 0x5349, uid)
@@ -1222,8 +1283,25 @@ class SimulatedVehicle:
             self._conn.mav.local_position_ned_send(ms, *(float(v) for v in position), *(float(v) for v in velocity))
         elif msgid == MSG["ATTITUDE_QUATERNION"]:
             self._conn.mav.attitude_quaternion_send(ms, *(float(v) for v in q), *(float(v) for v in rates))
+        elif msgid == MSG["VFR_HUD"]:
+            self._send_vfr_hud(position, q, velocity)
         else:
             self._conn.mav.attitude_send(ms, *euler_from_quat_ned(q), *(float(v) for v in rates))
+
+    def _send_vfr_hud(self, position, q, velocity) -> None:
+        """VFR_HUD from the estimate: still air, so airspeed is the fixed-wing's held speed (rotorcraft: ground
+        speed, as ArduCopter's estimate gives); throttle is the power drawn as a share of that at full speed."""
+        s = self._state
+        ground_speed = float(np.hypot(velocity[0], velocity[1]))
+        airspeed = s.speed_mps if self._fixed_wing else ground_speed
+        heading = round(math.degrees(euler_from_quat_ned(q)[2])) % 360
+        full = self.model.power_w(self.model.max_speed_mps)
+        throttle = round(float(np.clip(100.0 * self._power_w(s) / full, 0.0, 100.0))) if s.armed and not s.landed else 0
+        _lat, _lon, alt = self._ned_to_lla(position)
+        self._conn.mav.vfr_hud_send(float(airspeed), ground_speed, heading, throttle, float(alt), -float(velocity[2]))
+
+    def _send_protocol_version(self) -> None:
+        send_protocol_version(self._conn.mav)  # MAVLink 2, and MAVLink 1 (pymavlink decodes both)
 
     def _send_sim_state(self) -> None:
         """SIM_STATE: the simulator's TRUTH (simulation only; a real autopilot has none to send)."""
@@ -1266,6 +1344,7 @@ class SimulatedVehicle:
         MSG["EXTENDED_SYS_STATE"]: _send_extended_sys_state, MSG["MISSION_CURRENT"]: _send_mission_current,
         MSG["HOME_POSITION"]: _send_home, MSG["AUTOPILOT_VERSION"]: _send_autopilot_version,
         MSG["SIM_STATE"]: _send_sim_state, MSG["HIGHRES_IMU"]: _send_highres_imu, MSG["GPS_RAW_INT"]: _send_gps_raw,
+        MSG["PROTOCOL_VERSION"]: _send_protocol_version,
     }  # fmt: skip
     _REQUESTABLE = set(_SENDERS) | set(_ESTIMATE_MSGS)
 
