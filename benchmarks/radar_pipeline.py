@@ -27,11 +27,18 @@ each axis (one call per axis over the whole map: its demo's
 range-and-Doppler `dsp.peak_grouping` is tried once and its failure shown).
 OpenRadar's CFAR windows wrap on both axes, skyfuse clips the range axis.
 Static clutter removal is off on both (the config says clutterRemoval 0).
+Both FFTs are Hann on both sides, skyfuse's chain default: OpenRadar's
+functions default to no window (rect) and are asked for `Window.HANNING`,
+numpy's symmetric Hann, where skyfuse takes scipy's periodic one (the same
+work; the sidelobes differ a little).
 
 skyfuse only: TDM phase correction, the azimuth FFT, the elevation from the
 phase, multi-object beamforming and the Cartesian points (the "skyfuse full
-chain" row, `chain.process_frame`). OpenRadar's angle step `dsp.naive_xyz` is
-called once on the detections to show whether it runs under numpy 2.
+chain" row, `chain.process_frame`), whose points on targets are scored for
+elevation (degrees) and velocity (Doppler bins) against the truth: the TDM
+correction and the velocity use the interpolated Doppler. OpenRadar's angle
+step `dsp.naive_xyz` is called once on the detections to show whether it
+runs under numpy 2.
 
 Truth. A detection finds a target when it lies within 1 range bin and 1
 Doppler bin (circular) of it; a detection near no target is a false alarm.
@@ -303,17 +310,36 @@ def score(per_frame_cells: list[np.ndarray], radar: RadarConfig) -> tuple[float,
     A detection matches a target when it is within 1 range bin and 1 Doppler
     bin (circular) of the target's nearest bin.
     """
-    truth = truth_cells(radar)
     found, false_alarms, total = 0, 0, 0
     for cells in per_frame_cells:
-        cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
-        d_doppler = (cells[:, None, 0] - truth[None, :, 0] + radar.num_loops / 2) % radar.num_loops - radar.num_loops / 2
-        near = (np.abs(d_doppler) <= 1) & (np.abs(cells[:, None, 1] - truth[None, :, 1]) <= 1)
+        near = near_targets(cells, radar)
         found += int(near.any(axis=0).sum())
         false_alarms += int((~near.any(axis=1)).sum())
         total += len(cells)
     frames = len(per_frame_cells)
-    return found / (frames * len(truth)), false_alarms / frames, total / frames
+    return found / (frames * len(TRUTH)), false_alarms / frames, total / frames
+
+
+def near_targets(cells: np.ndarray, radar: RadarConfig) -> np.ndarray:
+    """(detections, targets) mask: within 1 range bin and 1 Doppler bin (circular) of the target's nearest bin."""
+    truth = truth_cells(radar)
+    cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+    d_doppler = (cells[:, None, 0] - truth[None, :, 0] + radar.num_loops / 2) % radar.num_loops - radar.num_loops / 2
+    return (np.abs(d_doppler) <= 1) & (np.abs(cells[:, None, 1] - truth[None, :, 1]) <= 1)
+
+
+def point_errors(per_frame_detections: list, radar: RadarConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Elevation error (degrees) and velocity error (Doppler bins) of each skyfuse point that finds a target."""
+    truth = np.array([(v, el) for _, v, _, el in TRUTH])
+    elevation, velocity = [], []
+    for det in per_frame_detections:
+        near = near_targets(cells_of(det, radar), radar)
+        hit = near.any(axis=1)
+        target = np.argmax(near[hit], axis=1)
+        xyz = det.xyz[hit]
+        elevation.append(np.degrees(np.arcsin(xyz[:, 2] / np.linalg.norm(xyz, axis=1))) - truth[target, 1])
+        velocity.append((det.velocity[hit] - truth[target, 0]) / radar.velocity_resolution_mps)
+    return np.concatenate(elevation), np.concatenate(velocity)
 
 
 def cells_of(detections, radar: RadarConfig) -> np.ndarray:
@@ -422,6 +448,11 @@ def main() -> None:
     for name, ms, found, fa, det, note in rows:
         quality = (f"{found:>8.0%}{fa:>10.1f}{det:>11.1f}" if found is not None else f"{'':>8}{'':>10}{'':>11}")
         print(f"{name:<24}{ms:>9.2f}{quality}  {note}")
+
+    elevation_error, velocity_error = np.abs(point_errors(full_detections, radar))
+    print(f"\nskyfuse full chain, its {len(elevation_error)} points on targets (5 of 6 velocities between Doppler "
+          f"bins): elevation error median {np.median(elevation_error):.2f}°, max {np.max(elevation_error):.2f}°; "
+          f"velocity error median {np.median(velocity_error):.3f}, max {np.max(velocity_error):.3f} bins")
 
     print("\nstages alone, ms (each on the previous stage's output, in cache: they add up to less than a frame)\n")
     stages = skyfuse_stages(radar, chain)
