@@ -67,6 +67,8 @@ def plan(
 
     from delegation.plan import PlanConfig, plan_mission
     from delegation.profiles import Fleet
+    from mapping.atomic import check_output_folder
+    from services.goal_reach import reach_problem
     from services.inputs import InputError, read_model
     from services.plan_files import write_plan
     from tst.render import render_tree
@@ -78,6 +80,12 @@ def plan(
     except InputError as exc:
         _fail(str(exc))
     mission_start = _parse_start(start) if start else None
+    try:
+        check_output_folder(out)
+    except OSError as exc:
+        _fail(f"--out {exc}")
+    if problem := reach_problem(goal_tst, fleet_model):
+        _fail(f"the goal cannot be satisfied: {problem}", code=2)
 
     console = Console() if sys.stdout.isatty() else Console(width=120)  # pipes and logs get whole lines
     with Console(stderr=True).status(f"delegating {goal_tst.label} over {len(fleet_model.agents)} agents…"):
@@ -101,7 +109,10 @@ def plan(
             f"partition: {len(partition.parts)} parts, worst area error {partition.max_area_error:.2%}, "
             f"compactness (Polsby–Popper) min {partition.compactness.min():.2f}"
         )
-    written = write_plan(goal_tst, result, fleet_model, out)
+    try:
+        written = write_plan(goal_tst, result, fleet_model, out)
+    except OSError as exc:  # disk full, permissions: nothing was written
+        _fail(f"cannot write the plan into {out}: {exc}")
     console.print("wrote " + ", ".join(str(p) for p in written))
 
 
@@ -194,12 +205,14 @@ def register(
     """
     import numpy as np
 
+    from mapping.atomic import check_outputs
     from mapping.cloud import CloudError
-    from mapping.io import CloudFileError, read_cloud, write_cloud
+    from mapping.io import CloudFileError, read_cloud
     from registration.api import METHODS, RegistrationError, config_model, register as align, transform_cloud
     from registration.metrics import transform_errors
-    from registration.transform_file import TransformFileError, read_transform, write_transform
+    from registration.transform_file import TransformFileError, read_transform
     from services.inputs import InputError, read_model
+    from services.register_files import write_registration
 
     if method not in METHODS:
         _fail(f"--method {method!r} is not one of {', '.join(METHODS)}")
@@ -215,6 +228,10 @@ def register(
     except ValueError as exc:
         _fail(f"{method} parameters: {_first_error(exc)}")
     crs_override = _parse_crs(crs) if crs else None
+    try:
+        check_outputs([out, save_transform, plot])
+    except (OSError, ValueError) as exc:
+        _fail(str(exc))
 
     status = _stderr_console().status(f"reading {source.name} and {target.name}…")
     try:
@@ -226,19 +243,12 @@ def register(
             status.update(f"registering {len(source_cloud):,} onto {len(target_cloud):,} points with {method}…")
             result = align(source_cloud, target_cloud, method, method_config, init_matrix)
             status.update(f"writing {out}…")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            write_cloud(transform_cloud(source_cloud, result.transformation), out)
-            if save_transform:
-                write_transform(result.transformation, save_transform)
-            if plot:
-                from mapping.atomic import replaced_atomically
-                from services.register_files import convergence_png
-
-                plot.parent.mkdir(parents=True, exist_ok=True)
-                with replaced_atomically(plot) as tmp:
-                    tmp.write_bytes(convergence_png(result, truth_matrix))
+            write_registration(transform_cloud(source_cloud, result.transformation), out, result,
+                               transform_path=save_transform, plot_path=plot, truth=truth_matrix, initial=init_matrix)
     except (CloudFileError, CloudError, TransformFileError, RegistrationError) as exc:
         _fail(str(exc))
+    except OSError as exc:  # disk full, permissions: nothing was written
+        _fail(f"cannot write the outputs: {exc}")
 
     with np.printoptions(precision=6, suppress=True):
         typer.echo(f"{result.method}: {result.iterations} iterations, converged {result.converged}, "

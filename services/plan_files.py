@@ -1,14 +1,13 @@
 """What `skyfuse plan` writes: plan.json (the TST), plan.geojson (for QGIS) and plan.png.
 
-All three are rendered first and written last, each through a temporary file
-renamed into place, so a failure never leaves a half-written plan behind.
+All three are rendered first and written last, staged together and renamed
+into place, so a failure never leaves a half-written plan behind; they get
+the umask's modes, like every other output.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,7 @@ import shapely
 
 from delegation.plan import PlanResult
 from delegation.profiles import Fleet
+from mapping.atomic import replaced_together
 from mapping.geo import geometry_lonlat2utm
 from tst.model import Node
 from tst.serialization import dumps
@@ -30,13 +30,10 @@ def write_plan(goal: Node, result: PlanResult, fleet: Fleet, out_dir: Path) -> l
     }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, data in contents.items():
-        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.")
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, out_dir / name)
-        written.append(out_dir / name)
+    written = [out_dir / name for name in contents]
+    with replaced_together(written) as stand_ins:
+        for stand_in, data in zip(stand_ins, contents.values()):
+            stand_in.write_bytes(data)
     return written
 
 
@@ -50,10 +47,17 @@ def _goal_areas(goal: Node):
 
 
 def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
-    """RFC 7946 FeatureCollection in WGS84: region, no-fly zones, each agent's part and path, starts."""
+    """RFC 7946 FeatureCollection in WGS84: region, no-fly zones, each agent's part and path, starts.
+
+    Polygons wind as §3.1.6 asks: exteriors counter-clockwise, holes clockwise.
+    Positions are 2D: a third coordinate would be read as metres above the
+    WGS84 ellipsoid (§3.1.1), while the plan knows heights only above the
+    take-off point, so those go into `altitude_above_takeoff_m`.
+    """
     features = []
 
     def add(geom, **props):
+        geom = shapely.orient_polygons(shapely.force_2d(geom), exterior_cw=False)
         features.append({"type": "Feature", "geometry": shapely.geometry.mapping(geom), "properties": props})
 
     region, no_fly = _goal_areas(goal)
@@ -67,13 +71,14 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
             continue
         p = leaf.params
         add(leaf.params.region.to_shapely(), role="part", agent=leaf.agent, node=str(leaf.id), name=leaf.label,
-            sensor=p.sensor, altitude_m=p.altitude_m,
+            sensor=p.sensor, altitude_above_takeoff_m=p.altitude_m,
             area_m2=round(geometry_lonlat2utm(p.region.to_shapely(), result.crs).area, 1))
         if len(p.path) >= 2:
             row = rows.get(leaf.agent)
-            add(shapely.LineString([(w.lon, w.lat, w.alt) for w in p.path]), role="path", agent=leaf.agent,
+            add(shapely.LineString([(w.lon, w.lat) for w in p.path]), role="path", agent=leaf.agent,
                 node=str(leaf.id), length_m=round(p.path_length_m or 0.0, 1), speed_mps=p.speed_mps,
-                swath_m=p.swath_m, cost_s=round(row.cost_s, 1) if row else None)
+                swath_m=p.swath_m, cost_s=round(row.cost_s, 1) if row else None,
+                altitude_above_takeoff_m=p.altitude_m)  # the survey altitude every waypoint is flown at
     for agent in fleet.agents:
         add(shapely.Point(agent.start.lon, agent.start.lat), role="start", agent=agent.id, platform=agent.platform)
     return {"type": "FeatureCollection", "features": features}

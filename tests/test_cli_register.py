@@ -81,3 +81,25 @@ def test_clouds_in_different_crss_are_refused(tmp_path):
 def test_an_unknown_method_is_named(tmp_path):
     proc = skyfuse("register", "a.ply", "b.ply", "--method", "magic", "--out", str(tmp_path / "o.ply"))
     assert proc.returncode == 1 and "magic" in proc.stderr and "ipda" in proc.stderr
+
+
+def test_an_output_that_names_a_folder_is_refused_before_registering(tmp_path):
+    cloud = tmp_path / "c.xyz"
+    np.savetxt(cloud, np.random.default_rng(0).uniform(0, 10, (200, 3)))
+    (tmp_path / "conv").mkdir()
+    proc = skyfuse("register", str(cloud), str(cloud), "--method", "icp", "--plot", str(tmp_path / "conv"),
+                   "--save-transform", str(tmp_path / "T.txt"), "--out", str(tmp_path / "o.xyz"))
+    assert proc.returncode == 1 and "conv: is a folder" in proc.stderr and "Traceback" not in proc.stderr
+    assert "iterations" not in proc.stdout  # refused before registering
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.xyz", "conv"]
+
+
+def test_register_writes_its_outputs_with_the_umask_modes(tmp_path):
+    cloud = tmp_path / "c.xyz"
+    np.savetxt(cloud, np.random.default_rng(0).uniform(0, 10, (200, 3)))
+    outputs = {"--out": tmp_path / "o.laz", "--save-transform": tmp_path / "T.txt", "--plot": tmp_path / "conv.png"}
+    args = [a for flag, path in outputs.items() for a in (flag, str(path))]
+    command = [sys.executable, "-m", "services.cli", "register", str(cloud), str(cloud), "--method", "icp", *args]
+    proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300, umask=0o027)
+    assert proc.returncode == 0, proc.stderr
+    assert {path.stat().st_mode & 0o777 for path in outputs.values()} == {0o640}

@@ -277,7 +277,7 @@ for _cls in NODE_CLASSES.values():
 
 
 class TSTDocument(BaseModel):
-    """Wrapper used for the JSON Schema and for parsing: a TST file is one root node."""
+    """Wrapper used for parsing: a TST file is one root node (the JSON Schema is the node union's own)."""
 
     model_config = ConfigDict(extra="forbid")
     root: Node

@@ -6,8 +6,9 @@ import json
 from typing import Any, Literal
 
 import yaml
+from pydantic import TypeAdapter
 
-from tst.model import Node, TSTDocument
+from tst.model import Node
 from tst.validate import TSTError, TSTValidationError, parse_tst
 
 Format = Literal["json", "yaml"]
@@ -51,14 +52,18 @@ def _kind_first(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def json_schema() -> dict[str, Any]:
-    """The JSON Schema of a TST document (the root node and, recursively, its children)."""
-    schema = TSTDocument.model_json_schema(by_alias=True)
-    root_ref = schema["properties"]["root"]
-    schema.pop("properties"), schema.pop("required", None)
-    schema.update(root_ref)
-    schema["title"] = "skyfuse Task Specification Tree"
-    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    return schema
+    """The JSON Schema (Draft 2020-12) of a TST document: one node of any kind, its children recursively.
+
+    Built from the node union itself, not from a wrapper model, whose closed
+    object (`additionalProperties: false` beside the union) would refuse every node.
+    """
+    schema = TypeAdapter(Node).json_schema(by_alias=True)
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "skyfuse Task Specification Tree",
+        "description": "A TST file is one root node; `kind` selects its params.",
+        **schema,
+    }
 
 
 def _decode(text: str, fmt: Format) -> Any:
