@@ -4,18 +4,29 @@ Flies one scan-map-single leaf against a running vehicle (`skyfuse sitl`) with
 `agents.agent.Agent`, and writes what it captured: one LAZ per chunk (or one
 merged cloud.laz), poses.csv (the estimated poses the cloud was georeferenced
 with: the autopilot's, or with --pose-source ins the agent's own INS/GNSS
-filter's at the IMU rate) and flight.json (a summary). Everything is written to a staging
+filter's at the IMU rate) and flight.json (a summary). Once the last item is reached the vehicle is told
+`--on-complete` (rtl by default, or land, or hold: through the bridge's BridgeConfig.after_mission), so it
+does not hover at the last waypoint until its battery fails. Everything is written to a staging
 directory and moved into DIR at the end, so a failed run leaves nothing.
 Heavy modules are imported inside the command, so `skyfuse --help` is instant.
 """
 
 from __future__ import annotations
 
+import enum
 from pathlib import Path
 
 import typer
 
 POSE_SOURCES = ("autopilot", "ins")
+
+
+class OnComplete(str, enum.Enum):
+    """What the vehicle is told once the last mission item is reached (the bridge's BridgeConfig.after_mission)."""
+
+    rtl = "rtl"
+    land = "land"
+    hold = "hold"
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -74,10 +85,18 @@ def fly_command(
         help="Georeference with the autopilot's estimate, or 'ins': the agent's own INS/GNSS filter on the "
         "vehicle's HIGHRES_IMU and GPS_RAW_INT (aligned at rest before take-off).",
     ),
+    on_complete: OnComplete = typer.Option(
+        OnComplete.rtl,
+        "--on-complete",
+        help="Once the mission is done: return to launch (a rotorcraft lands there, a fixed-wing loiters), land where "
+        "it is, or hold there.",
+    ),
 ) -> None:
     """Fly one leaf through the MAVLink bridge, capture it with a simulated sensor, and write the clouds.
 
-    Example: skyfuse sitl --connect udpout:127.0.0.1:14550 --speedup 10 &
+    Example (the vehicle starts at rmax0's start in examples/motala/fleet.yaml):
+
+             skyfuse sitl --connect udpout:127.0.0.1:14550 --speedup 10 --home 58.5295,14.9990,100 &
              skyfuse plan examples/motala/goal.json --fleet examples/motala/fleet.yaml --out out/plan
              skyfuse fly out/plan/plan.json --leaf rmax0 --mavlink udpin:127.0.0.1:14550 --sensor lidar --out out/fly
     """
@@ -104,7 +123,7 @@ def fly_command(
     try:
         summary = _fly(
             leaf, mavlink, sensor, out, merge, chunk_s, timeout, heartbeat_timeout, seed,
-            pose_source,
+            pose_source, on_complete.value,
         )
     except (AgentError, LinkError) as exc:
         _fail(str(exc))
@@ -119,11 +138,17 @@ def fly_command(
         f"leaf {summary['leaf']}: {summary['items_reached']}/{summary['items_total']} items, "
         f"{summary['points']} points in {summary['chunks']} chunks → {out}"
     )
+    done = summary["on_complete"]
+    if done["result"] not in ("accepted", None):  # the data is written; say the vehicle did not take the order
+        Console(stderr=True, highlight=False).print(
+            f"[bold yellow]warning:[/] --on-complete {done['action']}: the vehicle answered {done['result']}; "
+            "it holds where the mission ended"
+        )
 
 
 def _fly(
     leaf, mavlink, sensor, out, merge, chunk_s, timeout, heartbeat_timeout, seed,
-    pose_source="autopilot",
+    pose_source="autopilot", on_complete="rtl",
 ) -> dict:
     import json
     import shutil
@@ -139,7 +164,7 @@ def _fly(
     )
 
     from agents.agent import Agent, AgentConfig, AgentError, world_for_leaf
-    from agents.mavlink.bridge import BridgeError, MavlinkBridge
+    from agents.mavlink.bridge import BridgeConfig, BridgeError, MavlinkBridge
     from delegation.profiles import AgentProfile
     from mapping.cloud import PointCloud
     from mapping.io import CloudFileError, write_cloud
@@ -156,7 +181,7 @@ def _fly(
         sensor=sensor, chunk_s=chunk_s, seed=seed, flight_timeout_s=timeout,
         pose_source=pose_source,
     )
-    with MavlinkBridge(mavlink) as bridge:
+    with MavlinkBridge(mavlink, config=BridgeConfig(after_mission=on_complete)) as bridge:
         try:
             info = bridge.wait_heartbeat(heartbeat_timeout)
             home = bridge.wait_position()
@@ -240,6 +265,10 @@ def _fly(
                 "chunks": len(poses),
                 "points": int(sum(len(c) for c in poses)),
                 "vehicle": {"sysid": info.system_id, "autopilot": info.autopilot},
+                "on_complete": {  # commanded by the bridge once the last item was reached (hold: nothing)
+                    "action": on_complete,
+                    "result": report.after_mission.result if report.after_mission is not None else None,
+                },
                 "home": {
                     "lon": home.lon_deg,
                     "lat": home.lat_deg,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from mavlink_peers import executable, free_udp_port, log_tail, peer_process
+from mavlink_peers import executable, free_udp_port, log_tail, peer_process, wait_until
 
 HOME = "58.5,15.0,100"
 
@@ -76,7 +76,8 @@ def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_p
         "--home",
         HOME,
     ]
-    with peer_process(sitl, tmp_path / "sitl.log"):
+    log = tmp_path / "sitl.log"
+    with peer_process(sitl, log):
         done = run_fly(
             [
                 leaf_file,
@@ -90,13 +91,19 @@ def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_p
                 "60",
             ]
         )
-    assert done.returncode == 0, done.stderr + log_tail(tmp_path / "sitl.log")
+        # --on-complete rtl by default: the vehicle returns and lands instead of hovering at the last waypoint
+        landed = wait_until(lambda: "landed" in log.read_text().split("mode RTL")[-1], 30.0, 0.2)
+    assert done.returncode == 0, done.stderr + log_tail(log)
+    events = log.read_text()
+    assert "mode RTL" in events and events.index("mode RTL") > events.rindex("mission item"), events  # after the last
+    assert landed, log_tail(log)
     assert "items" in done.stderr and "points" in done.stderr  # the progress line
     summary = json.loads((out / "flight.json").read_text())
     assert (
         summary["items_reached"] == summary["items_total"]
         and summary["crs"] == "EPSG:32633"
     )
+    assert summary["on_complete"] == {"action": "rtl", "result": "accepted"}
     chunks = sorted(out.glob("chunk_*.laz"))
     assert len(chunks) == summary["chunks"] >= 3
 
@@ -216,3 +223,28 @@ def test_fly_with_pose_source_ins_names_the_raw_messages_a_vehicle_does_not_send
     assert done.returncode == 1, done.stderr
     assert "HIGHRES_IMU" in done.stderr and "GPS_RAW_INT" in done.stderr and "Traceback" not in done.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_an_unknown_on_complete_action_is_refused_by_name_and_writes_nothing(tmp_path):
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    done = run_fly([leaf_file, "--on-complete", "orbit", "--out", tmp_path / "out"], timeout=30)
+    assert done.returncode == 2 and "--on-complete" in done.stderr and "'orbit' is not one of" in done.stderr
+    assert "Traceback" not in done.stderr and not (tmp_path / "out").exists()
+
+
+def test_the_help_example_starts_the_vehicle_where_the_leaf_starts():
+    import os
+    import re
+    import subprocess
+
+    import yaml
+
+    fleet = yaml.safe_load((Path(__file__).parents[1] / "examples/motala/fleet.yaml").read_text())
+    start = next(a["start"] for a in fleet["agents"] if a["id"] == "rmax0")
+    shown = subprocess.run([skyfuse(), "fly", "--help"], capture_output=True, text=True, timeout=30, check=False,
+                           env={**os.environ, "COLUMNS": "200"}).stdout  # fmt: skip
+    sitl = next(line for line in shown.splitlines() if "skyfuse sitl" in line)
+    home = re.search(r"--home ([-0-9.]+),([-0-9.]+),", sitl)
+    assert home is not None, sitl  # without --home the vehicle starts at the default home, kilometres away
+    assert (float(home[1]), float(home[2])) == (start["lat"], start["lon"])

@@ -137,3 +137,32 @@ def test_a_flight_cancelled_before_it_starts_commands_nothing(fly):
 
     assert report.aborted and report.abort_reason == "cancelled" and report.reached == []
     assert report.arm is None and not vehicle.state.armed
+
+
+@pytest.mark.parametrize(("after", "mode"), [("rtl", Mode.RTL), ("land", Mode.LAND), ("hold", Mode.MISSION)])
+def test_after_the_last_item_the_bridge_commands_what_it_was_configured_to(fly, after, mode):
+    vehicle, bridge, events = fly(bridge_config=BridgeConfig(after_mission=after), platform="quad", speedup=10)
+
+    report = bridge.fly_waypoints(waypoints((0, 15)), timeout_s=SAFETY_TIMEOUT_S)
+
+    assert report.completed and not report.aborted
+    if after == "hold":
+        assert report.after_mission is None  # nothing commanded: the vehicle holds at the end, on its own
+    else:
+        assert report.after_mission is not None and report.after_mission.accepted
+        # commanded at once: within a simulated second of the last item
+        assert events.time_of(f"mode {after.upper()}") - events.time_of("mission item 1 reached") < 1.0
+    assert wait_until(lambda: vehicle.mode == mode, 5.0)
+    if after != "hold":
+        assert wait_until(lambda: vehicle.state.landed, 60.0)  # RTL and land both end on the ground (rotorcraft)
+
+
+def test_a_refused_after_mission_command_is_reported_not_raised(fly):
+    # ArduPlane lands only through a mission's NAV_LAND: NAV_LAND is UNSUPPORTED and it has no LAND mode
+    vehicle, bridge, _ = fly(bridge_config=BridgeConfig(after_mission="land"), platform="techpod",
+                             autopilot="ardupilot", speedup=20)  # fmt: skip
+
+    report = bridge.fly_waypoints(waypoints((0, 300), alt=40.0), timeout_s=SAFETY_TIMEOUT_S)
+
+    assert report.completed and report.after_mission is not None and not report.after_mission.accepted
+    assert report.after_mission.result == "unsupported"

@@ -2,7 +2,9 @@
 
 It connects, reads position and attitude, uploads a mission with mission_raw, downloads it back, arms, starts
 it, and sees MISSION_ITEM_REACHED for every item (both as raw MAVLink through mavlink_direct and as
-mission_raw's progress). Both processes run in their own process groups and are stopped in the fixture.
+mission_raw's progress). It also sees what ground stations expect (issue 10): health.is_armable (SYS_STATUS's
+PREARM_CHECK), fixedwing_metrics (VFR_HUD), MAV_SYS_ID as an integer parameter, and PROTOCOL_VERSION after
+MAV_CMD_REQUEST_PROTOCOL_VERSION. Both processes run in their own process groups and are stopped in the fixture.
 """
 
 from __future__ import annotations
@@ -122,6 +124,57 @@ async def fly(grpc_port: int) -> dict:
     seen["reached"], seen["progress"], seen["mission"] = reached, progress, mission
     seen["in_air"] = await asyncio.wait_for(first(drone.telemetry.in_air()), 10)
     return seen
+
+
+async def expectations(grpc_port: int) -> dict:
+    """What a MAVSDK ground station reads before and during a take-off: health, VFR_HUD, a parameter, the protocol."""
+    import json
+
+    from mavsdk_grpc import System
+    from mavsdk_grpc.mavlink_direct import MavlinkMessage
+
+    drone = System(mavsdk_server_address="127.0.0.1", port=grpc_port)
+    await drone.connect()
+    await asyncio.wait_for(first(drone.core.connection_state(), lambda s: s.is_connected), 20)
+    seen: dict = {"armable": await asyncio.wait_for(first(drone.telemetry.health(), lambda h: h.is_armable), 10)}
+    seen["sysid"] = await asyncio.wait_for(drone.param.get_param_int("MAV_SYS_ID"), 10)  # WRONG_TYPE if a float
+
+    answers: list = []
+
+    async def watch_protocol_version():
+        async for message in drone.mavlink_direct.message("PROTOCOL_VERSION"):
+            answers.append(json.loads(message.fields_json))
+            return
+
+    watcher = asyncio.ensure_future(watch_protocol_version())
+    await asyncio.sleep(0.5)  # let the subscription reach mavsdk_server
+    request = {"target_system": 1, "target_component": 1, "command": 519, "confirmation": 0,  # REQUEST_PROTOCOL_VERSION
+               "param1": 1, "param2": 0, "param3": 0, "param4": 0, "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
+    await drone.mavlink_direct.send_message(MavlinkMessage("COMMAND_LONG", 0, 0, 1, 1, json.dumps(request)))
+    try:
+        await asyncio.wait_for(watcher, 10)
+    finally:
+        watcher.cancel()
+    seen["protocol_version"] = answers[0]
+
+    seen["hud_on_ground"] = await asyncio.wait_for(first(drone.telemetry.fixedwing_metrics()), 10)
+    await asyncio.wait_for(drone.action.arm(), 10)
+    await asyncio.wait_for(drone.action.takeoff(), 10)
+    seen["hud_climbing"] = await asyncio.wait_for(
+        first(drone.telemetry.fixedwing_metrics(), lambda m: m.climb_rate_m_s > 1.0), 20)
+    return seen
+
+
+def test_mavsdk_server_sees_what_ground_stations_expect_of_skyfuse_sitl(sitl_and_server):
+    seen = asyncio.run(asyncio.wait_for(expectations(sitl_and_server), 90))
+
+    assert seen["armable"].is_armable  # SYS_STATUS: PREARM_CHECK present, enabled and healthy
+    assert seen["sysid"] == 1
+    assert (seen["protocol_version"]["version"], seen["protocol_version"]["min_version"],
+            seen["protocol_version"]["max_version"]) == (200, 100, 200)  # fmt: skip
+    ground, climbing = seen["hud_on_ground"], seen["hud_climbing"]
+    assert ground.throttle_percentage == 0.0 and abs(ground.absolute_altitude_m - HOME[2]) < 5.0
+    assert climbing.throttle_percentage > 0.0 and climbing.absolute_altitude_m > ground.absolute_altitude_m
 
 
 def test_mavsdk_server_flies_a_mission_raw_mission_on_skyfuse_sitl(sitl_and_server):

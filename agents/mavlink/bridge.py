@@ -9,6 +9,7 @@
     ArduPilot Plane:                  arm → DO_SET_MODE AUTO → MISSION_START (the mission's take-off item launches it)
     follow MISSION_ITEM_REACHED       until the last item, the timeout (→ abort), the caller's cancel event or
                                       interrupt (→ abort)
+    after the last item               BridgeConfig.after_mission: RTL, land, or hold (nothing commanded)
 
 Completion does not hang on one message. MISSION_ITEM_REACHED travels once, over
 UDP, and can be lost; the flight then completes from other evidence, and the items
@@ -66,6 +67,7 @@ from agents.mavlink.mission import (
 )
 from agents.mavlink.modes import (
     Autopilot,
+    ModeError,
     autopilot_of,
     guided_mode,
     is_fixed_wing,
@@ -195,6 +197,8 @@ class FlightReport:
     # What showed the last item done: "item_reached" (its MISSION_ITEM_REACHED), "mission_state" (MISSION_CURRENT
     # said COMPLETE), "mission_current" (MISSION_CURRENT moved past it), "position" (at the last waypoint); None: not.
     completed_by: Literal["item_reached", "mission_state", "mission_current", "position"] | None = None
+    # The answer to config.after_mission's command (RTL or land) once completed; None: hold (nothing commanded).
+    after_mission: CommandResult | None = None
 
     @property
     def inferred_seqs(self) -> list[int]:
@@ -668,11 +672,24 @@ class MavlinkBridge:
             finally:
                 self._cancel = None
         report.completed = True
-        if self.config.after_mission == "rtl":
-            self.return_to_launch()
-        elif self.config.after_mission == "land":
-            self.land()
+        report.after_mission = self._after_mission()
         return report
+
+    def _after_mission(self) -> CommandResult | None:
+        """Command config.after_mission once the last item is done: RTL, land, or nothing ("hold": the vehicle
+        holds on its own, as PX4 and ArduPilot do at a mission's end). A refusal is returned, not raised: the
+        mission was flown."""
+        action = self.config.after_mission
+        if action == "hold":
+            return None
+        try:
+            result = self.return_to_launch() if action == "rtl" else self.land()
+        except ModeError as exc:  # no such mode on this autopilot (ArduPlane has no LAND mode, for one)
+            log.warning("after the mission, %s: %s", action, exc)
+            return CommandResult(mavlink.MAV_CMD_DO_SET_MODE, "unsupported", False)
+        if not result.accepted:
+            log.warning("after the mission, %s: the vehicle answered %s", action, result.result)
+        return result
 
     def _abort_flight(self, report: FlightReport, reason: str) -> FlightReport:
         """Mark the report aborted and, if the vehicle is armed, command the abort action (RTL or land)."""
