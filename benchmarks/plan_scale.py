@@ -129,7 +129,9 @@ def run_once(goal, fleet, free_area, partitioner):
         "makespan_min": result.makespan_s / 60,
         "area_error": part.max_area_error,
         "compactness": part.min_compactness,
-        "covered": covered / free_area,  # of the whole free region: strips may leave pieces out
+        # of the whole free region less the keep-out margin: strips may leave pieces out
+        "covered": covered / (free_area - result.kept_out_m2),
+        "kept_out": result.kept_out_m2 / free_area,  # of the free region, lost to the margin
         "leaves": len(result.agents),
     }
 
@@ -150,7 +152,7 @@ def main() -> None:
 
     print(f"median of {runs} run(s) per case; times in seconds; {len(cases)} case(s)\n")
     header = f"{'case':<22}{'planner':<10}{'total':>7}" + "".join(f"{s[:9]:>10}" for s in STAGES)
-    header += f"{'makespan':>10}{'area err':>9}{'PP min':>8}{'covered':>9}"
+    header += f"{'makespan':>10}{'area err':>9}{'PP min':>8}{'covered':>9}{'kept out':>9}"
     print(header)
     print("-" * len(header))
     for n, area in cases:
@@ -161,7 +163,8 @@ def main() -> None:
             rows[name] = median_of([run_once(goal, fleet, free_area, partitioner) for _ in range(runs)])
             r = rows[name]
             print(f"{label:<22}{name:<10}{r['total']:>7.2f}" + "".join(f"{r[s]:>10.3f}" for s in STAGES)
-                  + f"{r['makespan_min']:>9.1f}m{r['area_error']:>9.2%}{r['compactness']:>8.2f}{r['covered']:>9.1%}")
+                  + f"{r['makespan_min']:>9.1f}m{r['area_error']:>9.2%}{r['compactness']:>8.2f}{r['covered']:>9.1%}"
+                  + f"{r['kept_out']:>9.1%}")
             sys.stdout.flush()
         ours, base = rows["skyfuse"], rows["strips"]
         print(f"{'':<22}{'ratio':<10}{ours['total'] / base['total']:>7.2f}  "

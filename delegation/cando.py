@@ -24,6 +24,7 @@ import shapely.ops
 from delegation.context import DelegationContext
 from delegation.coverage import CoverageConfig, CoverageError, CoveragePath, plan_coverage
 from delegation.estimate import SurveyChoice, choose_survey, quick_sweep_length
+from delegation.keep_out import KeepOutError, clear_of_keep_out, effective_keep_out, keep_out_zone
 from delegation.messages import Check
 from delegation.profiles import AgentProfile, LonLat
 from mapping.geo import geometry_lonlat2utm, lonlat2utm, utm2lonlat, utm_crs_for_bounds
@@ -40,6 +41,9 @@ class LeafEstimate:
     survey: SurveyChoice | None = None
     path: CoveragePath | None = None
     sweep_rate_m2ps: float | None = None
+    keep_out_m: float = 0.0  # the margin from no-fly zones this scan keeps
+    region: shapely.Geometry | None = None  # the part less the margin, when the agent had to cut it
+    kept_out_m2: float = 0.0  # what that cut took
 
 
 @dataclass(frozen=True)
@@ -168,14 +172,20 @@ def _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverag
     if isinstance(survey, tuple):
         return survey
     part = geometry_lonlat2utm(p.region.to_shapely(), crs)
-    no_fly = _no_fly_utm(p.no_fly, crs)
+    no_fly = no_fly_utm(p.no_fly, crs)
+    margin = effective_keep_out(agent.keep_out, p.keep_out_m)
+    try:
+        cut, kept_out = _clear_part(part, no_fly, margin, node.label)
+    except KeepOutError as exc:
+        return "capability", f"{agent.id} cannot keep clear of the no-fly zones: {exc}"
+    part = cut if cut is not None else part
     turn_radius = agent.min_turn_radius_m if not agent.can_hover else 0.0
     speed = agent.cruise_speed_mps
     path: CoveragePath | None = None
     if exact:
         try:
             path = plan_coverage(
-                part, survey.swath_m, start_xy=here, min_turn_radius=turn_radius, no_fly=no_fly,
+                part, survey.swath_m, start_xy=here, min_turn_radius=turn_radius, no_fly=no_fly, keep_out_m=margin,
                 config=coverage.model_copy(update={"overlap": p.overlap}),
             )
         except CoverageError as exc:
@@ -192,10 +202,26 @@ def _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverag
     hover_turns = turns * agent.turn_time_s if agent.can_hover else 0.0
     duration = climb + transit + length / speed + hover_turns
     back = float(np.hypot(end[0] - home[0], end[1] - home[1])) / speed + survey.altitude_m / agent.climb_rate_mps
-    return LeafEstimate(duration, back, end, survey, path, survey.spacing_m * speed)
+    return LeafEstimate(duration, back, end, survey, path, survey.spacing_m * speed, margin, cut, kept_out)
 
 
-def _no_fly_utm(areas, crs) -> shapely.Geometry | None:
+_CLEAR_TOL = 1e-6  # overlap with the margin, relative to the part, below which a part counts as clear
+
+
+def _clear_part(part, no_fly, margin: float, label: str):
+    """The part cut clear of the keep-out margin and the area cut, or (None, 0) when it is clear already.
+
+    Parts the delegator made are clear (it cut the region with the team's widest margin);
+    a leaf written by hand may not be. Cut in pieces, the agent flies the largest: a leaf
+    is one polygon, and the ground left out is counted with the margin's.
+    """
+    if no_fly is None or part.intersection(keep_out_zone(no_fly, margin)).area <= _CLEAR_TOL * part.area:
+        return None, 0.0
+    clear, lost = clear_of_keep_out(part, no_fly, margin, label, largest=True)
+    return clear, lost.area
+
+
+def no_fly_utm(areas, crs) -> shapely.Geometry | None:
     if not areas:
         return None
     return shapely.union_all([geometry_lonlat2utm(a.to_shapely(), crs) for a in areas])

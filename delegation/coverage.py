@@ -21,11 +21,16 @@ lanes divided by the lane spacing, and the best direction minimises it. The step
 5. measures: length, turns, the tightest turn flown and the covered fraction of the
    part, computed from the waypoints rather than trusted from the construction.
 
+Every path keeps ``keep_out_m`` from the no-fly zones (`delegation.keep_out`): the planner
+works round the zones grown by that margin, and a fixed-wing's turns, checked as waypoints
+every ``arc_step_deg``, keep clear by the arcs' bulge beyond their chords as well.
+
 Geometry is planar, in metres (the caller projects, e.g. to a UTM zone).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -36,6 +41,7 @@ from shapely.geometry import LineString, MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from delegation.dubins import dubins_words
+from delegation.keep_out import keep_out_zone
 from delegation.visibility import VisibilityGraph
 
 
@@ -106,6 +112,8 @@ class CoveragePath:
     min_turn_radius_m: float  # tightest turn flown, from waypoint triples; inf when straight
     coverage_fraction: float  # area(part ∩ buffer(path, swath/2)) / area(part)
     contours: list = field(default_factory=list)  # contour passes around no-fly zones, as LineStrings
+    dubins_legs: list = field(default_factory=list)  # a fixed-wing's turns as flown (DubinsPath), to sample finely
+    keep_out_m: float = 0.0  # the margin kept from the no-fly zones
 
 
 # --- the planner --------------------------------------------------------------------
@@ -118,9 +126,10 @@ def plan_coverage(
     start_xy=None,
     min_turn_radius: float = 0.0,
     no_fly=None,
+    keep_out_m: float = 0.0,
     config: CoverageConfig | None = None,
 ) -> CoveragePath:
-    """Plan a boustrophedon coverage path over ``part`` that never crosses ``no_fly``.
+    """Plan a boustrophedon coverage path over ``part`` that keeps ``keep_out_m`` from ``no_fly``.
 
     ``min_turn_radius == 0`` is a platform that turns on the spot (lane ends joined by
     straight lines); ``> 0`` is a fixed-wing, whose every turn is flown at that radius or
@@ -128,26 +137,26 @@ def plan_coverage(
     Raises `CoverageError` on bad input or when no flyable path exists.
     """
     cfg = config or CoverageConfig()
-    part, no_fly, swath, radius = _checked_inputs(part, swath, min_turn_radius, no_fly)
+    part, no_fly, swath, radius, keep_out = _checked_inputs(part, swath, min_turn_radius, no_fly, keep_out_m)
     origin = np.asarray(part.centroid.coords[0])  # work near (0, 0): UTM coordinates lose digits
-    part, no_fly = _shift(part, -origin), _shift(no_fly, -origin)
+    part, no_fly = _shift(part, -origin), _shift(no_fly, -origin)  # no_fly: now the zones grown by the margin
     spacing = swath * (1.0 - cfg.overlap)
 
-    site = _Site(part, no_fly, spacing, radius, origin)
+    site = _Site(part, no_fly, spacing, radius, origin, _arc_bulge(radius, cfg.arc_step_deg))
     angle = _best_sweep_angle(part, site.sweep_region, spacing, cfg.angle_step_deg)
     lanes = _sweep_lanes(part, site.lane_region(angle), angle, spacing)
     contours = _contour_passes(site)
     start = None if start_xy is None else np.asarray(start_xy, dtype=float)[:2] - origin
     order = _order_passes(lanes + contours, start)
-    waypoints, flown = _fly(order, site, cfg.arc_step_deg)
+    waypoints, flown, legs = _fly(order, site, cfg.arc_step_deg)
 
-    return _measured(waypoints, flown, part, origin, angle, swath, spacing)
+    return _measured(waypoints, flown, legs, part, origin, angle, swath, spacing, keep_out)
 
 
 # --- inputs -------------------------------------------------------------------------
 
 
-def _checked_inputs(part, swath, min_turn_radius, no_fly):
+def _checked_inputs(part, swath, min_turn_radius, no_fly, keep_out_m):
     if not isinstance(part, (Polygon, MultiPolygon)) or part.is_empty or not part.area > 0.0:
         raise CoverageError(f"part must be a non-empty polygon, got {getattr(part, 'geom_type', type(part).__name__)}")
     if not part.is_valid:
@@ -158,6 +167,9 @@ def _checked_inputs(part, swath, min_turn_radius, no_fly):
     radius = float(min_turn_radius)
     if not (math.isfinite(radius) and radius >= 0.0):
         raise CoverageError(f"min_turn_radius must be >= 0 m, got {min_turn_radius}")
+    keep_out = float(keep_out_m)
+    if not (math.isfinite(keep_out) and keep_out >= 0.0):
+        raise CoverageError(f"keep_out_m must be >= 0 m, got {keep_out_m}")
     if no_fly is not None:
         if not isinstance(no_fly, BaseGeometry):
             no_fly = shapely.union_all(list(no_fly))
@@ -170,9 +182,11 @@ def _checked_inputs(part, swath, min_turn_radius, no_fly):
             no_fly = shapely.union_all(polys)
             if not no_fly.is_valid:
                 raise CoverageError(f"no_fly is not a valid polygon: {shapely.is_valid_reason(no_fly)}")
+            no_fly = keep_out_zone(no_fly, keep_out)
             if part.difference(no_fly).area <= 1e-9 * part.area:
-                raise CoverageError("the part lies entirely within the no-fly zones")
-    return part, no_fly, swath, radius
+                margin = f" and their {keep_out:g} m keep-out margin" if keep_out > 0.0 else ""
+                raise CoverageError(f"the part lies entirely within the no-fly zones{margin}")
+    return part, no_fly, swath, radius, keep_out
 
 
 def _shift(geom, offset):
@@ -184,10 +198,15 @@ def _shift(geom, offset):
 # --- the site: where lanes go and where the UAV may fly -----------------------------
 
 
-_MARGIN = 1e-6  # keep-out margin around no-fly zones, relative to the spacing
+_MARGIN = 1e-6  # numerical clearance around the (grown) no-fly zones, relative to the spacing
 _MIN_STEP = 1e-6  # shorter lanes and waypoint steps are dropped, relative to the spacing
 _ROUND = 1.05  # fixed-wing clearances and smoothing radii, relative to the turn radius
 _QUAD = 16  # arc segments per quarter circle on contour passes
+
+
+def _arc_bulge(radius, arc_step_deg) -> float:
+    """How far a turn arc strays outside the chords of its waypoints: R·(1 − cos(step/2))."""
+    return radius * (1.0 - math.cos(math.radians(arc_step_deg) / 2.0))
 
 
 def _lane_clearance(spacing, radius) -> float:
@@ -205,13 +224,13 @@ def _lane_clearance(spacing, radius) -> float:
 class _Site:
     """The part's flight geometry: lane regions, contour rings, the keep-out and its routers."""
 
-    def __init__(self, part, no_fly, spacing, radius, origin):
+    def __init__(self, part, no_fly, spacing, radius, origin, bulge=0.0):
         self.part, self.no_fly, self.spacing, self.radius = part, no_fly, spacing, radius
         self.origin = origin  # of the local frame, to name places in the caller's frame
         self.eps = _MARGIN * spacing
         # part ⊕ s/2, with its arcs' chords pushed out to enclose the true disc (8 per quarter)
         grown = part.buffer(0.5 * spacing / math.cos(math.pi / 32.0))
-        self.forbid = None  # flight must not touch this: the zones plus half the margin
+        self.forbid = None  # waypoint chords must not touch this: the zones, half eps and the arcs' bulge
         self.near = None  # the zones close enough to the part to shadow its lanes
         self.rings = []  # contour passes, closed rings of vertices
         self.densify = 0.5 * spacing if radius == 0.0 else max(spacing, 2.0 * _ROUND * radius)
@@ -221,7 +240,7 @@ class _Site:
         if no_fly is None:
             self.sweep_region = grown
             return
-        self.forbid = no_fly.buffer(0.5 * self.eps, join_style="mitre")
+        self.forbid = no_fly.buffer(0.5 * self.eps + bulge, join_style="mitre")
         shapely.prepare(self.forbid)
         self.sweep_region = grown.difference(no_fly.buffer(self.eps, join_style="mitre"))
         smooth = _ROUND * radius
@@ -556,29 +575,29 @@ def _dist(a, b) -> float:
 
 
 def _fly(order, site, arc_step_deg):
-    """Waypoints of the whole flight, and each pass as flown (lane or contour, in order)."""
+    """Waypoints of the whole flight, each pass as flown (lane or contour, in order), and the Dubins words."""
     steps = _fly_straight(order, site) if site.radius == 0.0 else _fly_dubins(order, site, arc_step_deg)
-    waypoints = np.vstack([c for _, leg, xy in steps for c in (leg[1:-1], xy)])
+    waypoints = np.vstack([c for _, leg, xy, _ in steps for c in (leg[1:-1], xy)])
     keep = np.r_[True, np.linalg.norm(np.diff(waypoints, axis=0), axis=1) > _MIN_STEP * site.spacing]
-    return waypoints[keep], [(p, xy) for p, _, xy in steps]
+    return waypoints[keep], [(p, xy) for p, _, xy, _ in steps], [w for *_, words in steps for w in words]
 
 
 def _fly_straight(order, site):
-    """(pass, leg into it, pass as flown) for a platform that turns on the spot."""
+    """(pass, leg into it, pass as flown, no Dubins words) for a platform that turns on the spot."""
     steps = []
     for p, entry in order:
         if not steps:
-            steps.append((p, np.zeros((0, 2)), _oriented(p, entry, 1)))
+            steps.append((p, np.zeros((0, 2)), _oriented(p, entry, 1), []))
             continue
         here = steps[-1][2][-1]
         # a ring is entered at its point nearest to here, not just at a vertex
         xy = _ring_from(p.xy, here) if p.closed else _oriented(p, entry, 1)
-        steps.append((p, _straight_leg(here, xy[0], site), xy))
+        steps.append((p, _straight_leg(here, xy[0], site), xy, []))
     return steps
 
 
 def _fly_dubins(order, site, arc_step_deg):
-    """(pass, leg into it, pass as flown) for a fixed-wing, in the greedy order where it can.
+    """(pass, leg into it, pass as flown, the leg's Dubins words) for a fixed-wing, in the greedy order where it can.
 
     A pass it cannot reach from where it is waits and is tried again, from either end,
     after each later pass. When nothing left is reachable, the waiting slivers (shorter
@@ -595,27 +614,28 @@ def _fly_dubins(order, site, arc_step_deg):
             waiting = [(q, e) for q, e in waiting if _polyline_length(q.xy) >= sliver]
             if not waiting:
                 break
-            p, _, xy = steps.pop()
+            p = steps.pop()[0]
             if _polyline_length(p.xy) >= sliver or not steps:
                 raise waiting[0][1]
-            steps[-1] = (*steps[-1][:2], untrimmed.pop())
+            prev, prev_leg, _, prev_words = steps[-1]
+            steps[-1] = (prev, prev_leg, untrimmed.pop(), prev_words)
             queue, waiting = [(q, -1) for q, _ in waiting], []
             continue
         p, entry = queue.pop(0)
         if not steps:
-            steps.append((p, np.zeros((0, 2)), _oriented(p, entry, 1)))
+            steps.append((p, np.zeros((0, 2)), _oriented(p, entry, 1), []))
             untrimmed.append(None)
             continue
-        prev, prev_leg, prev_xy = steps[-1]
+        prev, prev_leg, prev_xy, prev_words = steps[-1]
         try:
-            before, leg, xy = _join(prev_xy, prev, p, entry, site, arc_step_deg, either_end=entry < 0)
+            before, leg, words, xy = _join(prev_xy, prev, p, entry, site, arc_step_deg, either_end=entry < 0)
         except CoverageError as error:
             waiting.append((p, error))
             continue
         if p.closed and queue:
             xy = _ring_exit(xy, *queue[0], site, arc_step_deg)
-        steps[-1] = (prev, prev_leg, before)
-        steps.append((p, leg, xy))
+        steps[-1] = (prev, prev_leg, before, prev_words)
+        steps.append((p, leg, xy, words))
         untrimmed.append(prev_xy)
         queue, waiting = [(q, -1) for q, _ in waiting] + queue, []
     return steps
@@ -679,7 +699,7 @@ def _straight_leg(a, b, site) -> np.ndarray:
 def _join(before, prev: _Pass, p: _Pass, entry: int, site, arc_step_deg, either_end=False):
     """A fixed-wing's way from the pass just flown (``before``, its vertices) into pass ``p``.
 
-    Returns the previous pass as now flown, the connecting leg and ``p`` as flown. When no
+    Returns the previous pass as now flown, the connecting leg, its Dubins words and ``p`` as flown. When no
     turn fits (a lane ending in a nook of a no-fly zone), the lane before gives up its
     end, the lane after its start, or both, R/2 at a time, until one does; the contour
     passes see most of the ground given up and the coverage figure counts the rest.
@@ -698,11 +718,11 @@ def _join(before, prev: _Pass, p: _Pass, entry: int, site, arc_step_deg, either_
                 continue
             target = p if cut_after == 0 else _Pass(nxt, p.lane, span=p.span)
             try:
-                leg, xy = _turn_into(pose, target, e if cut_after == 0 else 0, site, arc_step_deg)
+                leg, words, xy = _turn_into(pose, target, e if cut_after == 0 else 0, site, arc_step_deg)
             except CoverageError as err:
                 error = error or err
                 continue
-            return shorter, leg, xy
+            return shorter, leg, words, xy
     raise error
 
 
@@ -731,7 +751,7 @@ def _cut(xy, p: _Pass, length: float, at_start: bool):
 
 
 def _turn_into(pose, p: _Pass, entry: int, site, arc_step_deg):
-    """A fixed-wing's connection into pass ``p``: the leg and the pass's vertices as flown.
+    """A fixed-wing's connection into pass ``p``: the leg, its Dubins words and the pass's vertices as flown.
 
     Closed rings may be joined at their nearest vertices in either direction: the
     shortest direct Dubins connection clear of the zones wins; only when there is none
@@ -750,18 +770,19 @@ def _turn_into(pose, p: _Pass, entry: int, site, arc_step_deg):
     for _, i, word in words:
         leg = _sampled(word, goals[i], arc_step_deg)
         if site.clear(leg):
-            return leg, options[i]
+            return leg, [word], options[i]
     for xy, goal in zip(options, goals):
-        leg = _via_dubins(start, goal, site, arc_step_deg)
-        if leg is not None:
-            return leg, xy
+        via = _via_dubins(start, goal, site, arc_step_deg)
+        if via is not None:
+            return *via, xy
     raise CoverageError(
         f"a fixed-wing with turn radius {site.radius:g} m cannot fly from {site.where(pose[0])} "
         f"to {site.where(p.xy[entry])} without crossing a no-fly zone")
 
 
 def _via_dubins(a, b, site, arc_step_deg):
-    """Dubins legs through the corners of the shortest path around the zones grown by R; None if blocked.
+    """Dubins legs (waypoints, words) through the corners of the shortest path around the zones grown by R;
+    None if blocked.
 
     Each corner is passed heading along the bisector of the path's turn there.
     """
@@ -783,7 +804,8 @@ def _via_dubins(a, b, site, arc_step_deg):
 
 
 def _dubins_through(a, b, route, site, arc_step_deg):
-    """Dubins legs from pose a to pose b through the inner points of ``route``; None if one is blocked."""
+    """Dubins legs (waypoints, words) from pose a to pose b through the inner points of ``route``; None if
+    one is blocked."""
     poses = [a]
     for k in range(1, len(route) - 1):
         d1 = route[k] - route[k - 1]
@@ -791,21 +813,22 @@ def _dubins_through(a, b, route, site, arc_step_deg):
         d = d1 / max(np.linalg.norm(d1), 1e-12) + d2 / max(np.linalg.norm(d2), 1e-12)
         poses.append((route[k][0], route[k][1], math.atan2(d[1], d[0])))
     poses.append(b)
-    pieces = []
+    pieces, words = [], []
     for s, g in zip(poses[:-1], poses[1:]):
-        piece = _clear_dubins(s, g, site, arc_step_deg)
-        if piece is None:
+        found = _clear_dubins(s, g, site, arc_step_deg)
+        if found is None:
             return None
-        pieces.append(piece if not pieces else piece[1:])
-    return np.vstack(pieces)
+        pieces.append(found[0] if not pieces else found[0][1:])
+        words.append(found[1])
+    return np.vstack(pieces), words
 
 
 def _clear_dubins(a, b, site, arc_step_deg):
-    """The shortest Dubins word from a to b that keeps out of the zones, as waypoints; None if none does."""
+    """The shortest Dubins word from a to b that keeps out of the zones, as (waypoints, word); None if none does."""
     for word in dubins_words(a, b, site.radius):
         xy = _sampled(word, b, arc_step_deg)
         if site.clear(xy):
-            return xy
+            return xy, word
     return None
 
 
@@ -826,7 +849,7 @@ def _polyline_length(xy) -> float:
 # --- step 5: measures ---------------------------------------------------------------
 
 
-def _measured(waypoints, flown, part, origin, angle, swath, spacing) -> CoveragePath:
+def _measured(waypoints, flown, legs, part, origin, angle, swath, spacing, keep_out) -> CoveragePath:
     # buffered in pieces and merged: one buffer of a long, self-crossing path is far slower
     pieces = [LineString(waypoints[i : i + 33]) for i in range(0, max(len(waypoints) - 1, 1), 32)]
     seen = shapely.union_all(shapely.buffer(np.array(pieces, dtype=object), 0.5 * swath))
@@ -834,6 +857,8 @@ def _measured(waypoints, flown, part, origin, angle, swath, spacing) -> Coverage
     world = waypoints + origin
     lanes = [LineString(xy + origin) for p, xy in flown if p.lane >= 0]
     contours = [LineString(xy + origin) for p, xy in flown if p.lane < 0]
+    ox, oy = origin
+    legs = [dataclasses.replace(w, start=(w.start[0] + ox, w.start[1] + oy, w.start[2])) for w in legs]
     return CoveragePath(
         waypoints=world,
         lanes=lanes,
@@ -845,6 +870,8 @@ def _measured(waypoints, flown, part, origin, angle, swath, spacing) -> Coverage
         min_turn_radius_m=tightest_turn_radius(waypoints),
         coverage_fraction=float(min(covered, 1.0)),
         contours=contours,
+        dubins_legs=legs,
+        keep_out_m=keep_out,
     )
 
 

@@ -10,7 +10,8 @@ A1 asks A2 to take on a task under a context of constraints:
   after another; an elementary node goes to auction, and the winner is asked.
 
 `scan-map` expands into C(scan-map-single × n): the capable agents are
-found by a call for proposals, the free region is partitioned among them in
+found by a call for proposals, the free region (less the no-fly zones and the
+team's widest keep-out margin, `delegation.keep_out`) is partitioned among them in
 proportion to their sweep rates, and the parts are allocated by sequential
 single-item auctions, each bid being the bidder's completion time after what
 it already won. On failure delegation tries alternatives: the next bidder of
@@ -26,7 +27,9 @@ import numpy as np
 import shapely
 
 from delegation.broker import Broker
+from delegation.cando import no_fly_utm
 from delegation.context import Commitment, DelegationContext
+from delegation.keep_out import DEFAULT_KEEP_OUT_M, KeepOutError, clear_of_keep_out, effective_keep_out, margin_shares
 from delegation.messages import Bid, CallForProposals, DelegateRequest
 from delegation.partition import PartitionConfig, PartitionError, PartitionResult, partition_region
 from delegation.schedule import plan_network
@@ -151,9 +154,10 @@ class Delegator:
         """scan-map → C(scan-map-single × n), trying fewer agents when n cannot make it."""
         with self.stopwatch.stage("expansion"):
             crs = utm_crs_for_geometry(node.params.region.to_shapely())
-            free = _free_area(node, crs)
+            region, no_fly = _areas_utm(node, crs)
             prototype = ScanMapSingleNode(params=ScanMapSingleParams(
-                region=node.params.region, no_fly=node.params.no_fly, overlap=node.params.overlap))
+                region=node.params.region, no_fly=node.params.no_fly, overlap=node.params.overlap,
+                keep_out_m=node.params.keep_out_m))
         with self.stopwatch.stage("auction"):
             bids = self.broker.call_for_proposals(CallForProposals(node=prototype, context=context.below(node), invited=invited))
         capable = sorted(
@@ -168,15 +172,18 @@ class Delegator:
         reasons = []
         for n in range(len(capable), 0, -1):
             team = capable[:n]  # drop the slowest sweeper first
+            margin = _team_keep_out(team, node)
             try:
                 with self.stopwatch.stage("partitioning"):
+                    free, lost = clear_of_keep_out(region, no_fly, margin, node.label)
                     partition = self._partition(free, team, crs)
-            except PartitionError as exc:
+            except (KeepOutError, PartitionError) as exc:
                 return Outcome(False, node, context, f"cannot partition {node.label}: {exc}")
             with self.stopwatch.stage("expansion"):
                 parts = [GeoPolygon.from_shapely(geometry_utm2lonlat(p, crs)) for p in partition.parts]
+                kept_out = margin_shares(partition.parts, lost, margin)
                 order = np.argsort(-partition.areas, kind="stable")  # auction the big parts first
-                expansion = concurrent_scan(node, [parts[i] for i in order])
+                expansion = concurrent_scan(node, [parts[i] for i in order], [float(kept_out[i]) for i in order])
             self._log(self.me, self.me, node, "expanded", f"into C(scan-map-single × {n}) for {', '.join(b.agent for b in team)}")
             out = self._delegate_children(expansion, context, [b.agent for b in team])
             if out.ok:
@@ -223,11 +230,18 @@ def _no_bidder(node: Node, bids: list[Bid]) -> str:
     return f"no agent can do {node.label}: " + "; ".join(f"{b.agent}: {'; '.join(b.reasons)}" for b in bids)
 
 
-def _free_area(node: ScanMapNode, crs) -> shapely.Geometry:
-    region = geometry_lonlat2utm(node.params.region.to_shapely(), crs)
-    if node.params.no_fly:
-        region = region.difference(shapely.union_all([geometry_lonlat2utm(a.to_shapely(), crs) for a in node.params.no_fly]))
-    return region
+def _areas_utm(node: ScanMapNode, crs) -> tuple[shapely.Geometry, shapely.Geometry | None]:
+    """The scan's region and the union of its no-fly zones (None without any), in the UTM zone."""
+    return geometry_lonlat2utm(node.params.region.to_shapely(), crs), no_fly_utm(node.params.no_fly, crs)
+
+
+def _team_keep_out(team: list[Bid], node: ScanMapNode) -> float:
+    """The widest margin any of the team keeps, so that each part is clear for whoever wins it.
+
+    A bid without a margin (an agent that does not say) counts as the default platform's.
+    """
+    goal = node.params.keep_out_m
+    return max(effective_keep_out(DEFAULT_KEEP_OUT_M if b.keep_out_m is None else b.keep_out_m, goal) for b in team)
 
 
 def _merge(into: Outcome, out: Outcome) -> None:

@@ -47,6 +47,7 @@ class Bid(_Message):
     reasons: list[str] = []
     sweep_rate_m2ps: float | None = None  # for area shares; only for scan tasks
     position: LonLat | None = None  # where the agent would start from
+    keep_out_m: float | None = None  # the margin from no-fly zones it would keep; only for scan tasks
 
 
 class DelegateRequest(_Message):

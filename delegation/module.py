@@ -16,7 +16,8 @@ from delegation.coverage import CoverageConfig
 from delegation.messages import Bid, CallForProposals, DelegateReply, DelegateRequest
 from delegation.profiles import AgentProfile
 from mapping.timing import Stopwatch
-from mapping.geo import utm2lonlat
+from mapping.geo import geometry_utm2lonlat, utm2lonlat
+from tst.geojson import GeoPolygon
 from tst.model import Node, Waypoint
 
 
@@ -46,6 +47,7 @@ class DelegationModule:
             reasons=list(result.reasons),
             sweep_rate_m2ps=estimate.sweep_rate_m2ps if estimate else None,
             position=position,
+            keep_out_m=estimate.keep_out_m if estimate and estimate.survey else None,
         )
 
     def accept(self, request: DelegateRequest) -> DelegateReply:
@@ -111,7 +113,11 @@ class DelegationModule:
                 "speed_mps": self.profile.cruise_speed_mps,
                 "swath_m": est.survey.swath_m,
                 "duration_s": est.duration_s,
+                "keep_out_m": est.keep_out_m,
             }
+            if est.region is not None:  # cut clear of the margin: the leaf says what it covers
+                params["region"] = GeoPolygon.from_shapely(geometry_utm2lonlat(est.region, result.crs))
+                params["kept_out_m2"] = (node.params.kept_out_m2 or 0.0) + est.kept_out_m2
             if est.path is not None:
                 lon, lat = utm2lonlat(est.path.waypoints[:, 0], est.path.waypoints[:, 1], result.crs)
                 alt = est.survey.altitude_m

@@ -3,7 +3,8 @@
 `plan_mission` stands the fleet's delegation modules up behind an in-process
 broker, lets the operator delegate the goal to the delegator, checks the whole
 plan's temporal network, and returns the plan with its quality figures:
-areas, path lengths, durations, costs, coverage and partition balance.
+areas, path lengths, durations, costs, coverage, partition balance, and the
+keep-out margin each agent kept from the no-fly zones with the ground it took.
 """
 
 from __future__ import annotations
@@ -53,6 +54,8 @@ class AgentRow:
     duration_s: float  # flight time of its leaves
     cost_s: float  # completion time after mission start: what it bid
     coverage_fraction: float
+    keep_out_m: float = 0.0  # the margin its paths keep from the no-fly zones
+    kept_out_m2: float = 0.0  # ground beside its parts lost to the margin
 
 
 @dataclass
@@ -71,6 +74,11 @@ class PlanResult:
     @property
     def makespan_s(self) -> float:
         return max((a.cost_s for a in self.agents), default=0.0)
+
+    @property
+    def kept_out_m2(self) -> float:
+        """Ground of the region (outside the no-fly zones) that the keep-out margins leave unplanned."""
+        return sum(a.kept_out_m2 for a in self.agents)
 
 
 def plan_mission(goal: Node, fleet: Fleet, mission_start: datetime | None = None, config: PlanConfig | None = None) -> PlanResult:
@@ -131,6 +139,8 @@ def _agent_rows(plan: Node, fleet: Fleet, outcome) -> tuple[pyproj.CRS, list[Age
             duration_s=sum(outcome.durations.get(leaf.id, 0.0) for leaf in mine),
             cost_s=committed.busy_s,
             coverage_fraction=covered / area if area else 0.0,
+            keep_out_m=max(leaf.params.keep_out_m or 0.0 for leaf in mine),
+            kept_out_m2=sum(leaf.params.kept_out_m2 or 0.0 for leaf in mine),
         ))
     return crs, rows
 

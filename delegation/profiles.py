@@ -12,6 +12,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from delegation.keep_out import platform_keep_out
 from tst.constraints import SensorType
 from tst.model import ELEMENTARY_KINDS
 
@@ -60,6 +61,7 @@ class AgentProfile(BaseModel):
     climb_rate_mps: Annotated[float, Field(gt=0)] = 2.0
     turn_time_s: Annotated[float, Field(ge=0)] = 4.0  # stop-and-turn overhead per lane, hovering platforms
     reserve_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.2  # endurance kept back for contingencies
+    keep_out_m: Annotated[float, Field(ge=0)] | None = None  # from no-fly zones; None: 30 m or the turn radius
 
     @model_validator(mode="after")
     def _consistent(self) -> AgentProfile:
@@ -81,6 +83,11 @@ class AgentProfile(BaseModel):
     @property
     def can_hover(self) -> bool:
         return self.platform != "fixed-wing"
+
+    @property
+    def keep_out(self) -> float:
+        """The margin this platform keeps from no-fly zones (`delegation.keep_out`)."""
+        return platform_keep_out(self.keep_out_m, self.min_turn_radius_m)
 
     @property
     def kinds(self) -> frozenset[str]:

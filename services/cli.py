@@ -95,13 +95,15 @@ def plan(
 
     console.print(render_tree(result.plan), highlight=False, markup=False)
     table = Table(title=f"plan for {goal_tst.label}, mission start {result.mission_start.isoformat()}", box=box.SIMPLE_HEAD)
-    for column in ("agent", "platform", "sensor", "alt m", "area ha", "path km", "flight min", "done at min", "coverage"):
+    columns = ("agent", "platform", "sensor", "alt m", "area ha", "path km", "flight min", "done at min", "coverage",
+               "margin m", "lost ha")
+    for column in columns:
         table.add_column(column, justify="left" if column in ("agent", "platform", "sensor") else "right")
     for row in result.agents:
         table.add_row(
             row.agent, row.platform, row.sensor, f"{row.altitude_m:g}", f"{row.area_m2 / 1e4:.2f}",
             f"{row.path_length_m / 1000:.2f}", f"{row.duration_s / 60:.1f}", f"{row.cost_s / 60:.1f}",
-            f"{row.coverage_fraction:.1%}",
+            f"{row.coverage_fraction:.1%}", f"{row.keep_out_m:g}", f"{row.kept_out_m2 / 1e4:.2f}",
         )
     console.print(table)
     for partition in result.partitions:
@@ -109,6 +111,10 @@ def plan(
             f"partition: {len(partition.parts)} parts, worst area error {partition.max_area_error:.2%}, "
             f"compactness (Polsby–Popper) min {partition.compactness.min():.2f}"
         )
+    if result.kept_out_m2 > 0.0:
+        outside = result.kept_out_m2 + sum(row.area_m2 for row in result.agents)
+        console.print(f"keep-out: {result.kept_out_m2 / 1e4:.2f} ha beside the no-fly zones lost to the margin "
+                      f"({result.kept_out_m2 / outside:.1%} of the ground outside them)")
     try:
         written = write_plan(goal_tst, result, fleet_model, out)
     except OSError as exc:  # disk full, permissions: nothing was written

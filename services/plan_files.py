@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from delegation.keep_out import keep_out_zone
 from delegation.plan import PlanResult
 from delegation.profiles import Fleet
 from mapping.atomic import replaced_together
@@ -62,7 +63,7 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
 
     region, no_fly = _goal_areas(goal)
     if region is not None:
-        add(region, role="region", name=goal.label)
+        add(region, role="region", name=goal.label, kept_out_m2=round(result.kept_out_m2, 1))
     for zone in no_fly:
         add(zone, role="no-fly")
     rows = {row.agent: row for row in result.agents}
@@ -72,12 +73,13 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
         p = leaf.params
         add(leaf.params.region.to_shapely(), role="part", agent=leaf.agent, node=str(leaf.id), name=leaf.label,
             sensor=p.sensor, altitude_above_takeoff_m=p.altitude_m,
-            area_m2=round(geometry_lonlat2utm(p.region.to_shapely(), result.crs).area, 1))
+            area_m2=round(geometry_lonlat2utm(p.region.to_shapely(), result.crs).area, 1),
+            keep_out_m=p.keep_out_m, kept_out_m2=round(p.kept_out_m2 or 0.0, 1))
         if len(p.path) >= 2:
             row = rows.get(leaf.agent)
             add(shapely.LineString([(w.lon, w.lat) for w in p.path]), role="path", agent=leaf.agent,
                 node=str(leaf.id), length_m=round(p.path_length_m or 0.0, 1), speed_mps=p.speed_mps,
-                swath_m=p.swath_m, cost_s=round(row.cost_s, 1) if row else None,
+                swath_m=p.swath_m, cost_s=round(row.cost_s, 1) if row else None, keep_out_m=p.keep_out_m,
                 altitude_above_takeoff_m=p.altitude_m)  # the survey altitude every waypoint is flown at
     for agent in fleet.agents:
         add(shapely.Point(agent.start.lon, agent.start.lat), role="start", agent=agent.id, platform=agent.platform)
@@ -126,6 +128,10 @@ def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
             ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.8, label=f"{leaf.agent} ({leaf.params.sensor}, {leaf.params.altitude_m:g} m)")
     for zone in no_fly:
         ax.add_patch(patch(geometry_lonlat2utm(zone, crs), facecolor="red", alpha=0.35, edgecolor="red", hatch="//", label="no-fly"))
+    margin = max((row.keep_out_m for row in result.agents), default=0.0)
+    if no_fly and margin > 0.0:  # the widest margin kept: parts and paths stay outside this line
+        zones = keep_out_zone(shapely.union_all([geometry_lonlat2utm(z, crs) for z in no_fly]), margin)
+        ax.add_patch(patch(zones, facecolor="none", edgecolor="red", ls="--", lw=0.8, label=f"keep-out {margin:g} m"))
     for agent in fleet.agents:
         start = geometry_lonlat2utm(shapely.Point(agent.start.lon, agent.start.lat), crs)
         ax.plot(start.x - x0, start.y - y0, marker="^", color=colours[agent.id], mec="black", ms=9)

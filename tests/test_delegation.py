@@ -240,15 +240,24 @@ def utm(geom, crs):
     return geometry_lonlat2utm(geom, crs)
 
 
-def test_the_example_parts_tile_the_region_minus_the_no_fly_zone(example_plan):
+def clear_region(crs, margin=30.0):
+    """The example region less the no-fly zone grown by the margin, as the test computes it."""
+    goal = read_tst(EXAMPLE / "goal.json")
+    zone = utm(goal.params.no_fly[0].to_shapely(), crs)
+    return utm(goal.params.region.to_shapely(), crs).difference(zone.buffer(margin, quad_segs=64)), zone
+
+
+def test_the_example_parts_tile_the_region_minus_the_no_fly_zone_and_its_margin(example_plan):
     import shapely
 
-    goal = read_tst(EXAMPLE / "goal.json")
     crs = example_plan.crs
-    free = utm(goal.params.region.to_shapely(), crs).difference(utm(goal.params.no_fly[0].to_shapely(), crs))
+    clear, zone = clear_region(crs)
+    free = utm(read_tst(EXAMPLE / "goal.json").params.region.to_shapely(), crs).difference(zone)
     parts = [utm(leaf.params.region.to_shapely(), crs) for leaf in leaves(example_plan.plan)]
-    assert shapely.union_all(parts).symmetric_difference(free).area < 1e-3 * free.area
+    union = shapely.union_all(parts)
+    assert union.symmetric_difference(clear).area < 1e-3 * clear.area
     assert parts[0].intersection(parts[1]).area < 1e-6 * free.area
+    assert example_plan.kept_out_m2 == pytest.approx(free.area - union.area, rel=1e-6)
 
 
 def test_every_point_of_the_example_region_is_within_half_a_swath_of_a_path(example_plan):
@@ -257,9 +266,8 @@ def test_every_point_of_the_example_region_is_within_half_a_swath_of_a_path(exam
 
     from delegation.coverage import tightest_turn_radius
 
-    goal = read_tst(EXAMPLE / "goal.json")
     crs = example_plan.crs
-    free = utm(goal.params.region.to_shapely(), crs).difference(utm(goal.params.no_fly[0].to_shapely(), crs))
+    free, _ = clear_region(crs)  # what the plan says it covers
     x0, y0, x1, y1 = free.bounds
     gx, gy = np.meshgrid(np.arange(x0, x1, 5.0), np.arange(y0, y1, 5.0))
     samples = shapely.points(gx.ravel(), gy.ravel())
@@ -290,11 +298,11 @@ def test_when_a_part_cannot_be_placed_delegation_expands_again_with_one_agent_fe
 
     from tst.constraints import TimeWindowConstraint
 
-    # A radar multicopter with a nearly flat battery, and a deadline 30 s past the two-agent plan:
+    # A radar multicopter with a nearly flat battery, and a deadline 5 s past the two-agent plan:
     # nobody can fly the radar's share in time, so the three-way expansion fails.
     weak = Fleet(agents=[a.model_copy(update={"endurance_s": 60.0}) if a.id == "radar0" else a for a in radar_fleet.agents])
     goal = read_tst(EXAMPLE / "goal.json")
-    deadline = example_plan.mission_start + timedelta(seconds=example_plan.makespan_s + 30)
+    deadline = example_plan.mission_start + timedelta(seconds=example_plan.makespan_s + 5)
     window = TimeWindowConstraint(not_before=example_plan.mission_start, not_after=deadline)
     result = plan_mission(goal.model_copy(update={"constraints": [goal.constraints[0], window]}), weak)
     assert result.ok, result.reason
@@ -310,7 +318,7 @@ def test_a_no_fly_zone_that_cuts_the_region_in_two_is_reported(fleet):
     params = goal.params.model_copy(update={"no_fly": [node_from_dict({"kind": "scan-map", "params": {"region": wall}}).params.region]})
     result = plan_mission(goal.model_copy(update={"params": params}), fleet)
     assert not result.ok
-    assert "cannot partition map-motala" in result.reason and "2 disconnected pieces" in result.reason
+    assert "cannot partition map-motala" in result.reason and "into 2 disconnected pieces" in result.reason
 
 
 def test_clashing_altitude_and_sensor_constraints_are_named_before_any_agent_is_asked(fleet):

@@ -69,6 +69,7 @@ class GoalParams(_Params):
     region: GeoPolygon
     no_fly: list[Area] = []
     overlap: Annotated[float, Field(ge=0, lt=1)] = 0.2
+    keep_out_m: Annotated[float, Field(ge=0)] | None = None  # margin from no-fly zones; raises each agent's own
 
 
 class TestParams(_Params):
@@ -123,6 +124,7 @@ class ScanMapParams(_Params):
     region: GeoPolygon
     no_fly: list[Area] = []
     overlap: Annotated[float, Field(ge=0, lt=1)] = 0.2
+    keep_out_m: Annotated[float, Field(ge=0)] | None = None  # margin from no-fly zones; raises each agent's own
 
 
 class ScanMapSingleParams(_Params):
@@ -131,6 +133,8 @@ class ScanMapSingleParams(_Params):
     region: GeoPolygon
     no_fly: list[Area] = []
     overlap: Annotated[float, Field(ge=0, lt=1)] = 0.2
+    keep_out_m: Annotated[float, Field(ge=0)] | None = None  # asked for; once planned, the margin kept
+    kept_out_m2: Annotated[float, Field(ge=0)] | None = None  # ground beside this part lost to the margin
     sensor: SensorType | None = None
     altitude_m: Annotated[float, Field(gt=0)] | None = None
     speed_mps: Annotated[float, Field(gt=0)] | None = None

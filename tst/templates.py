@@ -25,19 +25,25 @@ def goal_expansions(goal: GoalNode) -> list[ScanMapNode]:
                 name=goal.name,
                 constraints=goal.constraints,
                 expanded_from=_trail(goal),
-                params=ScanMapParams(region=p.region, no_fly=p.no_fly, overlap=p.overlap),
+                params=ScanMapParams(region=p.region, no_fly=p.no_fly, overlap=p.overlap, keep_out_m=p.keep_out_m),
             )
         ]
     raise ValueError(f"no template expands goal {p.goal!r}")
 
 
-def concurrent_scan(scan: ScanMapNode, parts: list[GeoPolygon]) -> ConcNode:
-    """scan-map → C(scan-map-single × n): one leaf per part, to be auctioned in the given order."""
+def concurrent_scan(scan: ScanMapNode, parts: list[GeoPolygon], kept_out_m2: list[float] | None = None) -> ConcNode:
+    """scan-map → C(scan-map-single × n): one leaf per part, to be auctioned in the given order.
+
+    ``kept_out_m2``: per part, the ground beside it lost to the keep-out margin.
+    """
     base = scan.name or "scan-map"
+    p = scan.params
+    lost = kept_out_m2 or [None] * len(parts)
     leaves = [
         ScanMapSingleNode(
             name=f"{base} part {i + 1}",
-            params=ScanMapSingleParams(region=part, no_fly=scan.params.no_fly, overlap=scan.params.overlap),
+            params=ScanMapSingleParams(region=part, no_fly=p.no_fly, overlap=p.overlap, keep_out_m=p.keep_out_m,
+                                       kept_out_m2=lost[i]),
         )
         for i, part in enumerate(parts)
     ]
