@@ -54,16 +54,18 @@ def _polygons(geometry: dict) -> list[shapely.Polygon]:
     return list(getattr(geom, "geoms", [geom])) if geom.geom_type in ("Polygon", "MultiPolygon") else []
 
 
-def test_plan_geojson_winds_exteriors_counter_clockwise_and_holes_clockwise(planned):
+def test_plan_geojson_and_json_wind_exteriors_counter_clockwise_and_holes_clockwise(planned):
     _, out = planned
     features = json.loads((out / "plan.geojson").read_text())["features"]
-    polygons = {f["properties"]["role"]: _polygons(f["geometry"]) for f in features if _polygons(f["geometry"])}
-    assert sorted(polygons) == ["no-fly", "part", "region"]
-    assert any(p.interiors for p in polygons["region"])  # the pond: a hole to check
-    for role, found in polygons.items():
-        for polygon in found:
-            assert polygon.exterior.is_ccw, role
-            assert not any(hole.is_ccw for hole in polygon.interiors), role
+    leaves = json.loads((out / "plan.json").read_text())["children"]
+    polygons = [(f["properties"]["role"], p) for f in features for p in _polygons(f["geometry"])]
+    polygons += [("plan.json part", p) for leaf in leaves for p in _polygons(leaf["params"]["region"])]
+    roles = [role for role, _ in polygons]
+    assert [roles.count(r) for r in ("region", "no-fly", "part", "plan.json part")] == [1, 1, 2, 2]
+    assert any(p.interiors for role, p in polygons if role == "region")  # the pond: a hole to check
+    for role, polygon in polygons:
+        assert polygon.exterior.is_ccw, role
+        assert not any(hole.is_ccw for hole in polygon.interiors), role
 
 
 def test_plan_geojson_positions_carry_no_height_and_name_the_altitude_above_take_off(planned):

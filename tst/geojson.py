@@ -57,7 +57,8 @@ class GeoPolygon(BaseModel):
 
     @classmethod
     def from_shapely(cls, geom: shapely.Polygon) -> GeoPolygon:
-        return cls.model_validate(shapely.geometry.mapping(geom))
+        """The polygon wound as RFC 7946 §3.1.6 asks: exterior counter-clockwise, holes clockwise."""
+        return cls.model_validate(shapely.geometry.mapping(shapely.orient_polygons(geom, exterior_cw=False)))
 
 
 class GeoMultiPolygon(BaseModel):
