@@ -38,6 +38,8 @@ def write_registration(aligned: PointCloud, out: Path, result: RegistrationResul
             write_transform(result.transformation, next(staged))
         if plot_path:
             next(staged).write_bytes(plot)
+    if aligned.crs is None:  # write_cloud drops a stale .prj beside its file, but it wrote beside the stand-in
+        Path(out).with_name(Path(out).name + ".prj").unlink(missing_ok=True)
     return targets
 
 

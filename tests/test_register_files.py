@@ -72,3 +72,11 @@ def test_a_failure_in_the_last_write_leaves_nothing_half_written(tmp_path, resul
     assert out.read_bytes() == b"the previous run's cloud"
     assert not transform.exists() and not plot.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["aligned.laz"]  # no staging folder left
+
+
+def test_a_cloud_without_a_crs_leaves_no_stale_prj_beside_it(tmp_path, result):
+    out = tmp_path / "aligned.ply"
+    write_registration(PointCloud(np.ones((10, 3)) * np.arange(10)[:, None], "EPSG:32633"), out, result)
+    assert "32633" in (tmp_path / "aligned.ply.prj").read_text()  # the sidecar moved with its cloud
+    write_registration(PointCloud(np.ones((10, 3)) * np.arange(10)[:, None]), out, result)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["aligned.ply"]
