@@ -10,6 +10,9 @@ Four checks, in the order the delegation framework makes them:
 
 The answer carries the estimate, so a bid and an acceptance are the same
 computation: quick for bids, with the real coverage path for acceptance.
+A scan keeps the agent's keep-out margin from the no-fly zones (its own, or
+the goal's if wider: `delegation.keep_out`), and a part that reaches into
+that margin is cut clear of it first.
 """
 
 from __future__ import annotations
