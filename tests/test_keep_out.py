@@ -211,3 +211,16 @@ def test_skyfuse_plan_reports_the_margin_and_the_ground_lost_in_its_table_and_fi
             assert f["properties"]["keep_out_m"] == 30.0
         if f["properties"]["role"] == "part":
             assert f["properties"]["kept_out_m2"] == pytest.approx(lost[f["properties"]["agent"]], abs=0.1)
+
+
+def test_a_margin_that_cuts_the_region_apart_is_refused_naming_the_pieces():
+    # A wall across the site that leaves 20 m at either end: the region stays in one piece,
+    # its 30 m margin does not.
+    wall = shapely.box(X0 + 200, Y0 + 34, X0 + 220, Y0 + 555)
+    assert SITE.difference(wall).geom_type == "Polygon"
+    goal = node_from_dict({"kind": "goal", "name": "walled", "params": {
+        "goal": "map-region", "region": lonlat(SITE), "no_fly": [lonlat(wall)]}})
+    result = plan_mission(goal, read_model(EXAMPLE / "fleet.yaml", Fleet))
+    assert not result.ok
+    assert "cannot partition walled: the no-fly zones and their 30 m keep-out margin cut walled into 2" in result.reason
+    assert " ha, " in result.reason and "lower keep_out_m" in result.reason
