@@ -25,6 +25,11 @@ ATTRIBUTE_DTYPES: dict[str, np.dtype] = {
     "classification": np.dtype(np.uint8),  # ASPRS LAS classes: 2 = ground
     "agent": np.dtype(np.uint16),  # index into the agent ids the cloud travels with (registration.fusion.FusedMap)
     "frame": np.dtype(np.int32),  # sensor frame number (radar); int32: Open3D's PLY writer has no uint32
+    "return_number": np.dtype(np.uint8),  # LiDAR pulse return, 1 = first
+    "number_of_returns": np.dtype(np.uint8),  # returns of that pulse
+    "red": np.dtype(np.uint16),  # colour, 16 bits per channel as LAS stores it
+    "green": np.dtype(np.uint16),
+    "blue": np.dtype(np.uint16),
 }
 SENSOR_CODES = ("unknown", "lidar", "camera", "radar")
 GROUND_CLASS = 2

@@ -34,7 +34,7 @@ from mapping.cloud import PointCloud
 from mapping.frame import MetricFrame, checked_metric_xyz
 
 # Attributes that name a category: a voxel takes the most common value, not the mean.
-CATEGORICAL_ATTRIBUTES = frozenset({"classification", "sensor", "agent"})
+CATEGORICAL_ATTRIBUTES = frozenset({"classification", "sensor", "agent", "return_number", "number_of_returns"})
 
 
 def _require(condition: bool, message: str) -> None:

@@ -165,6 +165,9 @@ def _metres_per_unit(crs: pyproj.CRS | None) -> tuple[float, float]:
 def _attribute_arrays(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Per-point columns named as in ATTRIBUTE_DTYPES (CloudCompare's `scalar_` prefix dropped), flattened."""
     attributes = {}
+    colours = columns.get("colors")  # Open3D reads a PLY's red, green, blue as one N×3 array
+    if colours is not None and colours.ndim == 2 and colours.shape[1] == 3 and colours.dtype == np.uint16:
+        columns = {**columns, "red": colours[:, 0], "green": colours[:, 1], "blue": colours[:, 2]}
     for key, values in columns.items():
         name = key.lower().removeprefix("scalar_")
         values = np.asarray(values)
@@ -175,10 +178,16 @@ def _attribute_arrays(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 # --- LAS and LAZ (laspy with lazrs) --------------------------------------------------------------
 
-# Point format 6 (LAS 1.4) has gps_time, 8-bit classes and a WKT CRS; the attributes LAS lacks ride as
-# extra bytes. LAS intensity is an integer 0..65535; other intensities also go into `intensity_f32`.
-# Fields a cloud lacks are written as zeros, and zeros throughout are read as absent.
+# Point format 6 (LAS 1.4) has gps_time, 8-bit classes and a WKT CRS; 7 adds RGB, used when the cloud has
+# colour. The attributes LAS lacks ride as extra bytes. LAS intensity is an integer 0..65535; other
+# intensities also go into `intensity_f32`. Fields a cloud lacks are written as zeros, and zeros throughout
+# are read as absent, except the return number and count, which LAS 1.4 requires to be at least 1: a
+# cloud without them is written as single returns (1 of 1).
 _LAS_POINT_FORMAT = 6
+_LAS_POINT_FORMAT_RGB = 7
+_LAS_RGB = ("red", "green", "blue")
+_LAS_RETURNS = ("return_number", "number_of_returns")
+_LAS_MAX_RETURN = 15  # 4 bits in point formats 6 to 10
 _LAS_EXTRA = ("snr", "velocity", "variance", "sensor", "frame")
 _LAS_FLOAT_INTENSITY = "intensity_f32"
 _LAS_PRECISION_M = 0.001  # the coordinate grid step: a millimetre, whatever the CRS's unit
@@ -201,11 +210,14 @@ def _read_las(path: Path) -> _Read:
         "intensity": las[_LAS_FLOAT_INTENSITY] if _LAS_FLOAT_INTENSITY in extra else las.intensity,
         "classification": las.classification,
         "time": las.gps_time if "gps_time" in dims else None,  # as stored: GPS week or adjusted standard time
+        **{name: las[name] for name in _LAS_RGB + _LAS_RETURNS if name in dims},
     }
     # Every LAS point has these fields; one that is zero throughout was never filled in (class 0 is "never
     # classified"), so it is left out rather than passed on as data.
     attributes = {name: np.asarray(values) for name, values in standard.items() if values is not None}
     attributes = {name: values for name, values in attributes.items() if values.any()}
+    if all(np.all(attributes.get(name, 0) <= 1) for name in _LAS_RETURNS):  # single returns: the default
+        attributes = {name: values for name, values in attributes.items() if name not in _LAS_RETURNS}
     attributes.update({name: np.asarray(las[name]) for name in _LAS_EXTRA if name in extra})
     return np.ascontiguousarray(las.xyz, dtype=np.float64), attributes, las.header.parse_crs()
 
@@ -232,7 +244,8 @@ def _write_las(cloud: PointCloud, tmp: Path, compress: bool) -> None:
     lossless = intensity is None or bool(
         np.all((intensity >= 0) & (intensity <= 65535) & (np.round(intensity) == intensity))
     )
-    header = laspy.LasHeader(point_format=_LAS_POINT_FORMAT, version="1.4")
+    coloured = any(name in attributes for name in _LAS_RGB)
+    header = laspy.LasHeader(point_format=_LAS_POINT_FORMAT_RGB if coloured else _LAS_POINT_FORMAT, version="1.4")
     extra = [name for name in _LAS_EXTRA if name in attributes] + ([] if lossless else [_LAS_FLOAT_INTENSITY])
     header.add_extra_dims(
         [laspy.ExtraBytesParams(name, ATTRIBUTE_DTYPES.get(name, np.dtype(np.float32))) for name in extra]
@@ -252,6 +265,13 @@ def _write_las(cloud: PointCloud, tmp: Path, compress: bool) -> None:
         las.classification = attributes["classification"]
     if "time" in attributes:
         las.gps_time = attributes["time"]
+    for name in _LAS_RGB:
+        if name in attributes:
+            las[name] = attributes[name]
+    single = np.ones(len(cloud), dtype=np.uint8)
+    returns = np.clip(attributes.get("return_number", single), 1, _LAS_MAX_RETURN)
+    las.return_number = returns
+    las.number_of_returns = np.clip(attributes.get("number_of_returns", single), returns, _LAS_MAX_RETURN)
     for name in _LAS_EXTRA:
         if name in attributes:
             las[name] = attributes[name]

@@ -141,6 +141,7 @@ def terrain(
 
     from mapping.cloud import CloudError
     from mapping.io import CloudFileError, read_cloud
+    from mapping.terrain.dem import GridSizeError
     from mapping.terrain.pipeline import TerrainConfig, build_terrain
     from services.inputs import InputError, read_model
     from services.terrain_files import write_terrain
@@ -168,7 +169,7 @@ def terrain(
             result = build_terrain(cloud, terrain_config, progress=lambda step: status.update(f"{step}…"))
             status.update("writing files…")
             written = write_terrain(result, out)
-    except (CloudFileError, CloudError) as exc:
+    except (CloudFileError, CloudError, GridSizeError) as exc:
         _fail(f"{cloud_file}: {exc}" if str(cloud_file) not in str(exc) else str(exc))
 
     from rich import box

@@ -18,6 +18,9 @@ import numpy as np
 from mapping.terrain.pipeline import TerrainResult
 
 OUTPUT_NAMES = ("dem.tif", "mesh.ply", "ground.laz", "terrain.png")
+# Unknown cells (NaN: unobserved and beyond the fill distance) get a colour of their own, outside both
+# colour maps, as Nav2's and grid_map's viewers show unknown apart from free and blocked.
+UNKNOWN_COLOUR = "#b0c4de"  # lightsteelblue
 
 
 def write_terrain(result: TerrainResult, out_dir: Path) -> list[Path]:
@@ -60,6 +63,7 @@ def terrain_png(result: TerrainResult) -> bytes:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import LightSource
+    from matplotlib.patches import Patch
 
     dem, grid = result.dem, result.dem.grid
     extent = (grid.x0, grid.x0 + grid.nx * grid.resolution, grid.y0 - grid.ny * grid.resolution, grid.y0)
@@ -77,8 +81,15 @@ def terrain_png(result: TerrainResult) -> bytes:
     contour = left.imshow(elevation, cmap="terrain", alpha=0.35, extent=extent, interpolation="nearest")
     fig.colorbar(contour, ax=left, label="elevation (m)")
     left.set_title(f"hillshade, {grid.resolution:g} m cells")
-    image = right.imshow(result.traversability, cmap="RdYlGn", vmin=0, vmax=1, extent=extent, interpolation="nearest")
+    score = result.traversability
+    colours = plt.get_cmap("RdYlGn").with_extremes(bad=UNKNOWN_COLOUR)
+    image = right.imshow(score, cmap=colours, vmin=0, vmax=1, extent=extent, interpolation="nearest")
     fig.colorbar(image, ax=right, label="traversability")
+    unknown = float(np.isnan(score).mean())
+    right.legend(
+        handles=[Patch(color=UNKNOWN_COLOUR, label=f"unknown: not observed ({unknown:.0%} of cells)")],
+        loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False,
+    )
     right.set_title("traversability (0 blocked, 1 free; objects in red)")
     for ax in (left, right):
         ax.set_xlabel("east of the origin (m)")

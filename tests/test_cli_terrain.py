@@ -63,6 +63,115 @@ def test_the_ground_cloud_is_all_class_2_and_in_the_same_crs(autzen):
 
 
 @needs_data
+def test_the_ground_cloud_is_las_1_4_and_keeps_the_inputs_colour_intensity_time_and_returns(autzen):
+    import laspy
+    from scipy.spatial import cKDTree
+
+    _, out = autzen
+    ground = laspy.read(out / "ground.laz")
+    source = laspy.read(DATA / "lidar" / "autzen_trim.laz")  # LAS 1.2, format 3: RGB, GPS time, returns
+    assert str(ground.header.version) == "1.4" and ground.point_format.id == 7
+    returns, count = np.asarray(ground.return_number), np.asarray(ground.number_of_returns)
+    assert (returns >= 1).all() and (count >= returns).all()
+    distance, index = cKDTree(source.xyz).query(ground.xyz)
+    assert distance.max() < 0.002  # every ground point is an input point (feet, a millimetre grid)
+    for name in ("red", "green", "blue", "intensity", "gps_time", "return_number", "number_of_returns"):
+        assert np.array_equal(np.asarray(ground[name]), np.asarray(source[name])[index]), name
+
+
+def _one_line_error(proc: subprocess.CompletedProcess) -> str:
+    assert proc.returncode == 1, proc.stdout
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    return proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("offset", "expected"),
+    [((0, 0), "span 50° × 50°"), ((500_000, 6_480_000), "outside ±180°/±90°")],
+    ids=["within-degree-range", "beyond-degree-range"],
+)
+def test_a_geographic_crs_on_metric_numbers_is_named_as_such(tmp_path, offset, expected):
+    cloud = tmp_path / "nocrs.xyz"
+    xy = np.random.default_rng(0).uniform(0, 50, (500, 2))
+    xy[:2] = [[0, 0], [50, 50]]
+    np.savetxt(cloud, np.c_[xy + offset, np.full(500, 10.0)])
+    message = _one_line_error(skyfuse("terrain", str(cloud), "--crs", "EPSG:4326", "--out", str(tmp_path / "out")))
+    assert "geographic" in message and expected in message and "--crs" in message
+    assert not (tmp_path / "out").exists()
+
+
+def _flat_square(tmp_path: Path, side_m: float, points: int) -> Path:
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0, side_m, (points, 2))
+    xy[:2] = [[0, 0], [side_m, side_m]]
+    cloud = tmp_path / "square.xyz"
+    np.savetxt(cloud, np.c_[xy + [500_000, 6_480_000], 100 + rng.normal(0, 0.03, points)])
+    return cloud
+
+
+def test_a_resolution_too_fine_names_the_cell_count_and_the_finest_that_fits(tmp_path):
+    from mapping.terrain.dem import Grid
+
+    cloud = _flat_square(tmp_path, 200.0, 5000)
+    proc = skyfuse("terrain", str(cloud), "--crs", "EPSG:32633", "--resolution", "0.01", "--out", str(tmp_path / "o"))
+    message = _one_line_error(proc)
+    assert "400,040,001 cells" in message and "100,000,000" in message  # 20,001 × 20,001 cells over 200 m
+    finest = float(message.rsplit("finest resolution that fits is ", 1)[1].split()[0])
+    corner = np.array([0.0, 200.0])
+    cells = [Grid.covering(corner, corner, r, max_cells=10**12).nx ** 2 for r in (finest, finest - 0.001)]
+    assert cells[0] <= 100_000_000 < cells[1]  # it fits, and one step finer would not
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_cell_limit_comes_from_the_config(tmp_path):
+    cloud = _flat_square(tmp_path, 200.0, 5000)
+    config = tmp_path / "terrain.yaml"
+    config.write_text("dem:\n  max_cells: 10000\n")
+    proc = skyfuse("terrain", str(cloud), "--crs", "EPSG:32633", "-c", str(config), "--out", str(tmp_path / "o"))
+    message = _one_line_error(proc)  # 0.5 m cells: 401 × 401
+    assert "160,801 cells" in message and "limit of 10,000 (dem.max_cells)" in message and "is 2.1 m" in message
+
+
+def test_a_wide_gap_in_the_cloud_is_unknown_in_every_output_and_small_holes_are_filled(tmp_path):
+    import laspy  # noqa: F401  (the ground cloud's reader is checked elsewhere)
+    import matplotlib.image
+    import open3d as o3d
+    import rasterio
+
+    from services.terrain_files import UNKNOWN_COLOUR
+
+    # 60 m × 60 m of flat ground at 6 points/m², with a 20 m wide strip (x 20–40 m) that no sensor saw. At 0.5 m
+    # cells, 22 % of the cells hold no point (e^-1.5): the holes between scan lines.
+    rng = np.random.default_rng(6)
+    xy = rng.uniform(0, 60, (21_600, 2))
+    xy = xy[(xy[:, 0] < 20) | (xy[:, 0] >= 40)]
+    cloud = tmp_path / "gap.xyz"
+    np.savetxt(cloud, np.c_[xy + [500_000, 6_480_000], 100 + rng.normal(0, 0.03, len(xy))])
+    out = tmp_path / "out"
+    proc = skyfuse("terrain", str(cloud), "--crs", "EPSG:32633", "--resolution", "0.5", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "unknown cells" in proc.stdout
+    with rasterio.open(out / "dem.tif") as tif:
+        elevation, _, count, filled, score = tif.read()
+        x, _ = tif.xy(np.zeros(tif.width, dtype=int), np.arange(tif.width))
+        score_mask = tif.read(5, masked=True).mask
+    x = np.asarray(x) - 500_000
+    strip = (x > 21.5) & (x < 38.5)  # more than 3 cells (1.5 m) from the nearest data
+    sides = (x > 1) & (x < 19) | (x > 41) & (x < 59)
+    assert np.isnan(score[:, strip]).all() and np.isnan(elevation[:, strip]).all() and score_mask[:, strip].all()
+    holes = (count == 0)[2:-2][:, sides]
+    assert holes.mean() > 0.15  # the scatter's empty cells ...
+    assert (filled[2:-2][:, sides][holes] == 1).all() and np.isfinite(score[2:-2][:, sides]).all()  # ... filled
+    assert np.mean(score[2:-2][:, sides] >= 0.5) > 0.99  # flat ground: free
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    vertex_x = np.asarray(mesh.vertices)[:, 0] - 500_000
+    assert len(vertex_x) and not ((vertex_x > 21.5) & (vertex_x < 38.5)).any()  # no surface over the unknown
+    picture = matplotlib.image.imread(out / "terrain.png")[..., :3]
+    unknown = np.array([int(UNKNOWN_COLOUR[i : i + 2], 16) for i in (1, 3, 5)]) / 255
+    assert (np.abs(picture - unknown).max(axis=-1) < 1 / 255).sum() > 1000  # unknown has its own colour
+
+
+@needs_data
 def test_a_cloud_labelled_ecef_whose_points_are_not_is_refused_and_fixed_with_crs(tmp_path):
     import rasterio
 

@@ -89,6 +89,62 @@ def test_las_uses_point_format_6_a_wkt_crs_and_extra_bytes(tmp_path):
     assert np.allclose(las.header.scales, 0.001)
 
 
+def _coloured_lidar(n: int = 200) -> PointCloud:
+    """A LiDAR cloud with everything LAS 1.4 can hold: 16-bit colour, intensity, GPS time, multiple returns."""
+    rng = np.random.default_rng(4)
+    returns = rng.integers(1, 5, n).astype(np.uint8)
+    return PointCloud(
+        np.column_stack([500_000 + rng.uniform(0, 50, n), 6_480_000 + rng.uniform(0, 50, n), rng.normal(100, 1, n)]),
+        32633,
+        attributes={
+            "intensity": rng.integers(0, 65536, n),
+            "time": 1_300_000_000 + np.sort(rng.uniform(0, 60, n)),
+            "red": rng.integers(0, 65536, n), "green": rng.integers(0, 65536, n), "blue": rng.integers(0, 65536, n),
+            "number_of_returns": returns,
+            "return_number": np.minimum(rng.integers(1, 5, n), returns),
+            "classification": np.full(n, 2),
+        },
+    )
+
+
+def test_las_is_valid_1_4_and_keeps_colour_intensity_gps_time_and_returns(tmp_path):
+    cloud = _coloured_lidar()
+    write_cloud(cloud, tmp_path / "ground.laz")
+    las = laspy.read(tmp_path / "ground.laz")
+    assert str(las.header.version) == "1.4" and las.point_format.id == 7  # format 6 plus RGB
+    returns, count = np.asarray(las.return_number), np.asarray(las.number_of_returns)
+    assert (returns >= 1).all() and (count >= returns).all()
+    for las_name, name in [("red", "red"), ("green", "green"), ("blue", "blue"), ("intensity", "intensity"),
+                           ("gps_time", "time"), ("return_number", "return_number"),
+                           ("number_of_returns", "number_of_returns")]:
+        assert np.array_equal(np.asarray(las[las_name]), cloud.attributes[name]), name
+    assert_same_cloud(read_cloud(tmp_path / "ground.laz"), cloud, 0.0005)
+
+
+def test_a_cloud_without_returns_or_colour_is_written_as_single_returns_in_format_6(tmp_path):
+    write_cloud(three_points(), tmp_path / "cloud.laz")
+    las = laspy.read(tmp_path / "cloud.laz")
+    assert las.point_format.id == 6 and "red" not in las.point_format.dimension_names
+    assert (las.return_number == 1).all() and (las.number_of_returns == 1).all()  # LAS 1.4: never 0
+    assert "return_number" not in read_cloud(tmp_path / "cloud.laz").attributes  # 1 of 1 is the default
+
+
+def test_inconsistent_returns_are_written_consistently(tmp_path):
+    cloud = PointCloud(np.zeros((3, 3)), 32633, attributes={"return_number": [0, 3, 2], "number_of_returns": [0, 1, 4]})
+    write_cloud(cloud, tmp_path / "cloud.las")
+    las = laspy.read(tmp_path / "cloud.las")
+    assert list(las.return_number) == [1, 3, 2] and list(las.number_of_returns) == [1, 3, 4]
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".xyz"])
+def test_colour_survives_the_other_formats(tmp_path, suffix):
+    cloud = _coloured_lidar(20)
+    write_cloud(cloud, tmp_path / f"cloud{suffix}")
+    back = read_cloud(tmp_path / f"cloud{suffix}")
+    for name in ("red", "green", "blue"):
+        assert np.array_equal(back.attributes[name], cloud.attributes[name]), name
+
+
 def test_las_keeps_fractional_intensities_beside_the_integer_field(tmp_path):
     cloud = PointCloud(np.zeros((3, 3)), 32633, attributes={"intensity": [0.25, 1.5, 70_000.0]})
     write_cloud(cloud, tmp_path / "cloud.laz")

@@ -7,9 +7,11 @@ from pydantic import ValidationError
 from scipy.interpolate import griddata
 
 from mapping.sim import ParkingLot
-from mapping.terrain.dem import DEMConfig, Grid, build_dem, fill_holes, gaussian_kernel
+from mapping.terrain.dem import DEMConfig, Grid, GridSizeError, build_dem, fill_holes, gaussian_kernel
 
 NO_FILL = DEMConfig(fill_holes=False)
+# The whole TIN, for the tests of the interpolant itself; the default stops 3 cells from data.
+FILL_ALL = DEMConfig(max_fill_distance_cells=None)
 
 
 def _cells(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +102,7 @@ def _holey_grid(n: int = 80, seed: int = 1) -> tuple[Grid, np.ndarray]:
 
 def test_tin_fill_is_exact_on_a_plane():
     grid, keep = _holey_grid()
-    dem = build_dem(_one_point_per_cell(grid, _plane, keep), 1.0, grid=grid)
+    dem = build_dem(_one_point_per_cell(grid, _plane, keep), 1.0, config=FILL_ALL, grid=grid)
     x, y = _cells(grid)
     assert dem.filled.sum() > 1000
     np.testing.assert_allclose(dem.elevation[dem.filled], _plane(x, y)[dem.filled], atol=1e-9)
@@ -111,7 +113,7 @@ def test_tin_fill_is_exact_on_a_plane():
 def test_tin_fill_covers_the_same_cells_as_scipy_griddata():
     grid, keep = _holey_grid(seed=2)
     xyz = _one_point_per_cell(grid, _plane, keep)
-    dem = build_dem(xyz, 1.0, grid=grid)
+    dem = build_dem(xyz, 1.0, config=FILL_ALL, grid=grid)
     x, y = _cells(grid)
     reference = griddata(xyz[:, :2], xyz[:, 2], (x, y), method="linear")
     assert (np.isfinite(dem.elevation) == np.isfinite(reference)).all()
@@ -120,7 +122,7 @@ def test_tin_fill_covers_the_same_cells_as_scipy_griddata():
 
 def test_cells_outside_the_convex_hull_of_the_data_stay_nan():
     grid, keep = _holey_grid()
-    dem = build_dem(_one_point_per_cell(grid, _plane, keep), 1.0, grid=grid)
+    dem = build_dem(_one_point_per_cell(grid, _plane, keep), 1.0, config=FILL_ALL, grid=grid)
     assert np.isnan(dem.elevation[:, :3]).all() and not dem.filled[:, :3].any()
     assert dem.filled[0, 40:47].all()  # the border gap lies on the hull's edge: inside
 
@@ -131,6 +133,46 @@ def test_max_fill_distance_leaves_far_cells_unfilled():
     dem = build_dem(xyz, 1.0, config=DEMConfig(max_fill_distance_m=2.0), grid=grid)
     assert np.isnan(dem.elevation[27, 42])  # the middle of the 15 × 25 block is 7 cells from data
     assert dem.filled[21, 31] and dem.filled[60, 30]  # a block corner, and the one-cell strip
+
+
+def _gap_grid(resolution: float) -> tuple[Grid, np.ndarray, np.ndarray, np.ndarray]:
+    """A 60 × 60 cell field of data with scattered one-cell holes and an empty band of columns 20–39.
+
+    Returns the grid, the observed mask, the band, and each cell's distance in cells from the band's edge
+    (columns 19 and 40 are whole, so that distance is the distance to the nearest data).
+    """
+    n = 60
+    keep = np.random.default_rng(3).random((n, n)) > 0.1
+    keep[:, [0, 19, 40, -1]] = keep[[0, -1], :] = True  # whole edges: every hole lies inside the data's hull
+    band = np.zeros((n, n), dtype=bool)
+    band[:, 20:40] = True
+    keep &= ~band
+    cols = np.arange(n)[None, :].repeat(n, axis=0)
+    distance = np.where(band, np.minimum(cols - 19, 40 - cols), 0)
+    return Grid(0.0, n * resolution, resolution, n, n), keep, band, distance
+
+
+@pytest.mark.parametrize("resolution_m", [1.0, 0.25])
+def test_by_default_a_wide_gap_stays_unknown_beyond_three_cells_and_small_holes_are_filled(resolution_m):
+    grid, keep, band, distance = _gap_grid(resolution_m)
+    dem = build_dem(_one_point_per_cell(grid, _plane, keep), resolution_m, grid=grid)
+    far, near = band & (distance > 3), band & (distance <= 3)
+    assert far.sum() == 60 * 14
+    assert np.isnan(dem.elevation[far]).all() and np.isnan(dem.variance[far]).all() and not dem.filled[far].any()
+    assert dem.filled[near].all()  # the band's edges: within 3 cells of data, whatever the cell size
+    holes = ~keep & ~band
+    assert holes.sum() > 100 and dem.filled[holes].all()
+    x, y = _cells(grid)
+    np.testing.assert_allclose(dem.elevation[holes], _plane(x, y)[holes], atol=1e-9)
+
+
+def test_max_fill_distance_m_overrides_the_cell_count():
+    grid, keep, band, distance = _gap_grid(0.5)
+    xyz = _one_point_per_cell(grid, _plane, keep)
+    metres = build_dem(xyz, 0.5, config=DEMConfig(max_fill_distance_m=4.0), grid=grid)  # 8 cells
+    assert metres.filled[band & (distance <= 8)].all() and np.isnan(metres.elevation[band & (distance > 8)]).all()
+    unlimited = build_dem(xyz, 0.5, config=FILL_ALL, grid=grid)
+    assert unlimited.filled[band].all()
 
 
 def test_a_hole_between_two_cells_takes_their_mean_and_half_their_variance():
@@ -206,13 +248,28 @@ def test_the_robust_gate_keeps_a_cell_of_two_disagreeing_points():
         (np.zeros((2, 3)), {"variance_m2": np.array([0.1, 0.0])}, "positive"),
         (np.zeros((2, 3)), {"variance_m2": np.array([0.1])}, "one value per point"),
         (np.zeros((2, 3)), {"grid": Grid(0, 1, 2.0, 1, 1)}, "disagrees"),
-        (np.array([[0.0, 0.0, 0.0], [1e6, 1e6, 0.0]]), {"resolution_m": 0.01}, "too large"),
+        (np.array([[0.0, 0.0, 0.0], [1e6, 1e6, 0.0]]), {"resolution_m": 0.01}, "more than the limit"),
     ],
 )
 def test_bad_input_is_refused_with_a_named_reason(xyz, kwargs, message):
     kwargs = {"resolution_m": 1.0, **kwargs}
     with pytest.raises(ValueError, match=message):
         build_dem(xyz, **kwargs)
+
+
+def test_a_grid_too_large_names_its_cell_count_and_the_finest_resolution_that_fits():
+    xyz = np.array([[0.0, 0.0, 0.0], [2000.0, 1500.0, 0.0]])
+    with pytest.raises(GridSizeError) as refused:
+        build_dem(xyz, 0.01)
+    message = str(refused.value)
+    assert "30,000,350,001 cells" in message and "100,000,000" in message  # (150,001 × 200,001) cells
+    finest = float(message.rsplit("fits is ", 1)[1].removesuffix(" m"))
+    assert finest == 0.18  # 92.6 M cells; at 0.17 m there would be 103.8 M
+    assert Grid.covering(xyz[:, 0], xyz[:, 1], finest).shape == (8335, 11112)  # y = 0 lies on a row's top edge
+    with pytest.raises(GridSizeError):
+        Grid.covering(xyz[:, 0], xyz[:, 1], 0.17)
+    with pytest.raises(GridSizeError, match="336 cells .* limit of 100 "):  # the limit is the config's
+        build_dem(xyz, 100.0, config=DEMConfig(max_cells=100))
 
 
 def test_the_config_refuses_impossible_values():

@@ -60,6 +60,20 @@ def test_geotiff_reopens_with_crs_nodata_bands_and_a_transform_to_world_coordina
         assert np.isnan(band[2, 3])  # every band is nodata where the DEM has no elevation
 
 
+def test_unknown_traversability_is_nodata_in_its_band_alone_and_says_what_nan_means(tmp_path):
+    dem = _dem()
+    score = np.full(dem.grid.shape, 0.5)
+    score[0, 4] = np.nan  # the elevation is known here, the traversability is not
+    layers = {"elevation": dem.elevation, "filled": dem.filled, "traversability": score}
+    path = write_geotiff(tmp_path / "dem.tif", dem, layers, UTM_33N, _utm_frame())
+    with rasterio.open(path) as tif:
+        elevation, filled, known = (tif.read(i, masked=True) for i in (1, 2, 3))
+        meaning = tif.tags(3)["meaning"]
+    assert known.mask[0, 4] and not elevation.mask[0, 4] and not filled.mask[0, 4]
+    assert known.mask.sum() == 2 and elevation.mask.sum() == 1  # (0, 4) and the DEM's empty cell (2, 3)
+    assert "NaN" in meaning and "unknown" in meaning
+
+
 def test_geotiff_in_a_feet_crs_has_pixels_and_heights_in_feet(tmp_path):
     frame = MetricFrame(np.array([4_000_000.0, 800_000.0, 300.0]), crs_units(OREGON_FEET), OREGON_FEET)
     dem = _dem()

@@ -106,6 +106,22 @@ def test_the_config_refuses_impossible_windows_and_weights():
         traversability(np.zeros((3, 3)), 1.0, object_mask=np.zeros((2, 2), dtype=bool))
 
 
+def test_a_strip_no_sensor_saw_is_unknown_not_flat_ground():
+    # The parking lot's true ground with a 12 m strip cut out: before the fill distance, the TIN bridged it
+    # with a plane and the strip scored as free ground.
+    scan = ParkingLot().simulate(noise_sigma_m=0.03, density_per_m2=20, seed=1)
+    x = scan.xyz_m[:, 0]
+    middle = 0.5 * (x.min() + x.max())
+    kept = scan.is_ground & (np.abs(x - middle) > 6)
+    dem = build_dem(scan.xyz_m[kept], 0.5, np.full(kept.sum(), 0.03**2))
+    score = traversability(dem.elevation, 0.5, variance=dem.variance)
+    centres, _ = dem.grid.centres()
+    strip = np.abs(centres - middle) < 6 - 2.0  # more than 3 cells from any cell that holds data
+    assert np.isnan(score[:, strip]).all() and not dem.filled[:, strip].any()
+    sides = np.abs(centres - middle) > 6.5
+    assert np.isfinite(score[2:-2][:, sides]).all()  # the holes under the cars and between points: filled
+
+
 # --- the simulated parking lot -------------------------------------------------------------------
 
 

@@ -31,7 +31,13 @@ steps, in local float64 metres (`mapping.frame.MetricFrame`):
    `filled` flag is set, and their variance is the barycentric propagation
    Σbᵢ²σᵢ². That variance counts measurement noise only, not the
    interpolation error. Cells outside the convex hull stay NaN, and so do
-   cells farther than `max_fill_distance_m` from the nearest observed cell.
+   cells farther from the nearest observed cell than the fill distance
+   (`max_fill_distance_m`, else `max_fill_distance_cells` × resolution; 3 cells
+   by default). Those cells are unknown, not flat: a TIN across a wide void
+   invents a plane no sensor saw, and a robot would plan over it. Nav2's
+   costmaps and grid_map keep unknown as its own state, and so does the DEM:
+   NaN elevation, `filled` False, and so NaN traversability. Small holes (under
+   a car, between scan lines) are within the distance and are still filled.
 
 The fill does not triangulate the whole grid: qhull takes about 25 s for
 1 M lattice points, and 10 M points at 0.5 m make 4 M cells. Two facts make
@@ -85,8 +91,12 @@ class DEMConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     fill_holes: bool = Field(True, description="fill empty cells from a Delaunay TIN of the observed ones")
+    max_fill_distance_cells: float | None = Field(
+        3.0, gt=0, description="fill only empty cells within this many cells of an observed cell; farther ones stay "
+        "unknown (NaN); None, with max_fill_distance_m None too: no limit"
+    )
     max_fill_distance_m: float | None = Field(
-        None, gt=0, description="leave empty cells farther than this from any observed cell unfilled; None: no limit"
+        None, gt=0, description="the same limit in metres; when set it replaces max_fill_distance_cells"
     )
     smoothing_sigma_cells: float = Field(
         0.0, ge=0, description="Gaussian smoothing (normalised convolution), sigma in cells; 0 = off"
@@ -97,6 +107,15 @@ class DEMConfig(BaseModel):
     outlier_gate_sigmas: float | None = Field(
         None, ge=1, description="drop points beyond k robust sigmas of their cell's median before fusion; None = off"
     )
+    max_cells: int = Field(
+        MAX_GRID_CELLS, ge=1, description="refuse a grid of more cells than this: a unit or resolution mistake"
+    )
+
+    def fill_distance_cells(self, resolution_m: float) -> float | None:
+        """How far from an observed cell a hole is still filled, in cells; None: no limit."""
+        if self.max_fill_distance_m is not None:
+            return self.max_fill_distance_m / resolution_m
+        return self.max_fill_distance_cells
 
 
 @dataclass(frozen=True)
@@ -119,21 +138,25 @@ class Grid:
         return (self.ny, self.nx)
 
     @classmethod
-    def covering(cls, x: np.ndarray, y: np.ndarray, resolution: float) -> Grid:
-        """The smallest grid with edges on multiples of `resolution` that holds every (x, y)."""
+    def covering(cls, x: np.ndarray, y: np.ndarray, resolution: float, max_cells: int = MAX_GRID_CELLS) -> Grid:
+        """The smallest grid with edges on multiples of `resolution` that holds every (x, y).
+
+        Raises GridSizeError, naming the cell count and the finest resolution
+        that fits, when it would hold more than `max_cells` cells.
+        """
         _check_resolution(resolution)
         if len(x) == 0:
             raise ValueError("no points: a grid cannot be sized from an empty cloud")
-        x0 = np.floor(x.min() / resolution) * resolution
-        y0 = np.ceil(y.max() / resolution) * resolution
-        nx = int((x.max() - x0) // resolution) + 1
-        ny = int((y0 - y.min()) // resolution) + 1
-        if nx * ny > MAX_GRID_CELLS:
-            raise ValueError(
-                f"a DEM of {ny} × {nx} cells at resolution {resolution} m is too large "
-                f"(extent {nx * resolution:.0f} m × {ny * resolution:.0f} m); are the coordinates local metres?"
+        bounds = (float(x.min()), float(y.min()), float(x.max()), float(y.max()))
+        x0, y0, nx, ny = _grid_layout(bounds, resolution)
+        if nx * ny > max_cells:
+            width, height = bounds[2] - bounds[0], bounds[3] - bounds[1]
+            raise GridSizeError(
+                f"a DEM of {resolution:g} m cells over {width:,.0f} m × {height:,.0f} m would hold {nx * ny:,} cells "
+                f"({ny:,} × {nx:,}), more than the limit of {max_cells:,} (dem.max_cells); the finest resolution "
+                f"that fits is {finest_resolution(bounds, max_cells):g} m"
             )
-        return cls(float(x0), float(y0), float(resolution), nx, ny)
+        return cls(x0, y0, float(resolution), nx, ny)
 
     def cell_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, inside) of points; rows and cols are -1 where `inside` is False."""
@@ -149,6 +172,34 @@ class Grid:
         x = self.x0 + (np.arange(self.nx) + 0.5) * self.resolution
         y = self.y0 - (np.arange(self.ny) + 0.5) * self.resolution
         return x, y
+
+
+class GridSizeError(ValueError):
+    """A grid of more cells than the limit: a resolution too fine for the extent, or coordinates not in metres."""
+
+
+def _grid_layout(bounds: tuple[float, float, float, float], resolution: float) -> tuple[float, float, int, int]:
+    """(x0, y0, nx, ny) of the grid on multiples of `resolution` over (x_min, y_min, x_max, y_max)."""
+    x_min, y_min, x_max, y_max = bounds
+    x0 = float(np.floor(x_min / resolution) * resolution)
+    y0 = float(np.ceil(y_max / resolution) * resolution)
+    # The same arithmetic as Grid.cell_of, so the farthest point lands in the last cell, not past it
+    # (2000 // 0.01 is 199999 in floating point, floor(2000 / 0.01) is 200000).
+    return x0, y0, int(np.floor((x_max - x0) / resolution)) + 1, int(np.floor((y0 - y_min) / resolution)) + 1
+
+
+def finest_resolution(bounds: tuple[float, float, float, float], max_cells: int) -> float:
+    """The finest resolution, at two significant figures, whose covering grid holds at most `max_cells` cells."""
+    width, height = bounds[2] - bounds[0], bounds[3] - bounds[1]
+    # (w/r + 1)(h/r + 1) ≤ max bounds r from below; the grid's alignment can add a row and a column.
+    guess = max(np.sqrt(width * height / max_cells), (width + height) / max_cells, 1e-9)
+    while True:
+        step = 10.0 ** (np.floor(np.log10(guess)) - 1)
+        rounded = float(f"{np.ceil(guess / step) * step:.2g}")
+        _, _, nx, ny = _grid_layout(bounds, rounded)
+        if nx * ny <= max_cells:
+            return rounded
+        guess = rounded * 1.01
 
 
 @dataclass
@@ -195,7 +246,7 @@ def build_dem(
         raise ValueError(f"resolution_m {resolution_m} disagrees with the given grid's resolution {grid.resolution}")
     variance = _checked_variance(variance_m2, len(xyz), config.default_variance_m2)
     if grid is None:
-        grid = Grid.covering(xyz[:, 0], xyz[:, 1], resolution_m)
+        grid = Grid.covering(xyz[:, 0], xyz[:, 1], resolution_m, config.max_cells)
     rows, cols, inside = grid.cell_of(xyz[:, 0], xyz[:, 1])
     cell = rows * grid.nx + cols
     if not inside.all():
@@ -220,8 +271,7 @@ def build_dem(
     filled = np.zeros(grid.shape, dtype=bool)
     if config.fill_holes:
         progress("filling holes from the TIN")
-        max_cells = None if config.max_fill_distance_m is None else config.max_fill_distance_m / grid.resolution
-        filled = fill_holes(elevation, fused_variance, count > 0, max_cells)
+        filled = fill_holes(elevation, fused_variance, count > 0, config.fill_distance_cells(grid.resolution))
 
     elevation += z_ref
     return DEM(elevation, fused_variance, count, filled, grid)

@@ -11,7 +11,11 @@ has pixels of resolution_m / 0.3048 ft and elevations in feet.
   where the DEM has no elevation, so one mask serves all bands. Elevation
   is in the CRS's vertical unit and variance in that unit squared. Other
   layers (count, filled as 0/1, traversability) have no unit and are
-  written as given.
+  written as given. A layer may be NaN where the elevation is not:
+  traversability is unknown where its window holds too few cells for a
+  plane. GDAL's nodata is per band, so QGIS and grid_map's GeoTIFF import
+  read such cells as unknown in that band alone. The traversability band
+  says so in its `meaning` tag.
 - **Mesh.** One vertex per cell centre with an elevation, and two triangles
   per 2 × 2 block of such cells (one if only three hold data). Triangles
   wind anticlockwise seen from above, so the normals point up. Vertices are
@@ -42,6 +46,12 @@ from mapping.terrain.dem import DEM
 # Layers that are lengths or squared lengths, and so change with the CRS's vertical unit.
 ELEVATION_LAYERS = frozenset({"elevation"})
 VARIANCE_LAYERS = frozenset({"variance"})
+# What a band's values mean, for layers whose NaN is a state of its own, not a missing value.
+BAND_MEANINGS = {
+    "traversability": "0 blocked .. 1 free; NaN (nodata) unknown: no data within the DEM's fill distance, "
+    "or too few cells for a plane",
+    "filled": "1 interpolated from the TIN, 0 observed; NaN (nodata) unknown",
+}
 
 
 def write_geotiff(
@@ -100,6 +110,8 @@ def write_geotiff(
                     tif.set_band_unit(index, vertical)
                 elif name in VARIANCE_LAYERS:
                     tif.set_band_unit(index, f"{vertical}^2")
+                if name in BAND_MEANINGS:
+                    tif.update_tags(index, meaning=BAND_MEANINGS[name])
             tif.update_tags(resolution_m=f"{grid.resolution:g}", nodata="NaN where the DEM has no elevation")
     return Path(path)
 

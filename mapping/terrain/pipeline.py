@@ -22,7 +22,7 @@ from pydantic import BaseModel, Field
 
 from mapping.cloud import GROUND_CLASS, CloudError, PointCloud
 from mapping.frame import MetricFrame
-from mapping.terrain.dem import DEM, DEMConfig, build_dem
+from mapping.terrain.dem import DEM, DEMConfig, Grid, build_dem
 from mapping.terrain.ground import SMRFConfig
 from mapping.terrain.traversability import TraversabilityConfig, traversability
 from mapping.timing import Stopwatch
@@ -164,6 +164,7 @@ class TerrainResult:
             "cells filled": int(dem.filled.sum()),
             "object cells": int(self.objects.sum()),
             "traversable cells (≥0.5)": int((self.traversability[known] >= 0.5).sum()),
+            "unknown cells (no score)": int((~known).sum()),
         }
 
 
@@ -176,6 +177,8 @@ def projected_cloud(cloud: PointCloud) -> PointCloud:
         return cloud
     if crs.is_geocentric:
         check_geocentric(cloud.world_xyz, crs)
+    elif crs.is_geographic:
+        check_geographic(cloud.world_xyz, crs)
     utm = utm_crs_for_xyz(cloud.world_xyz, crs)
     return cloud.with_xyz(reproject_xyz(cloud.world_xyz, crs, utm), utm)
 
@@ -202,6 +205,35 @@ def check_geocentric(xyz: np.ndarray, crs) -> None:
         )
 
 
+# No UAV survey spans a degree (111 km); a "geographic" cloud that does is metres read as degrees.
+_MAX_GEOGRAPHIC_SPAN_DEG = 1.0
+
+
+def check_geographic(xyz: np.ndarray, crs) -> None:
+    """Refuse a 'geographic' cloud whose x, y are not longitudes and latitudes: its CRS label is wrong.
+
+    `--crs EPSG:4326` on a cloud in metres would otherwise reach the UTM
+    projection with "latitudes" of 6,480,000 or spread 50 m over 50°.
+    """
+    from mapping.geo import METRES_PER_DEGREE
+
+    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+    ranges = f"x {lo[0]:,.2f}…{hi[0]:,.2f}, y {lo[1]:,.2f}…{hi[1]:,.2f}"
+    fix = "pass the cloud's projected CRS with --crs (e.g. its UTM zone, EPSG:326xx)"
+    if lo[0] < -180 or hi[0] > 360 or lo[1] < -90 or hi[1] > 90:
+        raise CloudError(
+            f"the CRS {crs.name} is geographic (longitude, latitude in degrees), but the points lie outside "
+            f"±180°/±90° ({ranges}): these are not degrees but likely metres; {fix}"
+        )
+    span = hi - lo
+    if span.max() > _MAX_GEOGRAPHIC_SPAN_DEG:
+        raise CloudError(
+            f"the CRS {crs.name} is geographic (degrees), but the points span {span[0]:.3g}° × {span[1]:.3g}° "
+            f"({ranges}), {span.max() * METRES_PER_DEGREE / 1000:,.0f} km, no UAV survey's extent: "
+            f"are they metres? {fix}"
+        )
+
+
 def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progress: Progress | None = None) -> TerrainResult:
     """Filter, segment, grid and score one cloud; see the module docstring for the steps."""
     config = config or TerrainConfig()
@@ -215,6 +247,8 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
         cloud = projected_cloud(cloud)
         frame = MetricFrame.for_cloud(cloud)
         xyz = frame.to_metric(cloud.world_xyz)
+        # The DEM's size is known now: refuse a resolution too fine before the slow steps, not after.
+        Grid.covering(xyz[:, 0], xyz[:, 1], config.resolution_m, config.dem.max_cells)
         sigma_m = noise_sigma(cloud, frame, config)
         config = noise_adapted(config, sigma_m)
 

@@ -18,7 +18,11 @@ The cell's traversability is the weighted mean Σ wₖsₖ / Σ wₖ, and it is 
 when any value reaches its critical value. Cells flagged in `object_mask`
 (a non-ground point stood above the ground there) are 0. The result is NaN
 where the DEM has no elevation, or where the window holds too few cells to
-fit a plane (fewer than 3, or all on one line).
+fit a plane (fewer than 3, or all on one line). NaN is "unknown", a state of
+its own as in Nav2's costmaps and grid_map, not a low score: the DEM leaves a
+cell without elevation when no point lies within its fill distance
+(`DEMConfig.max_fill_distance_cells`, 3 cells), so a void is never scored as
+the plane a TIN would draw across it.
 """
 
 from __future__ import annotations
