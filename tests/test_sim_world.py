@@ -202,6 +202,25 @@ def test_a_world_from_autzen_has_its_ground_in_metres_in_utm_zone_10():
     assert np.median(np.abs(error)) < 0.1 and np.percentile(np.abs(error), 90) < 0.3
 
 
+def test_a_world_from_las_bridges_a_wide_gap_in_its_ground_with_the_tin(tmp_path):
+    # Terrain leaves cells beyond 3 cells of data unknown; a world needs ground there, and the TIN's plane
+    # is closer to the truth than the nearest cell's height, which steps 3 m at the gap's middle.
+    from mapping.cloud import PointCloud
+    from mapping.io import write_cloud
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 100, (20_000, 2))
+    xy = xy[(xy[:, 0] < 35) | (xy[:, 0] > 65)]
+    east, north = 500_000.0, 6_480_000.0
+    cloud = PointCloud(np.c_[xy + [east, north], 50 + 0.1 * xy[:, 0]], 32633)
+    write_cloud(cloud, tmp_path / "gap.laz")
+    world = World.from_las(tmp_path / "gap.laz", resolution_m=2.0)
+    across = np.array([40.0, 45.0, 55.0, 60.0])  # x in the gap, metres east of the cloud's corner
+    local = world.utm_to_local(np.c_[east + across, np.full(4, north + 50.0), np.zeros(4)])
+    height = world.ground_height(local[:, 0], local[:, 1]) + world.origin_lonlat_alt[2]
+    np.testing.assert_allclose(height, 50 + 0.1 * across, atol=0.1)  # nearest-cell heights: 0.4 m off
+
+
 def test_from_las_refuses_a_file_with_no_crs(tmp_path):
     from mapping.cloud import PointCloud
     from mapping.io import write_cloud

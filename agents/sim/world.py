@@ -320,7 +320,7 @@ class World:
         from mapping.cloud import GROUND_CLASS, CloudError, crs_units
         from mapping.geo import reproject_xyz, utm2geodetic, utm_crs_for_xyz
         from mapping.io import read_cloud
-        from mapping.terrain.dem import build_dem
+        from mapping.terrain.dem import DEMConfig, build_dem
 
         path = Path(path)
         cloud = read_cloud(path, crs=crs)  # CloudFileError (a ValueError) names the file
@@ -339,7 +339,8 @@ class World:
         e0, n0 = np.floor(metres[:, :2].min(axis=0))
         h0 = float(np.floor(metres[:, 2].min()))
         local = metres - [e0, n0, h0]
-        dem = build_dem(local, resolution_m)
+        # A world needs ground everywhere: the whole TIN, not terrain's unknown beyond 3 cells of data.
+        dem = build_dem(local, resolution_m, config=DEMConfig(max_fill_distance_cells=None))
         elevation = dem.elevation[::-1]  # build_dem's row 0 is north; HeightGrid's is south
         missing = ~np.isfinite(elevation)
         if missing.all():
