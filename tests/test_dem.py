@@ -7,7 +7,7 @@ from pydantic import ValidationError
 from scipy.interpolate import griddata
 
 from mapping.sim import ParkingLot
-from mapping.terrain.dem import DEMConfig, Grid, GridSizeError, build_dem, fill_holes, gaussian_kernel
+from mapping.terrain.dem import DEMConfig, Grid, GridSizeError, build_dem, fill_holes, gaussian_kernel, within_cells
 
 NO_FILL = DEMConfig(fill_holes=False)
 # The whole TIN, for the tests of the interpolant itself; the default stops 3 cells from data.
@@ -164,6 +164,16 @@ def test_by_default_a_wide_gap_stays_unknown_beyond_three_cells_and_small_holes_
     assert holes.sum() > 100 and dem.filled[holes].all()
     x, y = _cells(grid)
     np.testing.assert_allclose(dem.elevation[holes], _plane(x, y)[holes], atol=1e-9)
+
+
+@pytest.mark.parametrize("radius_cells", [0.5, 1.0, 2.5, 3.0, 16.0, 17.5])
+def test_the_fill_distance_is_the_euclidean_distance_between_cell_centres(radius_cells):
+    from scipy import ndimage
+
+    observed = np.random.default_rng(7).random((120, 90)) > 0.7
+    observed[20:80, 10:70] = False
+    expected = ndimage.distance_transform_edt(~observed) <= radius_cells
+    assert np.array_equal(within_cells(observed, radius_cells), expected)
 
 
 def test_max_fill_distance_m_overrides_the_cell_count():
