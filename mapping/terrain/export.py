@@ -13,9 +13,9 @@ has pixels of resolution_m / 0.3048 ft and elevations in feet.
   layers (count, filled as 0/1, traversability) have no unit and are
   written as given. A layer may be NaN where the elevation is not:
   traversability is unknown where its window holds too few cells for a
-  plane. GDAL's nodata is per band, so QGIS and grid_map's GeoTIFF import
-  read such cells as unknown in that band alone. The traversability band
-  says so in its `meaning` tag.
+  plane. GDAL's nodata is per band, so QGIS and other GDAL readers see such
+  cells as nodata in that band alone. The traversability and filled bands
+  say what their NaN means in a `meaning` tag.
 - **Mesh.** One vertex per cell centre with an elevation, and two triangles
   per 2 × 2 block of such cells (one if only three hold data). Triangles
   wind anticlockwise seen from above, so the normals point up. Vertices are
