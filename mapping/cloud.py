@@ -22,6 +22,7 @@ ATTRIBUTE_DTYPES: dict[str, np.dtype] = {
     "time": np.dtype(np.float64),  # seconds, POSIX or sensor clock
     "sensor": np.dtype(np.uint8),  # index into SENSOR_CODES
     "variance": np.dtype(np.float32),  # vertical variance, in the CRS's vertical unit squared
+    "sigma": np.dtype(np.float32),  # the sensor model's expected 1σ vertical error of the point, metres
     "classification": np.dtype(np.uint8),  # ASPRS LAS classes: 2 = ground
     "agent": np.dtype(np.uint16),  # index into the agent ids the cloud travels with (registration.fusion.FusedMap)
     "frame": np.dtype(np.int32),  # sensor frame number (radar); int32: Open3D's PLY writer has no uint32

@@ -53,3 +53,14 @@ def test_estimation_accuracy_scores_the_filter_against_raw_gnss_on_the_truth():
     gnss_noise, ins_noise = map(float, rows["position noise (bias removed), m"][:2])
     assert ins_noise < gnss_noise  # the filter removes the fixes' white noise
     assert float(rows["… with the magnetometer, mrad"][1]) < float(rows["heading RMS on straight legs, mrad"][1])
+
+
+def test_sensor_terrain_quick_scores_every_sensor_against_the_worlds_ground_and_the_baseline():
+    lines = run_benchmark("sensor_terrain.py", "--quick")
+    for sensor in ("lidar", "camera", "radar"):
+        for method in ("skyfuse ", "skyfuse, no sigma", "baseline"):
+            assert any(line.startswith(sensor) and method in line for line in lines), (sensor, method)
+        assert any(line.startswith(f"{sensor}: baseline RMSE / skyfuse") for line in lines), sensor
+    assert any(line.startswith("scale") and "points:" in line for line in lines)
+    lidar = next(line for line in lines if line.startswith("lidar") and "skyfuse " in line and "no sigma" not in line)
+    assert float(lidar.split()[3]) < 0.15  # the LiDAR DEM is within its goal even on 30 s of flight

@@ -60,7 +60,7 @@ def test_lidar_points_georeferenced_with_the_true_pose_lie_within_3_sigma_of_the
     error = site_world.distance_to_surface(georeference(returns, trajectory))
     assert np.mean(error <= 3 * config.range_sigma_m) >= 0.99
     cloud = returns.to_point_cloud()  # body frame, for mapping.integrate.integrate_cloud: no CRS yet
-    assert cloud.crs is None and set(cloud.attributes) == {"time", "sensor", "intensity"}
+    assert cloud.crs is None and set(cloud.attributes) == {"time", "sensor", "intensity", "sigma"}
     assert np.all(cloud.attributes["sensor"] == SENSOR_CODES.index("lidar"))
 
 
@@ -187,6 +187,44 @@ def test_a_photogrammetry_file_without_a_crs_is_refused_unless_one_is_given(tmp_
     with pytest.raises(CameraError, match="no CRS"):
         ingest(path)
     assert ingest(path, crs="EPSG:32633").crs.to_epsg() == 32633
+
+def test_camera_points_carry_their_expected_vertical_sigma_which_grows_with_range(camera_strips):
+    for h, (returns, xyz) in camera_strips.items():
+        sigma = returns.extra["sigma"]
+        assert sigma.shape == (len(returns),) and np.all(sigma > 0)
+        nadir = np.abs(xyz[:, 1] - 60.0) < 5.0
+        assert np.median(sigma[nadir]) == pytest.approx(SMALL_CAMERA.depth_sigma_m(h, 12.0), rel=0.1)
+        z = xyz[nadir, 2]
+        assert 1.4826 * np.median(np.abs(z / sigma[nadir])) == pytest.approx(1.0, rel=0.25)  # the stated σ fits
+    assert np.median(camera_strips[80.0][0].extra["sigma"]) > 3.5 * np.median(camera_strips[40.0][0].extra["sigma"])
+    assert "sigma" in camera_strips[40.0][0].to_point_cloud().attributes
+
+
+def test_a_camera_captured_in_chunks_gives_the_same_cloud_as_one_capture(flat):
+    # Each exposure owns the ground nearest to it among the flight's exposures, not the chunk's: before, the
+    # first and last image of every chunk kept their whole footprint (10× the points over a Motala leaf).
+    trajectory = flight([40.0, 60.0, 80.0], [12.0, 0.0, 0.0], 8.0)
+    camera = PhotogrammetryCamera(SMALL_CAMERA)
+    whole = camera.capture(flat, trajectory, 0.0, 8.0, rng=0)
+    chunks = [camera.capture(flat, trajectory, t, t + 2.0, rng=0) for t in (0.0, 2.0, 4.0, 6.0)]
+    assert sum(len(c) for c in chunks) == pytest.approx(len(whole), rel=0.02)
+    times = np.concatenate([np.unique(c.times) for c in chunks])
+    assert len(times) == len(np.unique(times))  # no exposure taken twice at a chunk boundary
+
+
+def test_lidar_and_radar_points_carry_their_expected_vertical_sigma(flat, radar_field):
+    trajectory = flight([60.0, 60.0, 40.0], [7.0, 0.0, 0.0], 1.0)
+    lidar = LineScanLidar(LidarConfig()).capture(flat, trajectory, 0.0, 1.0, rng=0)
+    xyz = georeference(lidar, trajectory)
+    _, sensor_at = trajectory.at(lidar.times)
+    ray = xyz - sensor_at
+    cos_vertical = np.abs(ray[:, 2]) / np.linalg.norm(ray, axis=1)
+    assert lidar.extra["sigma"] == pytest.approx(LidarConfig().range_sigma_m * cos_vertical, rel=0.01)
+    radar = FmcwRadar(RadarSensorConfig(mode="onchip")).capture(
+        radar_field, flight([20.0, 30.0, 8.0], [2.0, 0.0, 0.0], 1.0), 0, 1, rng=0)
+    sigma = radar.extra["sigma"]
+    assert sigma.shape == (len(radar),) and np.all(np.isfinite(sigma) & (sigma > 0))
+    assert sigma.min() >= RadarSensorConfig().radar.range_bin_m / np.sqrt(12) * 0.5  # at least the range bin's
 
 
 # --------------------------------------------------------------------------- radar

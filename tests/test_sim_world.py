@@ -229,3 +229,17 @@ def test_from_las_refuses_a_file_with_no_crs(tmp_path):
     write_cloud(PointCloud(np.random.default_rng(0).uniform(0, 50, (100, 3))), path)
     with pytest.raises(WorldError, match="no CRS"):
         World.from_las(path)
+
+
+def test_the_surface_the_sensors_see_has_no_diagonal_banding():
+    # The striping seen in every DEM of a flight: DEM minus the true ground, regressed on the terrain's
+    # diagonal swell 0.2 m · sin(2π(x + y) / 37 m + φ). Site's 2 m mesh flattened it by 3 % (±6 mm bands at
+    # 26 m spacing, 4.5 mm rms); what the sensors see must follow `ground_height` within a millimetre.
+    world = World.build((200.0, 200.0), swell=True)
+    x, y = np.meshgrid(np.arange(20.0, 180.0, 0.25), np.arange(20.0, 180.0, 0.25))
+    residual = (world.surface_height(x, y) - world.ground_height(x, y)).ravel()
+    phase = world.site.terrain_phase[1]
+    swell = np.sin(2 * np.pi * (x + y) / 37.0 + phase).ravel()
+    banding = np.linalg.lstsq(np.column_stack([np.ones_like(swell), swell]), residual, rcond=None)[0][1]
+    assert abs(banding) < 0.2 * 0.01  # under 1 % of the swell's 0.2 m
+    assert np.sqrt(np.mean(residual**2)) < 0.0015

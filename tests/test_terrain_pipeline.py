@@ -118,6 +118,9 @@ def test_noisy_clouds_widen_the_thresholds_and_lidar_keeps_the_published_ones(li
     noisy = noise_adapted(default, 0.3)
     assert noisy.smrf.threshold_m == pytest.approx(0.9) and noisy.object_height_m == pytest.approx(0.9)
     assert noisy.dem.outlier_gate_sigmas == 3.0 and noisy.outliers.statistical and noisy.object_min_points == 2
+    camera = noise_adapted(default, 0.15)  # wider bands, but tree crowns' sparse points are kept and marked
+    assert camera.smrf.threshold_m == pytest.approx(0.5) and camera.object_height_m == pytest.approx(0.45)
+    assert not camera.outliers.statistical and camera.object_min_points == 1
 
 
 def test_the_papers_dbscan_ground_separates_roofs_from_the_lot_at_the_sensed_level():

@@ -25,7 +25,9 @@ exposures (ground speed × interval, from the trajectory; floored at
 σ_px the matching error in pixels; across the ray σ_lat = σ_px · r / f. A
 fraction of points has 4× the sigma (poor matches), a few are gross
 mismatches 1–6 m along the ray, and trees keep only some points with twice
-the sigma (leaves move between images).
+the sigma (leaves move between images). Each point carries the expected 1σ
+vertical error of its geometry (`CameraConfig.vertical_sigma_m`, extra "sigma"):
+the part of the noise a tool knows; its tails are the part it does not.
 
 Gaps. A surface seen at a steep angle (|cos| between ray and normal below
 `min_incidence_cos`: walls from a nadir camera) is not reconstructed.
@@ -102,6 +104,16 @@ class CameraConfig(BaseModel):
         return self.matching_sigma_px * np.asarray(range_m, dtype=np.float64) ** 2 / (b * self.focal_px)
 
 
+    def vertical_sigma_m(self, range_m, ray_z, baseline_m) -> np.ndarray:
+        """The expected 1σ vertical error of a point: σ_depth along the ray and σ_lat = σ_px · r / f across it,
+        projected on the vertical (ray_z: the ray's vertical component). What a tool reports from its stereo
+        geometry; the poor matches, mismatches and vegetation it cannot foresee are not in it."""
+        r = np.asarray(range_m, dtype=np.float64)
+        cos2 = np.asarray(ray_z, dtype=np.float64) ** 2
+        lateral = self.matching_sigma_px * r / self.focal_px
+        return np.sqrt(self.depth_sigma_m(r, baseline_m) ** 2 * cos2 + lateral**2 * (1.0 - cos2))
+
+
 class PhotogrammetryCamera:
     """`capture(world, trajectory, t0, t1, rng)`: the sparse cloud reconstructed from the exposures in [t0, t1]."""
 
@@ -111,24 +123,35 @@ class PhotogrammetryCamera:
         self.config = config or CameraConfig()
 
     def exposure_times(self, trajectory: Trajectory, t0: float, t1: float) -> np.ndarray:
+        """The exposures in [t0, t1): whole multiples of the interval on the trajectory's clock, so that
+        consecutive captures (an agent's chunks) neither repeat nor skip an image."""
         if not t1 > t0:
             raise CameraError(f"capture needs t1 > t0, got t0 {t0}, t1 {t1}")
-        times = t0 + self.config.image_interval_s * np.arange(int(np.floor((t1 - t0) / self.config.image_interval_s)) + 1)
-        times = times[(times >= trajectory.start) & (times <= trajectory.end) & (times <= t1)]
+        times = self._exposure_grid(max(t0, trajectory.start), min(t1, trajectory.end), closed=t1 > trajectory.end)
         if len(times) == 0:
-            raise CameraError(f"no exposure of [{t0}, {t1}] falls on the trajectory [{trajectory.start}, {trajectory.end}]")
+            raise CameraError(f"no exposure of [{t0}, {t1}) falls on the trajectory [{trajectory.start}, {trajectory.end}]")
         return times
+
+    def _exposure_grid(self, t0: float, t1: float, closed: bool = False) -> np.ndarray:
+        step = self.config.image_interval_s
+        k0, k1 = int(np.ceil(t0 / step - 1e-9)), int(np.floor(t1 / step + 1e-9))
+        times = step * np.arange(k0, k1 + 1)
+        return times[(times >= t0 - 1e-9) & ((times < t1 - 1e-9) | closed)]
 
     def capture(self, world: World, trajectory: Trajectory, t0: float, t1: float,
                 rng: np.random.Generator | int | None = None) -> SensorReturns:
         c = self.config
         rng = np.random.default_rng(rng)  # a Generator is returned as it is
         exposures = self.exposure_times(trajectory, t0, t1)
-        _, centres = trajectory.at(exposures)
-        baselines = self._baselines(centres)
-        owner_tree = cKDTree(centres[:, :2])
+        # Which exposure owns a ground point is decided among all the flight's exposures, not this capture's
+        # alone: otherwise the first and last images of every chunk keep their whole footprint.
+        flight = self._exposure_grid(trajectory.start, trajectory.end, closed=True)
+        _, flight_centres = trajectory.at(flight)
+        index = np.searchsorted(flight, exposures - 1e-9)
+        baselines = self._baselines(flight_centres)[index]
+        owner_tree = cKDTree(flight_centres[:, :2])
 
-        points, times = [], []
+        points, times, sigmas = [], [], []
         for i, t in enumerate(exposures):  # one image at a time: ~10⁵ rays each, vectorised inside
             d_cam = self._pixel_rays(rng)
             origins, directions, r_wb, t_wb = sensor_rays(trajectory, np.full(len(d_cam), t), c.mount, d_cam)
@@ -138,15 +161,17 @@ class PhotogrammetryCamera:
             idx = np.flatnonzero(keep)
             if len(idx):
                 _, nearest = owner_tree.query(hits.point[idx, :2])
-                idx = idx[nearest == i]
+                idx = idx[nearest == index[i]]
             if not len(idx):
                 continue
             xyz = self._noisy(hits.distance[idx], origins[idx], directions[idx], hits.kind[idx], baselines[i], rng)
             points.append(world_to_body(xyz, r_wb[idx], t_wb[idx]))
             times.append(np.full(len(idx), t))
+            sigmas.append(c.vertical_sigma_m(hits.distance[idx], directions[idx, 2], baselines[i]))
         if not points:
-            return SensorReturns(np.empty((0, 3)), np.empty(0), None, self.sensor)
-        return SensorReturns(np.vstack(points), np.concatenate(times), None, self.sensor)
+            return SensorReturns(np.empty((0, 3)), np.empty(0), None, self.sensor, {"sigma": np.empty(0)})
+        return SensorReturns(np.vstack(points), np.concatenate(times), None, self.sensor,
+                             {"sigma": np.concatenate(sigmas)})
 
     def _pixel_rays(self, rng: np.random.Generator) -> np.ndarray:
         """Unit rays in the camera frame through every k-th pixel, the grid offset at random within a block."""

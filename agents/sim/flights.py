@@ -5,6 +5,7 @@ coordinated flight (no sideslip), with a gentle climb and descent, and gives
 the exact body rates and specific force along it, so an IMU model can be
 checked against it. `tilt_heading_errors` scores an attitude estimate.
 `tests/test_estimation.py` and `benchmarks/estimation_accuracy.py` use both.
+`path_trajectory` flies a planned coverage path kinematically, for the sensors.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from agents.platforms import GRAVITY as G
 from agents.platforms import quat_from_euler_ned
-from mapping.pose import quat_conjugate, quat_multiply, quat_rotate
+from mapping.pose import Trajectory, quat_conjugate, quat_multiply, quat_rotate
 
 
 class FlightTruth(NamedTuple):
@@ -98,3 +99,43 @@ def tilt_heading_errors(q_est, q_true):
     dq = dq * np.where(dq[:, :1] < 0, -1.0, 1.0)
     rotvec = 2 * dq[:, 1:]  # small angles
     return np.hypot(rotvec[:, 0], rotvec[:, 1]), np.abs(rotvec[:, 2])
+
+
+def path_trajectory(
+    path_local: np.ndarray, speed_mps: float, rate_hz: float = 50.0, bank: bool = True, turn_s: float = 2.0
+) -> Trajectory:
+    """A level flight along a waypoint polyline (local ENU, N×3 m) at constant speed: world-from-body (FLU) poses.
+
+    Kinematic, not the SITL's dynamics: the position moves along the polyline at
+    `speed_mps`; the heading follows the track, its turn at each waypoint eased
+    over `turn_s` (a rotary-wing's pivot at a line end, or the arcs a planner
+    sampled for a fixed-wing); with `bank`, the roll is a coordinated turn's,
+    atan(v·ω / g). What a sensor needs to sweep a planned coverage path with
+    no navigation error in the way (benchmarks/sensor_terrain.py).
+    """
+    p = np.asarray(path_local, dtype=np.float64).reshape(-1, 3)
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    p = p[np.concatenate([[True], step > 1e-6])]
+    if len(p) < 2:
+        raise ValueError("a path needs at least two distinct waypoints")
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    times = np.arange(0.0, along[-1] / speed_mps, 1.0 / rate_hz)
+    s = times * speed_mps
+    position = np.column_stack([np.interp(s, along, p[:, k]) for k in range(3)])
+    segment = np.diff(p, axis=0)
+    heading = np.unwrap(np.arctan2(segment[:, 1], segment[:, 0]))  # ENU yaw, counter-clockwise from east
+    index = np.clip(np.searchsorted(along, s, side="right") - 1, 0, len(segment) - 1)
+    yaw = heading[index]
+    window = max(int(round(turn_s * rate_hz)), 1)
+    if window > 1 and len(yaw) > window:
+        kernel = np.ones(window) / window
+        yaw = np.convolve(np.pad(yaw, (window // 2, window - 1 - window // 2), mode="edge"), kernel, mode="valid")
+    roll = np.zeros_like(yaw)
+    if bank:
+        rate = np.gradient(yaw, times) if len(yaw) > 1 else np.zeros_like(yaw)
+        roll = -np.arctan(speed_mps * rate / G)  # left turn (ω > 0): left wing down, a negative FLU roll
+    q = np.column_stack([
+        np.cos(yaw / 2) * np.cos(roll / 2), np.cos(yaw / 2) * np.sin(roll / 2),
+        np.sin(yaw / 2) * np.sin(roll / 2), np.sin(yaw / 2) * np.cos(roll / 2),
+    ])
+    return Trajectory(times, q, position)

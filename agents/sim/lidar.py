@@ -32,7 +32,8 @@ paper's figure 11 shows for the barn), not grazing, and past a random
 dropout. Range noise is Gaussian along the ray; a return from a tree crown
 can lie a little inside it (exponential depth, `crown_depth_m`, the paper's
 note that crowns are penetrated). Intensity is the remission ρ·|cos i| with
-a little noise.
+a little noise. Each return carries its expected 1σ vertical error, σ_r · |cos|
+of the ray to the vertical (extra "sigma").
 """
 
 from __future__ import annotations
@@ -150,5 +151,7 @@ class LineScanLidar:
         points_body = world_to_body(points_world, r_wb[idx], t_wb[idx])
         remission = hits.reflectivity[idx] * hits.incidence_cos[idx]
         intensity = np.clip(remission + rng.normal(0.0, c.intensity_sigma, len(idx)), 0.0, 1.0)
+        # Range noise along the ray, seen vertically: σ_r · |d_z| (the crown depth is not foreseen).
+        sigma = c.range_sigma_m * np.abs(directions[idx, 2])
         return SensorReturns(points_body, times[idx], intensity, self.sensor,
-                             {"sweep": sweep[idx], "beam_angle_rad": theta[idx]})
+                             {"sweep": sweep[idx], "beam_angle_rad": theta[idx], "sigma": sigma})

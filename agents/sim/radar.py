@@ -26,7 +26,9 @@ Modes.
   array's resolution: azimuth 2/N_az in ux (N_az = 8 for IWR1443's 3-Tx array,
   so 2/8) times `angle_noise_fraction`, snapped to the demo's 64-point
   azimuth FFT grid, and `elevation_sigma_u` in uz (one λ/2 row offset:
-  coarser). x, y, z follow eqs. (4)–(6) of the radar paper. At most
+  coarser). x, y, z follow eqs. (4)–(6) of the radar paper. Each point carries
+the expected 1σ vertical error those resolutions give
+(`RadarSensorConfig.vertical_sigma_m`, extra "sigma"). At most
   `max_points_per_frame` cells are reported (TI's demo caps its point list;
   the strongest cells are kept here). The paper's post-filters (0.5 m, 1.5 ×
   altitude, 25° cone, DBSCAN) are not applied here: `agents.radar.filters` does that.
@@ -86,6 +88,21 @@ class RadarSensorConfig(BaseModel):
     angle_noise_fraction: float = Field(0.15, ge=0, description="on-chip: σ of ux as a fraction of 2/N_az")
     elevation_sigma_u: float = Field(0.08, ge=0, description="on-chip: σ of uz")
 
+    def vertical_sigma_m(self, xyz_sensor: np.ndarray) -> np.ndarray:
+        """The expected 1σ error of each point (TI frame, N×3) along the boresight, the vertical of a down-looking
+        radar: y = √(r² − x² − z²) moves by uy·δr from the range bin (σ = bin / √12) and by (r / uy)·(ux·δux +
+        uz·δuz) from the angles (σ_ux: the array's noise and the 64-point FFT grid; σ_uz: elevation_sigma_u)."""
+        radar = self.radar
+        xyz = np.asarray(xyz_sensor, dtype=np.float64).reshape(-1, 3)
+        r = np.maximum(np.linalg.norm(xyz, axis=1), 1e-9)
+        ux, uy, uz = (xyz / r[:, None]).T
+        uy = np.maximum(np.abs(uy), 0.1)  # a point near the horizon: its vertical error is no longer the boresight's
+        n_az = max(len(radar.virtual_array.azimuth_channels), 1)
+        sigma_r2 = radar.range_bin_m**2 / 12.0
+        sigma_ux2 = (self.angle_noise_fraction * 2.0 / n_az) ** 2 + (2.0 / 64) ** 2 / 12.0
+        sigma_uz2 = self.elevation_sigma_u**2
+        return np.sqrt(uy**2 * sigma_r2 + (r / uy) ** 2 * (ux**2 * sigma_ux2 + uz**2 * sigma_uz2))
+
 
 class FmcwRadar:
     """`capture(world, trajectory, t0, t1, rng)`: the radar points of every frame that starts in [t0, t1)."""
@@ -125,8 +142,9 @@ class FmcwRadar:
         detections = RadarDetections.concatenate([f for f, _ in frames])
         stamp = np.concatenate([np.full(len(f), t) for f, t in frames])
         body = extrinsic.apply(detections.xyz) if len(detections) else np.empty((0, 3))
+        sigma = self.config.vertical_sigma_m(detections.xyz) if len(detections) else np.empty(0)
         return SensorReturns(body, stamp, detections.snr_db, self.sensor,
-                             {"velocity": detections.velocity, "frame": detections.frame})
+                             {"velocity": detections.velocity, "frame": detections.frame, "sigma": sigma})
 
     # ---- the scene as the radar sees it ------------------------------------------------------
 

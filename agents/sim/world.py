@@ -50,6 +50,7 @@ KIND_NAMES = (*SITE_KIND_NAMES, "lamppost")  # RayHits.kind codes; 255 is a miss
 MISS = 255
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
+GROUND_MESH_STEP_M = 1.0  # the terrain mesh's vertex spacing: what the sensors see of `height`
 
 
 class WorldError(ValueError):
@@ -195,6 +196,12 @@ class _WorldSite(Site):
 
     def objects(self):
         return Site.objects(self) + [(LAMPPOST, post) for post in self.lampposts]
+
+    def _ground_mesh(self, step: float = GROUND_MESH_STEP_M, margin: float = 60.0):
+        # Site's 2 m facets, every one split on the same diagonal, flatten the terrain's diagonal swell
+        # (0.2 m over 37 m along x + y) by 3 %: a diagonal banding of ±1 cm in every DEM of this world. At
+        # 1 m the mesh is within 1 mm (rms) of `height`, below any sensor's noise.
+        return Site._ground_mesh(self, step, margin)
 
 
 # --------------------------------------------------------------------------- ray casting results
@@ -528,7 +535,8 @@ class SensorReturns:
     times: np.ndarray  # (N,) float64 s
     intensity: np.ndarray | None  # (N,): LiDAR remission 0–1, camera None, radar SNR dB
     sensor: str  # "lidar" | "camera" | "radar"
-    extra: dict[str, np.ndarray] = field(default_factory=dict)  # per-point extras, e.g. radar "velocity", "frame"
+    # Per-point extras, e.g. radar "velocity", "frame"; every sensor gives "sigma", its expected 1σ vertical error (m).
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         p = np.asarray(self.points_body, dtype=np.float64).reshape(-1, 3)
@@ -550,7 +558,7 @@ class SensorReturns:
         attributes = {"time": self.times, "sensor": np.full(len(self), SENSOR_CODES.index(self.sensor), np.uint8)}
         if self.intensity is not None:
             attributes["snr" if self.sensor == "radar" else "intensity"] = self.intensity
-        for name in ("velocity", "frame"):
+        for name in ("velocity", "frame", "sigma"):
             if name in self.extra:
                 attributes[name] = self.extra[name]
         return PointCloud(self.points_body, None, None, attributes)

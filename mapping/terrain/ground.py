@@ -157,7 +157,10 @@ def dbscan_ground(
 
 
 def smrf_ground(
-    xyz_m: np.ndarray, config: SMRFConfig | None = None, progress: Callable[[str], None] | None = None
+    xyz_m: np.ndarray,
+    config: SMRFConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+    threshold_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """Ground mask by SMRF (Pingel, Clarke & McBride 2013); True = bare earth.
 
@@ -183,6 +186,8 @@ def smrf_ground(
        recommends; `scipy.ndimage.map_coordinates`) and a point is ground when
        |z − DEM| ≤ threshold_m + scalar × slope.
 
+    `threshold_m`, if given, is the band per point instead of `config.threshold_m`
+    (a noisy point judged by its own noise: terrain passes 3σ of each point).
     The optional net-cutting step for very large buildings is not implemented.
     `progress`, if given, is told the name of each step as it starts. Cost is
     O(points + (window/cell)² × cells): about 0.7 s for 1M points at 5 points/m².
@@ -193,11 +198,11 @@ def smrf_ground(
     if len(xyz) == 0:
         return np.zeros(0, dtype=bool)
     grid = _Grid.around(xyz, config.cell_m)
-
+    reach = np.ceil(config.window_m / config.cell_m) + 2  # beyond the largest opening, nearest-filled
     progress(f"SMRF minimum surface ({grid.rows} × {grid.cols} cells)")
     zmin = grid.minimum_surface(xyz)
     empty = np.isnan(zmin)
-    surface = inpaint(zmin)
+    surface = inpaint(zmin, reach)
 
     low = np.zeros_like(empty)
     if config.low_outliers:
@@ -205,7 +210,7 @@ def smrf_ground(
         low = progressive_filter(-surface, config.cell_m, config.low_outlier_slope, config.low_outlier_window_m)
         low &= ~empty
         if low.any():
-            surface = inpaint(np.where(low, np.nan, zmin))
+            surface = inpaint(np.where(low, np.nan, zmin), reach)
 
     progress("SMRF progressive opening")
     objects = progressive_filter(surface, config.cell_m, config.slope, config.window_m)
@@ -214,10 +219,11 @@ def smrf_ground(
     if unknown.all():
         return np.zeros(len(xyz), dtype=bool)
     progress("SMRF provisional DEM")
-    dem = inpaint(np.where(unknown, np.nan, zmin))
+    dem = inpaint(np.where(unknown, np.nan, zmin), reach)
 
     progress("SMRF classification")
-    return _classify(xyz, grid, dem, config)
+    band = config.threshold_m if threshold_m is None else np.asarray(threshold_m, dtype=np.float64)
+    return _classify(xyz, grid, dem, config, band)
 
 
 def progressive_filter(surface: np.ndarray, cell_m: float, slope: float, window_m: float) -> np.ndarray:
@@ -264,17 +270,31 @@ def _disc_filter(surface: np.ndarray, radius: int, reduce: np.ufunc) -> np.ndarr
     return out
 
 
-def inpaint(grid: np.ndarray) -> np.ndarray:
+def inpaint(grid: np.ndarray, reach_cells: float | None = None) -> np.ndarray:
     """Fill NaN cells by the spring metaphor: each cell tied to its 8 neighbours by equal springs.
 
     The filled values minimise Σ (z_i − z_j)² over neighbouring pairs with the
     known cells held fixed (D'Errico 2004, inpaint_nans method 4), i.e. they
     solve a graph-Laplace equation, here one sparse direct solve over the
     unknown cells. A grid with no known cell is returned unchanged.
+
+    With `reach_cells`, unknown cells farther than that from every known cell
+    take the nearest known value and are held fixed: what lies beyond SMRF's
+    window cannot change a point's class, and a survey's bounding box is
+    mostly such cells (a flight's turns, the land beside a diagonal region),
+    which made the direct solve the whole run's time and memory.
     """
     unknown = np.isnan(grid)
     if not unknown.any() or unknown.all():
         return grid.copy()
+    if reach_cells is not None:
+        distance, nearest = ndimage.distance_transform_edt(unknown, return_indices=True)
+        far = distance > reach_cells
+        if far.any():
+            grid = np.where(far, grid[tuple(nearest)], grid)
+            unknown &= ~far
+            if not unknown.any():
+                return grid
     rows, cols = grid.shape
     index = np.full(grid.shape, -1, dtype=np.int64)
     index[unknown] = np.arange(int(unknown.sum()))
@@ -353,14 +373,14 @@ class _Grid:
         return where
 
 
-def _classify(xyz: np.ndarray, grid: _Grid, dem: np.ndarray, config: SMRFConfig) -> np.ndarray:
+def _classify(xyz: np.ndarray, grid: _Grid, dem: np.ndarray, config: SMRFConfig, band) -> np.ndarray:
     """SMRF step 5: ground where |z − DEM| ≤ threshold + scalar × slope, both read at the point."""
     slope = np.hypot(*_gradient(dem, grid.cell_m))
     order = {"nearest": 0, "linear": 1, "cubic": 3}[config.interpolation]
     where = grid.fractional_index(xyz)
     surface_z = ndimage.map_coordinates(dem, where, order=order, mode="nearest")
     point_slope = ndimage.map_coordinates(slope, where, order=min(order, 1), mode="nearest")
-    return np.abs(xyz[:, 2] - surface_z) <= config.threshold_m + config.scalar * point_slope
+    return np.abs(xyz[:, 2] - surface_z) <= band + config.scalar * point_slope
 
 
 def _gradient(dem: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -62,8 +62,9 @@ class DBSCANGroundConfig(BaseModel):
 class TerrainConfig(BaseModel):
     resolution_m: float = Field(0.5, gt=0, description="DEM cell size in metres")
     ground: Literal["smrf", "dbscan"] = "smrf"
-    # Vertical noise of the points, 1σ in metres. None: the median of the cloud's `variance`
-    # attribute, else LiDAR-like (3 cm). Above NOISY_SIGMA_M the thresholds adapt (see noise_adapted).
+    # Vertical noise of the points, 1σ in metres. None: per point, the sensor's `sigma` attribute, else
+    # √variance, else measured from the cloud (mapping.terrain.noise). Above NOISY_SIGMA_M (their median)
+    # the thresholds adapt (see noise_adapted).
     noise_sigma_m: float | None = Field(None, gt=0)
     outliers: OutlierConfig = OutlierConfig()
     smrf: SMRFConfig = SMRFConfig()
@@ -74,32 +75,57 @@ class TerrainConfig(BaseModel):
     # as an object (car, post, wall).
     object_height_m: float = Field(0.3, gt=0)
     object_min_points: int = Field(1, ge=1)
+    # ... and at least this many in its 3 × 3 neighbourhood: a camera's lone mismatch floating metres above
+    # open ground is no obstacle, while a tree crown's sparse points have neighbours.
+    object_support_points: int = Field(1, ge=1)
 
 
 LIDAR_SIGMA_M = 0.03
+# No point is weighted as if better than this (a grazing LiDAR beam's vertical error tends to zero).
+MIN_POINT_SIGMA_M = 0.005
 # Above this vertical noise (radar, σ ≈ 0.3 m) fixed LiDAR thresholds fail: SMRF's 0.5 m band
 # rejects half the bare earth and the 0.3 m object height flags noise as obstacles.
 NOISY_SIGMA_M = 0.1
+# Above this (radar, σ ≈ 0.3 m) multipath ghosts are expected: the statistical filter runs, objects need 2 returns.
+GHOST_SIGMA_M = 0.2
+# SMRF's band and the object height in sigmas of the noise: 3σ keeps 99.7 % of Gaussian ground.
+NOISE_BAND_SIGMAS = 3.0
 
 
-def noise_sigma(cloud: PointCloud, frame: MetricFrame, config: TerrainConfig) -> float:
-    """The points' vertical noise in metres: configured, else from their variances, else LiDAR-like."""
+def point_sigmas(cloud: PointCloud, frame: MetricFrame, xyz_m: np.ndarray, config: TerrainConfig) -> np.ndarray:
+    """Each point's vertical 1σ noise in metres: configured (one figure), else the sensor's `sigma`, else
+    the square root of its `variance`, else measured from the cloud itself (`estimate_point_sigma`)."""
     if config.noise_sigma_m is not None:
-        return config.noise_sigma_m
-    variance = cloud.attributes.get("variance")
-    if variance is not None and np.isfinite(variance).any():
-        return float(np.sqrt(np.nanmedian(variance))) * frame.units.vertical_m
-    return LIDAR_SIGMA_M
+        return np.full(len(xyz_m), config.noise_sigma_m)
+    sigma = cloud.attributes.get("sigma")
+    if sigma is not None and np.isfinite(sigma).any():
+        sigma = sigma.astype(np.float64)
+    elif (variance := cloud.attributes.get("variance")) is not None and np.isfinite(variance).any():
+        sigma = np.sqrt(variance.astype(np.float64)) * frame.units.vertical_m
+    else:
+        from mapping.terrain.noise import estimate_point_sigma
+
+        return estimate_point_sigma(xyz_m)
+    fallback = float(np.nanmedian(sigma))
+    return np.maximum(np.where(np.isfinite(sigma), sigma, fallback), MIN_POINT_SIGMA_M)
+
+
+def noise_sigma(sigmas_m: np.ndarray) -> float:
+    """The cloud's vertical noise, one figure for the thresholds: the median of its points' sigmas."""
+    return float(np.median(sigmas_m)) if len(sigmas_m) else LIDAR_SIGMA_M
 
 
 def noise_adapted(config: TerrainConfig, sigma_m: float) -> TerrainConfig:
     """The config with its thresholds widened to the noise, for clouds noisier than NOISY_SIGMA_M.
 
-    Multipath ghosts below the ground would become SMRF's minimum surface, so
-    the low-noise filter works on 1 m cells with a 2σ gap and the statistical
-    filter runs; SMRF's band and the object height grow to 3σ, and an object
-    cell needs two returns (a lone ghost above the ground is no obstacle); the DEM gates each cell at 3σ about its
-    median and smooths by one cell (the radar paper's proposed improvement).
+    Ghosts below the ground would become SMRF's minimum surface, so the
+    low-noise filter works on 1 m cells with a 2σ gap; SMRF's band and the
+    object height grow to 3σ; the DEM gates each cell at 3σ about its median
+    and smooths by one cell (the radar paper's proposed improvement). Above
+    GHOST_SIGMA_M (radar) the statistical filter runs and an object cell needs
+    two returns (a lone multipath ghost above the ground is no obstacle);
+    a camera cloud (σ ≈ 0.1–0.2 m) keeps both off, since they drop the sparse
+    points of tree crowns, which a dense matcher reconstructs only in part.
     LiDAR-like clouds keep the published defaults.
     """
     if sigma_m <= NOISY_SIGMA_M:
@@ -108,7 +134,7 @@ def noise_adapted(config: TerrainConfig, sigma_m: float) -> TerrainConfig:
         update={
             "low_noise_cell_m": min(config.outliers.low_noise_cell_m, 1.0),
             "low_noise_threshold_m": 2 * sigma_m,
-            "statistical": True,
+            "statistical": config.outliers.statistical or sigma_m > GHOST_SIGMA_M,
         }
     )
     smrf = config.smrf.model_copy(update={"threshold_m": max(config.smrf.threshold_m, 3 * sigma_m)})
@@ -125,7 +151,8 @@ def noise_adapted(config: TerrainConfig, sigma_m: float) -> TerrainConfig:
             "smrf": smrf,
             "dem": dem,
             "object_height_m": max(config.object_height_m, 3 * sigma_m),
-            "object_min_points": max(config.object_min_points, 2),
+            "object_min_points": max(config.object_min_points, 2 if sigma_m > GHOST_SIGMA_M else 1),
+            "object_support_points": max(config.object_support_points, 2),
         }
     )
 
@@ -249,7 +276,8 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
         xyz = frame.to_metric(cloud.world_xyz)
         # The DEM's size is known now: refuse a resolution too fine before the slow steps, not after.
         Grid.covering(xyz[:, 0], xyz[:, 1], config.resolution_m, config.dem.max_cells)
-        sigma_m = noise_sigma(cloud, frame, config)
+        sigmas = point_sigmas(cloud, frame, xyz, config)
+        sigma_m = noise_sigma(sigmas)
         config = noise_adapted(config, sigma_m)
 
     progress("removing outliers")
@@ -261,19 +289,23 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
     progress(f"segmenting ground ({config.ground})")
     with stopwatch.stage("ground"):
         ground = np.zeros(len(xyz), dtype=bool)
-        ground[np.flatnonzero(kept)] = segment_ground(xyz[kept], config, frame, progress)
+        every = kept.all()  # a LiDAR cloud keeps every point: no copy of 30 M points for SMRF
+        ground[np.flatnonzero(kept)] = segment_ground(
+            xyz if every else xyz[kept], config, frame, progress, sigmas if every else sigmas[kept]
+        )
     if ground.sum() < 3:
         raise CloudError(f"ground segmentation kept only {int(ground.sum())} points; a DEM needs at least 3")
 
     progress(f"gridding at {config.resolution_m:g} m")
     with stopwatch.stage("dem"):
-        variance = cloud.attributes.get("variance")
-        variance_m2 = None if variance is None else variance[ground].astype(np.float64) * frame.units.vertical_m**2
-        dem = build_dem(xyz[ground], config.resolution_m, variance_m2, config.dem, progress=progress)
+        # Inverse-variance fusion with each point's own sigma: a camera point seen from far counts for less.
+        dem = build_dem(xyz[ground], config.resolution_m, sigmas[ground] ** 2, config.dem, progress=progress)
 
     progress("scoring traversability")
     with stopwatch.stage("traversability"):
-        objects = object_cells(dem, xyz[kept & ~ground], config.object_height_m, config.object_min_points)
+        objects = object_cells(
+            dem, xyz[kept & ~ground], config.object_height_m, config.object_min_points, config.object_support_points
+        )
         score = traversability(
             dem.elevation, config.resolution_m, config.traversability, variance=dem.variance, object_mask=objects
         )
@@ -295,13 +327,22 @@ def remove_outliers(xyz_m: np.ndarray, config: OutlierConfig) -> np.ndarray:
 
 
 def segment_ground(
-    xyz_m: np.ndarray, config: TerrainConfig, frame: MetricFrame, progress: Progress | None = None
+    xyz_m: np.ndarray,
+    config: TerrainConfig,
+    frame: MetricFrame,
+    progress: Progress | None = None,
+    sigmas_m: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Ground mask by the configured method: SMRF for real aerial data, the paper's DBSCAN for radar."""
+    """Ground mask by the configured method: SMRF for real aerial data, the paper's DBSCAN for radar.
+
+    With `sigmas_m` (each point's vertical noise), SMRF's band around its provisional DEM is at least
+    `NOISE_BAND_SIGMAS` × the point's own sigma: a far, noisy camera point is judged by its own noise.
+    """
     from mapping.terrain.ground import dbscan_ground, smrf_ground
 
     if config.ground == "smrf":
-        return smrf_ground(xyz_m, config.smrf, progress)
+        band = None if sigmas_m is None else np.maximum(config.smrf.threshold_m, NOISE_BAND_SIGMAS * sigmas_m)
+        return smrf_ground(xyz_m, config.smrf, progress, threshold_m=band)
     db = config.dbscan
     if db.sensed_ground_z_m is not None:  # metres in the cloud's vertical datum → the local frame
         sensed = db.sensed_ground_z_m - frame.origin[2] * frame.units.vertical_m
@@ -323,7 +364,9 @@ def density_eps(xyz_m: np.ndarray, min_points: int, sample: int = 20_000) -> flo
     return 1.5 * float(np.median(distances[:, -1]))
 
 
-def object_cells(dem: DEM, other_xyz_m: np.ndarray, height_m: float, min_points: int = 1) -> np.ndarray:
+def object_cells(
+    dem: DEM, other_xyz_m: np.ndarray, height_m: float, min_points: int = 1, support_points: int = 1
+) -> np.ndarray:
     """Cells where a non-ground point stands more than `height_m` above the surface, gaps closed."""
     objects = np.zeros(dem.elevation.shape, dtype=bool)
     if len(other_xyz_m) == 0:
@@ -334,7 +377,9 @@ def object_cells(dem: DEM, other_xyz_m: np.ndarray, height_m: float, min_points:
     above = np.isfinite(surface) & (z - surface > height_m)
     hits = np.bincount(rows[above] * dem.grid.nx + cols[above], minlength=objects.size).reshape(objects.shape)
     objects = hits >= min_points
-    # A sparse object leaves cells with no return of its own; where such a cell saw no ground
-    # either (its elevation is interpolated), the object's closing claims it.
+    if support_points > 1:
+        objects &= ndimage.convolve(hits, np.ones((3, 3), hits.dtype), mode="constant") >= support_points
+    # A sparse object leaves cells with no return of its own; where such a cell beside it saw no ground
+    # either (its elevation is interpolated: under a crown, an eave), the object claims it.
     unobserved = dem.count == 0
-    return objects | (ndimage.binary_closing(objects, np.ones((3, 3), bool)) & unobserved)
+    return objects | (ndimage.binary_dilation(objects, np.ones((3, 3), bool)) & unobserved)
