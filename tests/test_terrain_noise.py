@@ -12,11 +12,11 @@ from mapping.terrain.pipeline import TerrainConfig, build_terrain
 
 def camera_like(n=200_000, seed=0):
     """Sloped, swelling ground 200 m × 100 m whose noise grows with the square of the distance from y = 0, as a
-    camera's depth error grows with range across its swath: σ from 3 cm to 0.3 m."""
+    camera's depth error grows with range across its swath: σ from 3 cm to 0.4 m (median 0.12 m)."""
     rng = np.random.default_rng(seed)
     x, y = rng.uniform(0, 200, n), rng.uniform(0, 100, n)
     ground = 0.05 * x + 0.5 * np.sin(x / 15.0)
-    sigma = 0.03 + 0.27 * (y / 100.0) ** 2
+    sigma = 0.03 + 0.37 * (y / 100.0) ** 2
     return np.column_stack([x, y, ground + rng.normal(0.0, sigma)]), sigma, ground
 
 

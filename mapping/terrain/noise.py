@@ -12,7 +12,10 @@ where the points are:
    fitted parameters (√(n / (n − 3)));
 4. a 5 × 5-cell median of those, so that the few cells astride a kerb, a wall
    or a roof edge (whose residuals are the step, not noise) take their
-   neighbours' value; cells with too few points take the nearest estimate.
+   neighbours' value; cells with too few points take the nearest estimate;
+5. at most twice the noise floor around the cell (the quietest quarter of
+   its ~10 m block, median over 3 × 3 blocks): a crown or a roof is spread,
+   not noise, and must not widen the ground band of the points on it.
 
 Every point gets its cell's figure. On noise that grows across a swath the
 estimate follows it to within ~15 % (tests/test_terrain_noise.py).
@@ -73,4 +76,23 @@ def estimate_point_sigma(xyz_m: np.ndarray, points_per_cell: int = 16, min_point
         return np.full(n, MIN_SIGMA_M)
     nearest = ndimage.distance_transform_edt(~known, return_distances=False, return_indices=True)
     grid = ndimage.median_filter(grid[tuple(nearest)], size=5, mode="nearest")
+    grid = np.minimum(grid, FLOOR_FACTOR * noise_floor(grid, cell_m))
     return np.maximum(grid.ravel()[cell], MIN_SIGMA_M)
+
+
+# A cell's estimate is held to this many times the noise floor around it: a tree or a roof is spread,
+# not noise, and sensor noise changes over tens of metres, not from one cell to the next.
+FLOOR_FACTOR = 2.0
+
+
+def noise_floor(grid: np.ndarray, cell_m: float, block_m: float = 10.0) -> np.ndarray:
+    """The quietest quarter of each ~10 m block's cells, median-filtered over 3 × 3 blocks, back on the grid."""
+    k = max(1, int(round(block_m / cell_m)))
+    ny, nx = grid.shape
+    by, bx = -(-ny // k), -(-nx // k)
+    padded = np.full((by * k, bx * k), np.nan)
+    padded[:ny, :nx] = grid
+    blocks = padded.reshape(by, k, bx, k).transpose(0, 2, 1, 3).reshape(by, bx, k * k)
+    floor = np.nanpercentile(blocks, 25, axis=2)
+    floor = ndimage.median_filter(floor, size=3, mode="nearest")
+    return np.repeat(np.repeat(floor, k, axis=0), k, axis=1)[:ny, :nx]

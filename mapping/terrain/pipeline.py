@@ -290,9 +290,9 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
     with stopwatch.stage("ground"):
         ground = np.zeros(len(xyz), dtype=bool)
         every = kept.all()  # a LiDAR cloud keeps every point: no copy of 30 M points for SMRF
-        ground[np.flatnonzero(kept)] = segment_ground(
-            xyz if every else xyz[kept], config, frame, progress, sigmas if every else sigmas[kept]
-        )
+        # Per-point bands on noisy clouds only: a LiDAR cloud keeps SMRF's published band everywhere.
+        bands = None if sigma_m <= NOISY_SIGMA_M else sigmas if every else sigmas[kept]
+        ground[np.flatnonzero(kept)] = segment_ground(xyz if every else xyz[kept], config, frame, progress, bands)
     if ground.sum() < 3:
         raise CloudError(f"ground segmentation kept only {int(ground.sum())} points; a DEM needs at least 3")
 
