@@ -12,7 +12,10 @@ The answer carries the estimate, so a bid and an acceptance are the same
 computation: quick for bids, with the real coverage path for acceptance.
 A scan keeps the agent's keep-out margin from the no-fly zones (its own, or
 the goal's if wider: `delegation.keep_out`), and a part that reaches into
-that margin is cut clear of it first.
+that margin is cut clear of it first. So do the transit from where the agent
+is and the way home: their times are those of the legs routed round the
+zones and their margin (`delegation.coverage`; a quick bid routes them
+straight round the corners, `delegation.visibility.way_round_length`).
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from delegation.estimate import SurveyChoice, choose_survey, quick_sweep_length
 from delegation.keep_out import KeepOutError, clear_of_keep_out, effective_keep_out, keep_out_zone
 from delegation.messages import Check
 from delegation.profiles import AgentProfile, LonLat
+from delegation.visibility import way_round_length
 from mapping.geo import geometry_lonlat2utm, lonlat2utm, utm2lonlat, utm_crs_for_bounds
 from tst.model import Node
 
@@ -177,8 +181,9 @@ def _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverag
     part = geometry_lonlat2utm(p.region.to_shapely(), crs)
     no_fly = no_fly_utm(p.no_fly, crs)
     margin = effective_keep_out(agent.keep_out, p.keep_out_m)
+    zone = keep_out_zone(no_fly, margin)
     try:
-        cut, kept_out = _clear_part(part, no_fly, margin, node.label)
+        cut, kept_out = _clear_part(part, no_fly, zone, margin, node.label)
     except KeepOutError as exc:
         return "capability", f"{agent.id} cannot keep clear of the no-fly zones: {exc}"
     part = cut if cut is not None else part
@@ -188,37 +193,38 @@ def _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverag
     if exact:
         try:
             path = plan_coverage(
-                part, survey.swath_m, start_xy=here, min_turn_radius=turn_radius, no_fly=no_fly, keep_out_m=margin,
-                config=coverage.model_copy(update={"overlap": p.overlap}),
+                part, survey.swath_m, start_xy=here, home_xy=home, min_turn_radius=turn_radius, no_fly=no_fly,
+                keep_out_m=margin, config=coverage.model_copy(update={"overlap": p.overlap}),
             )
         except CoverageError as exc:
             return "capability", f"{agent.id} cannot plan a coverage path: {exc}"
         length, turns = path.length_m, path.turns
-        entry, end = tuple(path.waypoints[0]), tuple(path.waypoints[-1])
+        end = tuple(path.waypoints[-1])
+        transit_m, homing_m = path.transit_m, path.homing_m  # routed round the zones and their margin
     else:
         length, lanes = quick_sweep_length(part, survey.spacing_m, turn_radius)
         turns = lanes - 1
         nearest = shapely.ops.nearest_points(part, shapely.Point(here))[0]
-        entry = end = (nearest.x, nearest.y)
+        end = (nearest.x, nearest.y)
+        transit_m, homing_m = way_round_length(here, end, zone), way_round_length(end, home, zone)
     climb = survey.altitude_m / agent.climb_rate_mps if first_leaf else 0.0
-    transit = float(np.hypot(entry[0] - here[0], entry[1] - here[1])) / speed
     hover_turns = turns * agent.turn_time_s if agent.can_hover else 0.0
-    duration = climb + transit + length / speed + hover_turns
-    back = float(np.hypot(end[0] - home[0], end[1] - home[1])) / speed + survey.altitude_m / agent.climb_rate_mps
+    duration = climb + transit_m / speed + length / speed + hover_turns
+    back = homing_m / speed + survey.altitude_m / agent.climb_rate_mps
     return LeafEstimate(duration, back, end, survey, path, survey.spacing_m * speed, margin, cut, kept_out)
 
 
 _CLEAR_TOL = 1e-6  # overlap with the margin, relative to the part, below which a part counts as clear
 
 
-def _clear_part(part, no_fly, margin: float, label: str):
+def _clear_part(part, no_fly, zone, margin: float, label: str):
     """The part cut clear of the keep-out margin and the area cut, or (None, 0) when it is clear already.
 
     Parts the delegator made are clear (it cut the region with the team's widest margin);
     a leaf written by hand may not be. Cut in pieces, the agent flies the largest: a leaf
     is one polygon, and the ground left out is counted with the margin's.
     """
-    if no_fly is None or part.intersection(keep_out_zone(no_fly, margin)).area <= _CLEAR_TOL * part.area:
+    if no_fly is None or part.intersection(zone).area <= _CLEAR_TOL * part.area:
         return None, 0.0
     clear, lost = clear_of_keep_out(part, no_fly, margin, label, largest=True)
     return clear, lost.area

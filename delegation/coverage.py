@@ -19,7 +19,11 @@ lanes divided by the lane spacing, and the best direction minimises it. The step
    graph when the direct connection would cross one; a fixed-wing that still cannot
    make a turn shortens the lanes either side, or comes back to the pass later;
 5. measures: length, turns, the tightest turn flown and the covered fraction of the
-   part, computed from the waypoints rather than trusted from the construction.
+   part, computed from the waypoints rather than trusted from the construction;
+6. transit and homing: the legs from ``start_xy`` to the entry and from the last waypoint
+   to ``home_xy``, routed as the connections are (a fixed-wing's heading is free where it
+   takes off and where it comes home, and fixed where it joins the first lane or leaves
+   the last); a start or home within the margin is left, or reached, straight first.
 
 Every path keeps ``keep_out_m`` from the no-fly zones (`delegation.keep_out`): the planner
 works round the zones grown by that margin, and a fixed-wing's turns, checked as waypoints
@@ -114,6 +118,17 @@ class CoveragePath:
     contours: list = field(default_factory=list)  # contour passes around no-fly zones, as LineStrings
     dubins_legs: list = field(default_factory=list)  # a fixed-wing's turns as flown (DubinsPath), to sample finely
     keep_out_m: float = 0.0  # the margin kept from the no-fly zones
+    transit: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # start_xy → waypoints[0], both included
+    transit_m: float = 0.0  # its length
+    transit_legs: list = field(default_factory=list)  # its Dubins words, for a fixed-wing
+    homing: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # waypoints[-1] → home_xy, both included
+    homing_m: float = 0.0
+    homing_legs: list = field(default_factory=list)
+
+    @property
+    def flown(self) -> np.ndarray:
+        """The waypoints a mission flies after taking off at ``start_xy``: the transit's bends, then the path."""
+        return np.vstack([self.transit[1:-1], self.waypoints])
 
 
 # --- the planner --------------------------------------------------------------------
@@ -124,6 +139,7 @@ def plan_coverage(
     swath: float,
     *,
     start_xy=None,
+    home_xy=None,
     min_turn_radius: float = 0.0,
     no_fly=None,
     keep_out_m: float = 0.0,
@@ -133,7 +149,8 @@ def plan_coverage(
 
     ``min_turn_radius == 0`` is a platform that turns on the spot (lane ends joined by
     straight lines); ``> 0`` is a fixed-wing, whose every turn is flown at that radius or
-    wider (Dubins connections). ``start_xy`` picks the entry: the lane end nearest to it.
+    wider (Dubins connections). ``start_xy`` picks the entry: the lane end nearest to it;
+    the transit from it, and the homing to ``home_xy``, are routed clear of the zones too.
     Raises `CoverageError` on bad input or when no flyable path exists.
     """
     cfg = config or CoverageConfig()
@@ -149,8 +166,9 @@ def plan_coverage(
     start = None if start_xy is None else np.asarray(start_xy, dtype=float)[:2] - origin
     order = _order_passes(lanes + contours, start)
     waypoints, flown, legs = _fly(order, site, cfg.arc_step_deg)
-
-    return _measured(waypoints, flown, legs, part, origin, angle, swath, spacing, keep_out)
+    path = _measured(waypoints, flown, legs, part, origin, angle, swath, spacing, keep_out)
+    home = None if home_xy is None else np.asarray(home_xy, dtype=float)[:2] - origin
+    return _with_transits(path, waypoints, site, start, home, cfg.arc_step_deg)
 
 
 # --- inputs -------------------------------------------------------------------------
@@ -857,8 +875,7 @@ def _measured(waypoints, flown, legs, part, origin, angle, swath, spacing, keep_
     world = waypoints + origin
     lanes = [LineString(xy + origin) for p, xy in flown if p.lane >= 0]
     contours = [LineString(xy + origin) for p, xy in flown if p.lane < 0]
-    ox, oy = origin
-    legs = [dataclasses.replace(w, start=(w.start[0] + ox, w.start[1] + oy, w.start[2])) for w in legs]
+    legs = _in_world(legs, origin)
     return CoveragePath(
         waypoints=world,
         lanes=lanes,
@@ -897,3 +914,91 @@ def tightest_turn_radius(waypoints, tol: float = 1e-7) -> float:
     if not turning.any():
         return math.inf
     return float(np.min(ab[turning] * bc[turning] * ca[turning] / (2.0 * cross[turning])))
+
+
+# --- step 6: transit and homing -----------------------------------------------------
+
+
+_HEADINGS = 12  # free headings tried where a fixed-wing takes off or comes home, besides the bearing
+
+
+def _with_transits(path: CoveragePath, local, site, start, home, arc_step_deg) -> CoveragePath:
+    """``path`` with its transit from ``start`` and its homing to ``home``, where given (``local``: its
+    waypoints in the local frame, as are the ends)."""
+    update = {}
+    if start is not None:
+        joining = None if len(local) < 2 else _heading(local[0], local[1])
+        xy, words = _routed(site, start, local[0], None, joining, arc_step_deg, ("the start", "the entry"))
+        update.update(transit=xy + site.origin, transit_m=_polyline_length(xy),
+                      transit_legs=_in_world(words, site.origin))
+    if home is not None:
+        leaving = None if len(local) < 2 else _heading(local[-2], local[-1])
+        xy, words = _routed(site, local[-1], home, leaving, None, arc_step_deg, ("the last waypoint", "home"))
+        update.update(homing=xy + site.origin, homing_m=_polyline_length(xy), homing_legs=_in_world(words, site.origin))
+    return dataclasses.replace(path, **update)
+
+
+def _routed(site, a, b, heading_a, heading_b, arc_step_deg, names):
+    """Waypoints from a to b (both included) clear of the zones, and their Dubins words (fixed-wing).
+
+    A heading of None is free. An end within the margin (a start beside a zone) is joined
+    to the nearest point out of it by a straight hop, flown along that hop.
+    """
+    a_out, b_out = _out_of_margin(site, a), _out_of_margin(site, b)
+    if a_out is not None:
+        heading_a = _heading(a, a_out)
+    if b_out is not None:
+        heading_b = _heading(b_out, b)
+    ends = (a if a_out is None else a_out, b if b_out is None else b_out)
+    if site.radius == 0.0:
+        mid, words = _straight_leg(*ends, site), []
+    else:
+        mid, words = _free_dubins(site, *ends, heading_a, heading_b, arc_step_deg)
+        if mid is None:
+            raise CoverageError(
+                f"a fixed-wing with turn radius {site.radius:g} m finds no way from {names[0]} {site.where(a)} "
+                f"to {names[1]} {site.where(b)} around the no-fly zones")
+    head = [a[None]] if a_out is not None else []
+    tail = [b[None]] if b_out is not None else []
+    return np.vstack(head + [mid] + tail), words
+
+
+def _out_of_margin(site, xy):
+    """The nearest point just outside the zones and their margin, for a point within them; else None."""
+    if site.forbid is None or not shapely.intersects_xy(site.forbid, *xy):
+        return None
+    out = np.asarray(shapely.shortest_line(site.forbid.boundary, shapely.Point(xy)).coords[0])
+    away = out - xy
+    return out + site.eps * away / max(np.linalg.norm(away), 1e-12)
+
+
+def _free_dubins(site, a, b, heading_a, heading_b, arc_step_deg):
+    """A fixed-wing's clear way from a to b, each end's heading given or free, as (waypoints, words):
+    the shortest clear Dubins word over a fan of free headings, else Dubins legs through the corners
+    of the way round; (None, []) when there is none."""
+    fan = _heading(a, b) + np.r_[0.0, np.linspace(0.0, 2.0 * math.pi, _HEADINGS, endpoint=False)[1:]]
+    starts = [(a[0], a[1], h) for h in ([heading_a] if heading_a is not None else fan)]
+    goals = [(b[0], b[1], h) for h in ([heading_b] if heading_b is not None else fan)]
+    words = sorted(((w.length, i, j, w) for i, s in enumerate(starts) for j, g in enumerate(goals)
+                    for w in dubins_words(s, g, site.radius)), key=lambda t: t[:3])
+    for _, _, j, word in words:
+        leg = _sampled(word, goals[j], arc_step_deg)
+        if site.clear(leg):
+            return leg, [word]
+    route = site.router("wide").shortest(a, b, near=site.forbid) if site.no_fly is not None else None
+    if route is not None and len(route) > 2:  # along the way round: leave and arrive along its first and last hops
+        s = starts[0] if heading_a is not None else (a[0], a[1], _heading(route[0], route[1]))
+        g = goals[0] if heading_b is not None else (b[0], b[1], _heading(route[-2], route[-1]))
+        if (found := _dubins_through(s, g, route, site, arc_step_deg)) is not None:
+            return found
+    for s in starts:
+        for g in goals:
+            if (found := _via_dubins(s, g, site, arc_step_deg)) is not None:
+                return found
+    return None, []
+
+
+def _in_world(words, origin) -> list:
+    """Dubins words moved from the local frame to the caller's."""
+    ox, oy = origin
+    return [dataclasses.replace(w, start=(w.start[0] + ox, w.start[1] + oy, w.start[2])) for w in words]

@@ -119,7 +119,8 @@ class DelegationModule:
                 params["region"] = GeoPolygon.from_shapely(geometry_utm2lonlat(est.region, result.crs))
                 params["kept_out_m2"] = (node.params.kept_out_m2 or 0.0) + est.kept_out_m2
             if est.path is not None:
-                lon, lat = utm2lonlat(est.path.waypoints[:, 0], est.path.waypoints[:, 1], result.crs)
+                flown = est.path.flown  # the transit's bends round the zones, then the coverage path
+                lon, lat = utm2lonlat(flown[:, 0], flown[:, 1], result.crs)
                 alt = est.survey.altitude_m
                 params["path"] = [Waypoint(lon=float(a), lat=float(b), alt=alt) for a, b in zip(lon, lat)]
                 params["path_length_m"] = est.path.length_m

@@ -7,6 +7,8 @@ segments between them that miss every obstacle.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import shapely
 from scipy.sparse import csr_matrix
@@ -73,3 +75,26 @@ def convex_corners(zone) -> np.ndarray:
         turn = d_in[:, 0] * d_out[:, 1] - d_in[:, 1] * d_out[:, 0]
         corners.append(xy[turn > 0.0])
     return np.vstack(corners) if corners else np.zeros((0, 2))
+
+
+_TOUCH = 1e-3  # m: a way round may run along a zone's edge, and end on it
+
+
+def way_round_length(a, b, zone) -> float:
+    """Length of the shortest way from a to b that does not enter ``zone``, for quick estimates.
+
+    Straight when the segment misses the zone's interior; the distance stays straight
+    too when there is no way round (an end inside the zone).
+    """
+    straight = float(np.hypot(b[0] - a[0], b[1] - a[1]))
+    if zone is None or zone.is_empty or not shapely.relate_pattern(shapely.LineString([a, b]), zone, "T********"):
+        return straight
+    route = _graph_round(shapely.to_wkb(zone)).shortest(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+    return straight if route is None else float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
+
+
+@functools.lru_cache(maxsize=16)
+def _graph_round(zone_wkb: bytes) -> VisibilityGraph:
+    """One graph per zone: bids ask for many ways round the same zones."""
+    zone = shapely.from_wkb(zone_wkb)
+    return VisibilityGraph(zone.buffer(-_TOUCH), zone.buffer(_TOUCH, join_style="mitre"))

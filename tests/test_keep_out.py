@@ -18,7 +18,7 @@ from delegation.context import DelegationContext
 from delegation.coverage import plan_coverage
 from delegation.keep_out import effective_keep_out, margin_shares, platform_keep_out
 from delegation.plan import plan_mission
-from delegation.profiles import AgentProfile, Fleet
+from delegation.profiles import AgentProfile, Fleet, LonLat
 from mapping.geo import geometry_lonlat2utm, geometry_utm2lonlat, utm_crs_for_bounds
 from services.inputs import read_model, read_tst
 from tst.model import node_from_dict
@@ -78,8 +78,8 @@ def nearest_approach(result, goal, fleet):
         agent = fleet.get(leaf.agent)
         again = can_do(agent, leaf, DelegationContext(mission_start=result.mission_start), exact=True)
         assert again.ok, again.reason
-        legs = again.estimate.path.dubins_legs
-        assert np.allclose(again.estimate.path.waypoints, path, atol=1e-3)
+        legs = again.estimate.path.dubins_legs + again.estimate.path.transit_legs
+        assert np.allclose(again.estimate.path.flown, path, atol=1e-3)
         assert bool(legs) == (agent.platform == "fixed-wing")
         arcs = min((shapely.distance(shapely.points(w.sample(DENSE_DEG)), zones).min() for w in legs), default=np.inf)
         rows.append((leaf.agent, leaf.params.keep_out_m, chords, arcs, part.distance(zones)))
@@ -224,3 +224,85 @@ def test_a_margin_that_cuts_the_region_apart_is_refused_naming_the_pieces():
     assert not result.ok
     assert "cannot partition walled: the no-fly zones and their 30 m keep-out margin cut walled into 2" in result.reason
     assert " ha, " in result.reason and "lower keep_out_m" in result.reason
+
+
+# A wall of a no-fly zone 600 m west of the held-out site, and both agents starting beyond it:
+# the straight line from either start to its first coverage waypoint crosses the wall.
+WALL = shapely.box(X0 - 700, Y0 - 200, X0 - 640, Y0 + 800)
+STARTS = {"rmax0": (X0 - 1000, Y0 + 150), "fw0": (X0 - 1000, Y0 + 450)}
+
+
+def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the_margin():
+    from agents.mavlink.mission import plan_mission as mavlink_mission
+
+    goal = node_from_dict({"kind": "goal", "name": "beyond-the-wall", "params": {
+        "goal": "map-region", "region": lonlat(SITE), "no_fly": [lonlat(z) for z in ZONES + [WALL]]},
+        "constraints": [{"type": "time-window", "not_before": "2026-06-12T11:00:00Z",
+                         "not_after": "2026-06-12T14:00:00Z"}]})
+    fleet = wide_turning_fleet()
+    starts = {}
+    for agent in fleet.agents:
+        lon, lat = geometry_utm2lonlat(shapely.Point(STARTS[agent.id]), CRS).coords[0]
+        starts[agent.id] = agent.model_copy(update={"start": LonLat(lon=lon, lat=lat)})
+    fleet = Fleet(agents=list(starts.values()))
+    result = plan_mission(goal, fleet)
+    assert result.ok, result.reason
+    crs = result.crs
+    zones = shapely.union_all([geometry_lonlat2utm(a.to_shapely(), crs) for a in goal.params.no_fly])
+    wall = geometry_lonlat2utm(geometry_utm2lonlat(WALL, CRS), crs)
+    for agent, margin, chords, arcs, _ in nearest_approach(result, goal, fleet):
+        assert chords >= margin and arcs >= margin, (agent, margin, chords, arcs)
+    for leaf in leaves(result.plan):
+        agent, margin = fleet.get(leaf.agent), leaf.params.keep_out_m
+        home = np.array(geometry_lonlat2utm(shapely.Point(agent.start.lon, agent.start.lat), crs).coords[0])
+        again = can_do(agent, leaf, DelegationContext(mission_start=result.mission_start), exact=True).estimate
+        path = again.path
+        # the straight line the vehicle flew before, from take-off to the entry, crosses the wall
+        assert shapely.LineString([home, path.waypoints[0]]).intersects(wall)
+        # the mission as uploaded: take-off at home, then the leaf's waypoints
+        items = mavlink_mission(list(leaf.params.path), home=(agent.start.lat, agent.start.lon, 0.0),
+                                fixed_wing=agent.platform == "fixed-wing").items
+        lonlat_flown = [(i.y / 1e7, i.x / 1e7) for i in items if i.kind in ("takeoff", "waypoint")]
+        flown = shapely.LineString(lonlat_flown)
+        xy = np.column_stack(geometry_lonlat2utm(flown, crs).xy)
+        assert np.allclose(xy[0], home, atol=0.01)
+        dense = shapely.segmentize(shapely.LineString(xy), 1.0)
+        assert shapely.distance(shapely.points(shapely.get_coordinates(dense)), zones).min() >= margin - TOL
+        assert shapely.LineString(xy).distance(zones) >= margin - TOL, leaf.agent
+        for word in path.transit_legs:  # a fixed-wing's transit turns, on their true arcs
+            assert shapely.distance(shapely.points(word.sample(DENSE_DEG)), zones).min() >= margin
+        assert bool(path.transit_legs) == (agent.platform == "fixed-wing")
+        if path.transit_legs:  # it joins the first lane along it: no kink at the entry
+            end = path.transit_legs[-1].end()
+            lane = path.waypoints[1] - path.waypoints[0]
+            assert abs(np.angle(np.exp(1j * (end[2] - np.arctan2(lane[1], lane[0]))))) < 1e-6
+            assert path.min_turn_radius_m >= agent.min_turn_radius_m * (1 - 1e-3)
+        # the routed leg is longer than the straight line, and the flight time includes it
+        straight = np.linalg.norm(path.waypoints[0] - home)
+        assert path.transit_m > straight + 50.0
+        assert path.transit_m == pytest.approx(shapely.LineString(path.transit).length)
+        climb = leaf.params.altitude_m / agent.climb_rate_mps
+        turns = path.turns * agent.turn_time_s if agent.can_hover else 0.0
+        assert leaf.params.duration_s == pytest.approx(
+            climb + (path.transit_m + path.length_m) / agent.cruise_speed_mps + turns, rel=1e-6)
+        # and so does the way home, for the endurance check
+        assert path.homing_m >= np.linalg.norm(path.waypoints[-1] - home) - 1e-6
+        assert again.return_s == pytest.approx(path.homing_m / agent.cruise_speed_mps + climb, rel=1e-6)
+        assert shapely.LineString(path.homing).distance(zones) >= margin - TOL
+
+
+@pytest.mark.parametrize("radius", [0.0, 30.0])
+def test_a_start_and_home_within_the_margin_leave_it_straight_and_then_keep_it(radius):
+    part, zone, margin = shapely.box(0, 0, 600, 400), shapely.box(-300, 150, -250, 250), 40.0
+    start, home = (-240.0, 200.0), (-310.0, 160.0)  # 10 m east of the zone; 10 m west of it, and south
+    path = plan_coverage(part, 60.0, start_xy=start, home_xy=home, min_turn_radius=radius, no_fly=zone,
+                         keep_out_m=margin)
+    assert np.allclose(path.transit[0], start) and np.allclose(path.transit[-1], path.waypoints[0])
+    assert np.allclose(path.homing[0], path.waypoints[-1]) and np.allclose(path.homing[-1], home)
+    for leg, inside in ((path.transit, path.transit[:2]), (path.homing[::-1], path.homing[::-1][:2])):
+        # one straight hop to just outside the margin (grown a little so its chords keep it), the rest keeps it
+        assert margin - 10.0 <= shapely.LineString(inside).length <= margin - 10.0 + 1.0
+        assert shapely.LineString(leg[1:]).distance(zone) >= margin - TOL
+    for word in path.transit_legs + path.homing_legs:
+        assert shapely.distance(shapely.points(word.sample(DENSE_DEG)), zone).min() >= margin - TOL
+    assert np.array_equal(path.flown, np.vstack([path.transit[1:-1], path.waypoints]))
