@@ -960,7 +960,9 @@ def _routed(site, a, b, heading_a, heading_b, arc_step_deg, names):
                 f"to {names[1]} {site.where(b)} around the no-fly zones")
     head = [a[None]] if a_out is not None else []
     tail = [b[None]] if b_out is not None else []
-    return np.vstack(head + [mid] + tail), words
+    xy = np.vstack(head + [mid] + tail)
+    keep = np.r_[True, np.linalg.norm(np.diff(xy, axis=0), axis=1) > _MIN_STEP * site.spacing]
+    return xy[keep], words
 
 
 def _out_of_margin(site, xy):
@@ -977,8 +979,10 @@ def _free_dubins(site, a, b, heading_a, heading_b, arc_step_deg):
     the shortest clear Dubins word over a fan of free headings, else Dubins legs through the corners
     of the way round; (None, []) when there is none."""
     fan = _heading(a, b) + np.r_[0.0, np.linspace(0.0, 2.0 * math.pi, _HEADINGS, endpoint=False)[1:]]
-    starts = [(a[0], a[1], h) for h in ([heading_a] if heading_a is not None else fan)]
-    goals = [(b[0], b[1], h) for h in ([heading_b] if heading_b is not None else fan)]
+    free_a = _tangents(a, (b[0], b[1], heading_b), site.radius, 0.0) if heading_b is not None else []
+    free_b = _tangents(b, (a[0], a[1], heading_a), site.radius, math.pi) if heading_a is not None else []
+    starts = [(a[0], a[1], h) for h in ([heading_a] if heading_a is not None else [*free_a, *fan])]
+    goals = [(b[0], b[1], h) for h in ([heading_b] if heading_b is not None else [*free_b, *fan])]
     words = sorted(((w.length, i, j, w) for i, s in enumerate(starts) for j, g in enumerate(goals)
                     for w in dubins_words(s, g, site.radius)), key=lambda t: t[:3])
     for _, _, j, word in words:
@@ -996,6 +1000,23 @@ def _free_dubins(site, a, b, heading_a, heading_b, arc_step_deg):
             if (found := _via_dubins(s, g, site, arc_step_deg)) is not None:
                 return found
     return None, []
+
+
+def _tangents(point, pose, radius, flip) -> list[float]:
+    """Headings at ``point`` along the tangents from it to the turning circles of ``pose``.
+
+    A free end flown along one of them needs no turn there: the way is a straight line and
+    one arc (``flip`` = π for the headings of arriving at ``point`` from the circles).
+    """
+    x, y, th = pose
+    headings = []
+    for turn in (1.0, -1.0):
+        cx, cy = x - turn * radius * math.sin(th), y + turn * radius * math.cos(th)
+        d = math.hypot(cx - point[0], cy - point[1])
+        if d > radius:
+            base, off = math.atan2(cy - point[1], cx - point[0]), math.asin(radius / d)
+            headings += [base + off + flip, base - off + flip]
+    return headings
 
 
 def _in_world(words, origin) -> list:
