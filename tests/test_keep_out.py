@@ -306,3 +306,15 @@ def test_a_start_and_home_within_the_margin_leave_it_straight_and_then_keep_it(r
     for word in path.transit_legs + path.homing_legs:
         assert shapely.distance(shapely.points(word.sample(DENSE_DEG)), zone).min() >= margin - TOL
     assert np.array_equal(path.flown, np.vstack([path.transit[1:-1], path.waypoints]))
+
+
+def test_a_bids_transit_goes_round_the_zone_corners():
+    from delegation.visibility import way_round_length
+
+    zone = shapely.box(-10, -10, 10, 10)
+    round_corners = 20 + 2 * np.hypot(10, 10)
+    assert way_round_length((-20, 0), (20, 0), zone) == pytest.approx(round_corners, abs=0.01)  # a mm off each corner
+    assert way_round_length((-20, 20), (20, 20), zone) == pytest.approx(40)  # in sight: straight
+    assert way_round_length((-20, 10), (20, 10), zone) == pytest.approx(40)  # along its edge
+    assert way_round_length((0, 0), (20, 0), zone) == pytest.approx(20)  # from inside: no way round, straight
+    assert way_round_length((-20, 0), (20, 0), None) == pytest.approx(40)
