@@ -12,7 +12,7 @@ import functools
 import numpy as np
 import shapely
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import dijkstra, shortest_path
 
 
 class VisibilityGraph:
@@ -27,6 +27,7 @@ class VisibilityGraph:
         free = self._visible(self.nodes[i], self.nodes[j])
         self.i, self.j = i[free], j[free]
         self.w = np.linalg.norm(self.nodes[self.i] - self.nodes[self.j], axis=1)
+        self._between = None  # corner-to-corner distances, solved on the first `length` call
 
     def _visible(self, a, b, obstacle=None):
         if len(a) == 0:
@@ -61,6 +62,23 @@ class VisibilityGraph:
         points = np.vstack([self.nodes, ends])
         return points[path[::-1]]
 
+    def length(self, a, b) -> float:
+        """Length of the shortest path from a to b; inf when there is none.
+
+        All pairs of corners are solved once, so each call is two vectorised visibility
+        tests and a sum: for callers that need many lengths and no path.
+        """
+        ends = np.array([a, b], dtype=float)
+        if self._visible(ends[:1], ends[1:])[0]:
+            return float(np.linalg.norm(ends[1] - ends[0]))
+        n = len(self.nodes)
+        if self._between is None:
+            graph = csr_matrix((self.w + 1e-12, (self.i, self.j)), shape=(n, n))
+            self._between = shortest_path(graph, directed=False)
+        hops = [np.where(self._visible(np.repeat(e[None], n, axis=0), self.nodes),
+                         np.linalg.norm(self.nodes - e, axis=1), np.inf) for e in ends]
+        return float(np.min(hops[0][:, None] + self._between + hops[1][None, :], initial=np.inf))
+
 
 def convex_corners(zone) -> np.ndarray:
     """Vertices of the polygons' rings where the boundary turns left once oriented (outer
@@ -78,23 +96,28 @@ def convex_corners(zone) -> np.ndarray:
 
 
 _TOUCH = 1e-3  # m: a way round may run along a zone's edge, and end on it
+_COARSE = 1.0  # m: a bid's way round may cut the zone's rounded corners by this much
 
 
 def way_round_length(a, b, zone) -> float:
     """Length of the shortest way from a to b that does not enter ``zone``, for quick estimates.
 
-    Straight when the segment misses the zone's interior; the distance stays straight
-    too when there is no way round (an end inside the zone).
+    Straight when the segment misses the zone; the distance stays straight too when there
+    is no way round (an end inside the zone). The zone's rounded corners are coarsened
+    by a metre: an estimate, asked by every bidder for every part.
     """
     straight = float(np.hypot(b[0] - a[0], b[1] - a[1]))
-    if zone is None or zone.is_empty or not shapely.relate_pattern(shapely.LineString([a, b]), zone, "T********"):
+    if zone is None or zone.is_empty:
         return straight
-    route = _graph_round(shapely.to_wkb(zone)).shortest(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
-    return straight if route is None else float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
+    x0, y0, x1, y1 = zone.bounds
+    if max(a[0], b[0]) < x0 or min(a[0], b[0]) > x1 or max(a[1], b[1]) < y0 or min(a[1], b[1]) > y1:
+        return straight
+    way = _graph_round(shapely.to_wkb(zone)).length(a, b)
+    return way if np.isfinite(way) else straight
 
 
 @functools.lru_cache(maxsize=16)
 def _graph_round(zone_wkb: bytes) -> VisibilityGraph:
     """One graph per zone: bids ask for many ways round the same zones."""
-    zone = shapely.from_wkb(zone_wkb)
+    zone = shapely.from_wkb(zone_wkb).simplify(_COARSE)
     return VisibilityGraph(zone.buffer(-_TOUCH), zone.buffer(_TOUCH, join_style="mitre"))
