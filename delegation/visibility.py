@@ -15,6 +15,9 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra, shortest_path
 
 
+_MAX_HOPS = 4096  # points whose hops `length` remembers
+
+
 class VisibilityGraph:
     """Shortest paths around polygons: straight segments between their convex corners."""
 
@@ -28,6 +31,7 @@ class VisibilityGraph:
         self.i, self.j = i[free], j[free]
         self.w = np.linalg.norm(self.nodes[self.i] - self.nodes[self.j], axis=1)
         self._between = None  # corner-to-corner distances, solved on the first `length` call
+        self._hops = {}  # point → its distances to the corners in sight (inf where hidden), for `length`
 
     def _visible(self, a, b, obstacle=None):
         if len(a) == 0:
@@ -75,9 +79,19 @@ class VisibilityGraph:
         if self._between is None:
             graph = csr_matrix((self.w + 1e-12, (self.i, self.j)), shape=(n, n))
             self._between = shortest_path(graph, directed=False)
-        hops = [np.where(self._visible(np.repeat(e[None], n, axis=0), self.nodes),
-                         np.linalg.norm(self.nodes - e, axis=1), np.inf) for e in ends]
+        hops = [self._hops_from(e) for e in ends]
         return float(np.min(hops[0][:, None] + self._between + hops[1][None, :], initial=np.inf))
+
+    def _hops_from(self, point) -> np.ndarray:
+        """Distances from ``point`` to the corners it sees; remembered, since bidders ask from the same starts."""
+        key = point.tobytes()
+        if key not in self._hops:
+            if len(self._hops) >= _MAX_HOPS:
+                self._hops.clear()
+            n = len(self.nodes)
+            seen = self._visible(np.repeat(point[None], n, axis=0), self.nodes)
+            self._hops[key] = np.where(seen, np.linalg.norm(self.nodes - point, axis=1), np.inf)
+        return self._hops[key]
 
 
 def convex_corners(zone) -> np.ndarray:
