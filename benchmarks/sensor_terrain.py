@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -117,17 +116,23 @@ def without_sigma(path: Path, out: Path) -> Path:
 # --- running each method in its own process --------------------------------------------------------
 
 
+# Runs the command as a child of a small Python, which prints that child's peak RSS (kB). Linux keeps a
+# process's maxrss across fork and exec, so a child of this benchmark (gigabytes of clouds and worlds)
+# would report this process's size, not its own.
+_PEAK_WRAPPER = (
+    "import resource, subprocess, sys; code = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL); "
+    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(code)"
+)
+
+
 def run_measured(command: list[str]) -> tuple[float, float]:
     """Run `command`; (wall seconds, peak RSS GB) of that process alone."""
     start = time.perf_counter()
-    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
+    proc = subprocess.run([sys.executable, "-c", _PEAK_WRAPPER, *command], capture_output=True, text=True)
     seconds = time.perf_counter() - start
-    stderr = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-    proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(command)} failed ({proc.returncode}):\n{stderr[-2000:]}")
-    return seconds, usage.ru_maxrss / 1e6  # ru_maxrss is kB on Linux
+        raise SystemExit(f"{' '.join(command)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    return seconds, int(proc.stdout.split()[-1]) / 1e6  # ru_maxrss is kB on Linux
 
 
 def skyfuse_terrain(cloud: Path, out: Path, runs: int) -> tuple[dict, float, float]:
