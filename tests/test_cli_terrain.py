@@ -132,6 +132,16 @@ def test_the_cell_limit_comes_from_the_config(tmp_path):
     assert "160,801 cells" in message and "limit of 10,000 (dem.max_cells)" in message and "is 2.1 m" in message
 
 
+def test_a_ground_filter_grid_past_the_limit_is_named_with_the_cell_size_that_fits(tmp_path):
+    cloud = _flat_square(tmp_path, 12_000.0, 2000)  # the 2 m DEM fits (36 M cells), SMRF's 1 m grid does not (144 M)
+    proc = skyfuse("terrain", str(cloud), "--crs", "EPSG:32633", "--resolution", "2", "--out", str(tmp_path / "o"))
+    message = _one_line_error(proc)
+    assert "ground filter" in message and "144,024,001 cells" in message and "100,000,000" in message
+    finest = float(message.rsplit("finest smrf.cell_m that fits is ", 1)[1].split()[0])
+    assert (12_000 // finest + 1) ** 2 <= 100_000_000 < (12_000 // (finest - 0.1) + 1) ** 2  # two figures: 1.3 fits, 1.2 not
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_wide_gap_in_the_cloud_is_unknown_in_every_output_and_small_holes_are_filled(tmp_path):
     import laspy  # noqa: F401  (the ground cloud's reader is checked elsewhere)
     import matplotlib.image

@@ -28,9 +28,7 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import spsolve
 
 from mapping.frame import checked_metric_xyz
-
-# A grid beyond this many cells is a unit or cell-size mistake, not a terrain (10 km × 10 km at 1 m).
-MAX_GRID_CELLS = 100_000_000
+from mapping.terrain.dem import MAX_GRID_CELLS, GridSizeError, finest_resolution
 
 
 class SMRFConfig(BaseModel):
@@ -345,9 +343,12 @@ class _Grid:
         cols = int((xyz[:, 0].max() - x0) // cell_m) + 1
         rows = int((xyz[:, 1].max() - y0) // cell_m) + 1
         if rows * cols > MAX_GRID_CELLS:
-            raise ValueError(
-                f"an SMRF grid of {rows} × {cols} cells at cell_m = {cell_m} m is too large "
-                f"(extent {cols * cell_m:.0f} m × {rows * cell_m:.0f} m); are the coordinates local metres?"
+            bounds = (float(x0), float(y0), float(xyz[:, 0].max()), float(xyz[:, 1].max()))
+            raise GridSizeError(
+                f"the ground filter's grid of {cell_m:g} m cells over {cols * cell_m:,.0f} m × {rows * cell_m:,.0f} m "
+                f"would hold {rows * cols:,} cells ({rows:,} × {cols:,}), more than the limit of {MAX_GRID_CELLS:,}; "
+                f"the finest smrf.cell_m that fits is {finest_resolution(bounds, MAX_GRID_CELLS):g} m "
+                "(or split the cloud into tiles)"
             )
         return cls(float(x0), float(y0), float(cell_m), rows, cols)
 
