@@ -194,32 +194,58 @@ _LAS_PRECISION_M = 0.001  # the coordinate grid step: a millimetre, whatever the
 _INT32_REACH = 2**31 - 2
 
 
+# Points decoded per read: 2 M points are ~80 MB of raw records, never the whole file at once (a
+# 30 M-point file held whole as a laspy record costs 1.2 GB next to the float64 coordinates).
+_LAS_CHUNK_POINTS = 2_000_000
+
+
 def _read_las(path: Path) -> _Read:
+    """Read in chunks straight into float64 xyz and the attribute arrays (no whole-file laspy record)."""
     import laspy
 
     with path.open("rb") as f:
         if f.read(4) != b"LASF":
             raise CloudFileError(path, "is not a LAS/LAZ file: it does not start with 'LASF'")
-    las = laspy.read(path)
-    declared = las.header.point_count
-    if len(las.points) != declared:
-        raise CloudFileError(path, f"the header declares {declared} points but {len(las.points)} could be read")
-    extra = set(las.point_format.extra_dimension_names)
-    dims = set(las.point_format.dimension_names)
-    standard = {
-        "intensity": las[_LAS_FLOAT_INTENSITY] if _LAS_FLOAT_INTENSITY in extra else las.intensity,
-        "classification": las.classification,
-        "time": las.gps_time if "gps_time" in dims else None,  # as stored: GPS week or adjusted standard time
-        **{name: las[name] for name in _LAS_RGB + _LAS_RETURNS if name in dims},
-    }
+    with laspy.open(path) as reader:
+        header = reader.header
+        declared = header.point_count
+        extra = set(header.point_format.extra_dimension_names)
+        dims = set(header.point_format.dimension_names)
+        # attribute name → the LAS dimension it is read from
+        sources = {
+            "intensity": _LAS_FLOAT_INTENSITY if _LAS_FLOAT_INTENSITY in extra else "intensity",
+            "classification": "classification",
+            **({"time": "gps_time"} if "gps_time" in dims else {}),  # as stored: GPS week or adjusted standard time
+            **{name: name for name in _LAS_RGB + _LAS_RETURNS if name in dims},
+        }
+        sources.update({name: name for name in _LAS_EXTRA if name in extra})
+        xyz = np.empty((declared, 3), dtype=np.float64)
+        columns: dict[str, np.ndarray] = {}
+        start = 0
+        for chunk in reader.chunk_iterator(_LAS_CHUNK_POINTS):
+            stop = start + len(chunk)
+            if stop > declared:
+                break
+            xyz[start:stop, 0], xyz[start:stop, 1], xyz[start:stop, 2] = chunk.x, chunk.y, chunk.z
+            for name, dim in sources.items():
+                values = np.asarray(chunk[dim])
+                if name not in columns:
+                    columns[name] = np.empty(declared, dtype=values.dtype)
+                columns[name][start:stop] = values
+            start = stop
+        crs = header.parse_crs()
+    if start != declared:
+        raise CloudFileError(path, f"the header declares {declared} points but {start} could be read")
+    if not columns:  # no points at all: the columns still exist, empty
+        columns = {name: np.empty(0) for name in sources}
+    extras = {name: columns.pop(name) for name in _LAS_EXTRA if name in columns}
     # Every LAS point has these fields; one that is zero throughout was never filled in (class 0 is "never
     # classified"), so it is left out rather than passed on as data.
-    attributes = {name: np.asarray(values) for name, values in standard.items() if values is not None}
-    attributes = {name: values for name, values in attributes.items() if values.any()}
+    attributes = {name: values for name, values in columns.items() if values.any()}
     if all(np.all(attributes.get(name, 0) <= 1) for name in _LAS_RETURNS):  # single returns: the default
         attributes = {name: values for name, values in attributes.items() if name not in _LAS_RETURNS}
-    attributes.update({name: np.asarray(las[name]) for name in _LAS_EXTRA if name in extra})
-    return np.ascontiguousarray(las.xyz, dtype=np.float64), attributes, las.header.parse_crs()
+    attributes.update(extras)
+    return xyz, attributes, crs
 
 
 def _las_grid(world: np.ndarray, crs: pyproj.CRS | None) -> tuple[np.ndarray, np.ndarray]:
@@ -254,7 +280,19 @@ def _write_las(cloud: PointCloud, tmp: Path, compress: bool) -> None:
     header.offsets, header.scales = _las_grid(world, cloud.crs)
     if cloud.crs is not None:
         header.add_crs(cloud.crs)
-    las = laspy.LasData(header, points=laspy.ScaleAwarePointRecord.zeros(len(cloud), header=header))
+    # In chunks of _LAS_CHUNK_POINTS: never a whole-file laspy record beside the cloud.
+    with laspy.open(str(tmp), mode="w", header=header, do_compress=compress) as writer:
+        for start in range(0, len(cloud), _LAS_CHUNK_POINTS):
+            part = slice(start, start + _LAS_CHUNK_POINTS)
+            writer.write_points(_las_points(header, world[part], {name: v[part] for name, v in attributes.items()},
+                                            intensity if intensity is None else intensity[part], lossless))
+
+
+def _las_points(header, world: np.ndarray, attributes: dict[str, np.ndarray], intensity, lossless: bool):
+    """One chunk of `_write_las`'s points as a laspy record."""
+    import laspy
+
+    las = laspy.LasData(header, points=laspy.ScaleAwarePointRecord.zeros(len(world), header=header))
     grid = np.round((world - header.offsets) / header.scales).astype(np.int32)
     las.X, las.Y, las.Z = grid[:, 0], grid[:, 1], grid[:, 2]
     if intensity is not None:
@@ -268,14 +306,14 @@ def _write_las(cloud: PointCloud, tmp: Path, compress: bool) -> None:
     for name in _LAS_RGB:
         if name in attributes:
             las[name] = attributes[name]
-    single = np.ones(len(cloud), dtype=np.uint8)
+    single = np.ones(len(world), dtype=np.uint8)
     returns = np.clip(attributes.get("return_number", single), 1, _LAS_MAX_RETURN)
     las.return_number = returns
     las.number_of_returns = np.clip(attributes.get("number_of_returns", single), returns, _LAS_MAX_RETURN)
     for name in _LAS_EXTRA:
         if name in attributes:
             las[name] = attributes[name]
-    las.write(str(tmp), do_compress=compress)
+    return las.points
 
 
 # --- PLY and PCD (Open3D's tensor API, which keeps named attributes) -----------------------------

@@ -225,11 +225,10 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypat
 
 
 def test_a_las_write_that_dies_midway_leaves_nothing(tmp_path, monkeypatch):
-    def disk_full(self, destination, do_compress=None, laz_backend=None):
-        Path(destination).write_bytes(b"LASF" + bytes(100))
+    def disk_full(self, points):  # the header is on disk already; the points never make it
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(laspy.LasData, "write", disk_full)
+    monkeypatch.setattr(laspy.LasWriter, "write_points", disk_full)
     with pytest.raises(CloudFileError, match="No space left"):
         write_cloud(three_points(), tmp_path / "cloud.laz")
     assert os.listdir(tmp_path) == []
