@@ -405,12 +405,24 @@ def elm_low_noise(xyz: np.ndarray, cell_m: float = 10.0, threshold_m: float = 1.
     _require(threshold_m > 0, f"threshold_m must be positive, got {threshold_m}")
     if len(points) == 0:
         return np.zeros(0, dtype=bool)
-    cells = np.floor((points[:, :2] - points[:, :2].min(axis=0)) / cell_m).astype(np.int64)
-    cell = cells[:, 0] * (cells[:, 1].max() + 1) + cells[:, 1]
+    # Column by column, not N×2 at once: the same cells with half the temporary memory.
+    lo = points[:, :2].min(axis=0)
+    column = np.floor((points[:, 0] - lo[0]) / cell_m).astype(np.int64)
+    row = np.floor((points[:, 1] - lo[1]) / cell_m).astype(np.int64)
+    cell = column * (row.max() + 1) + row
+    del column, row
+    if len(cell) and cell.max() < 2**31:  # the same ids in half the memory
+        cell = cell.astype(np.int32)
     # One argsort of cell + z scaled into [0, 0.5) sorts by cell, then z: ~4× np.lexsort on 30 M points.
     z = points[:, 2]
     span = float(np.ptp(z))
-    order = np.argsort(cell + (0.5 * (z - z.min()) / span if span > 0 else 0.0))
+    key = np.subtract(z, z.min()) if span > 0 else np.zeros(len(z))
+    if span > 0:  # 0.5 * (z - min) / span + cell, in place
+        key *= 0.5
+        key /= span
+    key += cell
+    order = np.argsort(key)
+    del key
     cell, z = cell[order], z[order]
 
     # gap_ok[j]: sorted point j is close enough to the next one up, or is the top of its cell.
@@ -418,7 +430,7 @@ def elm_low_noise(xyz: np.ndarray, cell_m: float = 10.0, threshold_m: float = 1.
     same_cell = cell[1:] == cell[:-1]
     gap_ok[:-1] = ~same_cell | (z[1:] - z[:-1] < threshold_m)
     # Noise ⇔ no gap_ok from the cell's first point up to this one: a per-cell running count.
-    running = np.cumsum(gap_ok)
+    running = np.cumsum(gap_ok, dtype=np.int32 if len(z) < 2**31 else np.int64)
     starts = np.flatnonzero(np.r_[True, ~same_cell])
     before = running[starts] - gap_ok[starts]
     sizes = np.diff(np.r_[starts, len(z)])

@@ -38,7 +38,9 @@ class MetricFrame:
 
     def to_metric(self, world_xyz: np.ndarray) -> np.ndarray:
         """World coordinates (N×3, CRS units) to local metres."""
-        return (np.asarray(world_xyz, dtype=np.float64) - self.origin) * self.scale
+        metric = np.subtract(np.asarray(world_xyz, dtype=np.float64), self.origin)
+        metric *= self.scale  # in place: one N×3 array, not two
+        return metric
 
     def to_world(self, metric_xyz: np.ndarray) -> np.ndarray:
         """Local metres (N×3) to world coordinates in the CRS's units."""

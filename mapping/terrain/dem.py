@@ -160,12 +160,18 @@ class Grid:
 
     def cell_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, inside) of points; rows and cols are -1 where `inside` is False."""
-        col = np.floor((np.asarray(x, dtype=np.float64) - self.x0) / self.resolution)
-        row = np.floor((self.y0 - np.asarray(y, dtype=np.float64)) / self.resolution)
+        # In place: two float arrays of the points' size, not six.
+        col = np.subtract(np.asarray(x, dtype=np.float64), self.x0)
+        col /= self.resolution
+        np.floor(col, out=col)
+        row = np.subtract(self.y0, np.asarray(y, dtype=np.float64))
+        row /= self.resolution
+        np.floor(row, out=row)
         inside = (col >= 0) & (col < self.nx) & (row >= 0) & (row < self.ny)  # NaN compares False
-        cols = np.where(inside, col, -1).astype(np.int64)
-        rows = np.where(inside, row, -1).astype(np.int64)
-        return rows, cols, inside
+        outside = ~inside
+        col[outside] = -1
+        row[outside] = -1
+        return row.astype(np.int64), col.astype(np.int64), inside
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         """x of each column's centre (nx,) and y of each row's centre (ny,), north first."""
@@ -247,8 +253,10 @@ def build_dem(
     variance = _checked_variance(variance_m2, len(xyz), config.default_variance_m2)
     if grid is None:
         grid = Grid.covering(xyz[:, 0], xyz[:, 1], resolution_m, config.max_cells)
-    rows, cols, inside = grid.cell_of(xyz[:, 0], xyz[:, 1])
-    cell = rows * grid.nx + cols
+    cell, cols, inside = grid.cell_of(xyz[:, 0], xyz[:, 1])
+    cell *= grid.nx  # rows × nx + cols, in place
+    cell += cols
+    del cols
     if not inside.all():
         cell, xyz, variance = cell[inside], xyz[inside], variance[inside]
     # Heights relative to a reference keep Σ(z/σ²) well conditioned whatever the datum.

@@ -353,9 +353,19 @@ class _Grid:
         return cls(float(x0), float(y0), float(cell_m), rows, cols)
 
     def cell_index(self, xyz: np.ndarray) -> np.ndarray:
-        col = np.minimum(((xyz[:, 0] - self.x0) // self.cell_m).astype(np.int64), self.cols - 1)
-        row = np.minimum(((xyz[:, 1] - self.y0) // self.cell_m).astype(np.int64), self.rows - 1)
-        return row * self.cols + col
+        # In place: the same indices with two or three temporaries of the points' size, not eight.
+        where = np.subtract(xyz[:, 0], self.x0)
+        where //= self.cell_m
+        col = where.astype(np.int64)
+        np.subtract(xyz[:, 1], self.y0, out=where)
+        where //= self.cell_m
+        index = where.astype(np.int64)
+        del where
+        np.minimum(col, self.cols - 1, out=col)
+        np.minimum(index, self.rows - 1, out=index)
+        index *= self.cols
+        index += col
+        return index
 
     def minimum_surface(self, xyz: np.ndarray) -> np.ndarray:
         """The lowest z per cell; NaN where a cell holds no point."""
@@ -378,10 +388,20 @@ def _classify(xyz: np.ndarray, grid: _Grid, dem: np.ndarray, config: SMRFConfig,
     """SMRF step 5: ground where |z − DEM| ≤ threshold + scalar × slope, both read at the point."""
     slope = np.hypot(*_gradient(dem, grid.cell_m))
     order = {"nearest": 0, "linear": 1, "cubic": 3}[config.interpolation]
-    where = grid.fractional_index(xyz)
-    surface_z = ndimage.map_coordinates(dem, where, order=order, mode="nearest")
-    point_slope = ndimage.map_coordinates(slope, where, order=min(order, 1), mode="nearest")
-    return np.abs(xyz[:, 2] - surface_z) <= band + config.scalar * point_slope
+    # The points in chunks: a few chunk-sized temporaries instead of five arrays of every point (each
+    # chunk's map_coordinates prefilters the small grid again, the same coefficients every time).
+    ground = np.empty(len(xyz), dtype=bool)
+    for start in range(0, len(xyz), _CLASSIFY_CHUNK_POINTS):
+        part = slice(start, start + _CLASSIFY_CHUNK_POINTS)
+        where = grid.fractional_index(xyz[part])
+        surface_z = ndimage.map_coordinates(dem, where, order=order, mode="nearest")
+        point_slope = ndimage.map_coordinates(slope, where, order=min(order, 1), mode="nearest")
+        chunk_band = band if np.ndim(band) == 0 else band[part]
+        ground[part] = np.abs(xyz[part, 2] - surface_z) <= chunk_band + config.scalar * point_slope
+    return ground
+
+
+_CLASSIFY_CHUNK_POINTS = 2_000_000
 
 
 def _gradient(dem: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:

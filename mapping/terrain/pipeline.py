@@ -99,15 +99,18 @@ def point_sigmas(cloud: PointCloud, frame: MetricFrame, xyz_m: np.ndarray, confi
         return np.full(len(xyz_m), config.noise_sigma_m)
     sigma = cloud.attributes.get("sigma")
     if sigma is not None and np.isfinite(sigma).any():
-        sigma = sigma.astype(np.float64)
+        sigma = sigma.astype(np.float64)  # a copy, changed in place below
     elif (variance := cloud.attributes.get("variance")) is not None and np.isfinite(variance).any():
         sigma = np.sqrt(variance.astype(np.float64)) * frame.units.vertical_m
     else:
         from mapping.terrain.noise import estimate_point_sigma
 
         return estimate_point_sigma(xyz_m)
-    fallback = float(np.nanmedian(sigma))
-    return np.maximum(np.where(np.isfinite(sigma), sigma, fallback), MIN_POINT_SIGMA_M)
+    # In place on that float64 copy: no further N-point arrays.
+    finite = np.isfinite(sigma)
+    if not finite.all():
+        sigma[~finite] = float(np.median(sigma[~np.isnan(sigma)]))  # np.nanmedian's figure
+    return np.maximum(sigma, MIN_POINT_SIGMA_M, out=sigma)
 
 
 def noise_sigma(sigmas_m: np.ndarray) -> float:
@@ -299,12 +302,18 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
     progress(f"gridding at {config.resolution_m:g} m")
     with stopwatch.stage("dem"):
         # Inverse-variance fusion with each point's own sigma: a camera point seen from far counts for less.
-        dem = build_dem(xyz[ground], config.resolution_m, sigmas[ground] ** 2, config.dem, progress=progress)
+        # The points split once and the whole-cloud metric arrays let go: build_dem's temporaries take their place.
+        ground_xyz, other_xyz = xyz[ground], xyz[kept & ~ground]
+        ground_variance = sigmas[ground]
+        del xyz, sigmas
+        dem = build_dem(ground_xyz, config.resolution_m, np.square(ground_variance, out=ground_variance),
+                        config.dem, progress=progress)
+        del ground_xyz, ground_variance
 
     progress("scoring traversability")
     with stopwatch.stage("traversability"):
         objects = object_cells(
-            dem, xyz[kept & ~ground], config.object_height_m, config.object_min_points, config.object_support_points
+            dem, other_xyz, config.object_height_m, config.object_min_points, config.object_support_points
         )
         score = traversability(
             dem.elevation, config.resolution_m, config.traversability, variance=dem.variance, object_mask=objects
