@@ -370,7 +370,9 @@ class _Grid:
     def minimum_surface(self, xyz: np.ndarray) -> np.ndarray:
         """The lowest z per cell; NaN where a cell holds no point."""
         zmin = np.full(self.rows * self.cols, np.inf)
-        np.minimum.at(zmin, self.cell_index(xyz), xyz[:, 2])
+        for start in range(0, len(xyz), _CLASSIFY_CHUNK_POINTS):  # chunks: a minimum is the same in any order
+            part = xyz[start : start + _CLASSIFY_CHUNK_POINTS]
+            np.minimum.at(zmin, self.cell_index(part), part[:, 2])
         zmin[np.isinf(zmin)] = np.nan
         return zmin.reshape(self.rows, self.cols)
 
