@@ -308,14 +308,14 @@ def robust_gate(cell: np.ndarray, z: np.ndarray, variance: np.ndarray, sigmas: f
     With sigmas ≥ 1, at least half of each cell's points are within the
     scale (by the MAD's definition), so a cell never empties.
     """
-    median = _cell_median(cell, z)
+    median = cell_median(cell, z)
     deviation = np.abs(z - median[cell])
-    mad = _cell_median(cell, deviation)
+    mad = cell_median(cell, deviation)
     scale = np.maximum(MAD_TO_SIGMA * mad[cell], np.sqrt(variance))
     return deviation <= sigmas * scale
 
 
-def _cell_median(cell: np.ndarray, values: np.ndarray) -> np.ndarray:
+def cell_median(cell: np.ndarray, values: np.ndarray) -> np.ndarray:
     """The median of `values` per cell index (NaN for cells with none), indexed by cell id.
 
     One argsort of the float key cell + (value scaled into [0, 0.5]) sorts by

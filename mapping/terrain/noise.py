@@ -27,7 +27,7 @@ import numpy as np
 from scipy import ndimage
 
 from mapping.frame import checked_metric_xyz
-from mapping.terrain.dem import MAD_TO_SIGMA, _cell_median
+from mapping.terrain.dem import MAD_TO_SIGMA, cell_median
 
 # A point's sigma is never taken below this: survey LiDAR's few millimetres of ranging noise.
 MIN_SIGMA_M = 0.005
@@ -65,7 +65,7 @@ def estimate_point_sigma(xyz_m: np.ndarray, points_per_cell: int = 16, min_point
     plane = np.linalg.solve(a, b[:, :, None])[:, :, 0]
     residual = z - (plane[cell, 0] + plane[cell, 1] * dx + plane[cell, 2] * dy)
     mad = np.full(cells, np.nan)
-    mad[: int(cell.max()) + 1] = _cell_median(cell, np.abs(residual - _cell_median(cell, residual)[cell]))
+    mad[: int(cell.max()) + 1] = cell_median(cell, np.abs(residual - cell_median(cell, residual)[cell]))
     with np.errstate(invalid="ignore", divide="ignore"):
         sigma = MAD_TO_SIGMA * mad * np.sqrt(count / np.maximum(count - 3, 1))
     sigma[count < min_points] = np.nan
