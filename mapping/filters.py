@@ -387,6 +387,10 @@ class ELMConfig(BaseModel):
         return elm_low_noise(xyz, self.cell_m, self.threshold_m)
 
 
+# Points per chunk where a filter works through a large cloud piecewise, to bound its temporaries.
+_CHUNK_POINTS = 2_000_000
+
+
 def elm_low_noise(xyz: np.ndarray, cell_m: float = 10.0, threshold_m: float = 1.0) -> np.ndarray:
     """Keep mask without the low noise found by the Extended Local Minimum (Chen et al. 2012; PDAL `filters.elm`).
 
@@ -397,34 +401,49 @@ def elm_low_noise(xyz: np.ndarray, cell_m: float = 10.0, threshold_m: float = 1.
     The highest point of a cell is never noise. Two low points close to each
     other therefore protect each other, as in PDAL.
 
-    Vectorised: one sort by (cell, z); a point is noise when every gap from
-    its cell's lowest point up to and including its own is large.
+    Only cells whose lowest point has no other point within the threshold can
+    hold noise; they are found without sorting (a per-cell minimum and a
+    count), and only their points are sorted by (cell, z). On a LiDAR cloud
+    that is a few cells of thousands: a whole-cloud sort of 30 M points cost
+    ~10 s and 0.8 GB.
     """
     points = checked_metric_xyz(xyz)
     _require(cell_m > 0, f"cell_m must be positive, got {cell_m}")
     _require(threshold_m > 0, f"threshold_m must be positive, got {threshold_m}")
+    keep = np.ones(len(points), dtype=bool)
     if len(points) == 0:
         return np.zeros(0, dtype=bool)
-    # Column by column, not N×2 at once: the same cells with half the temporary memory.
-    lo = points[:, :2].min(axis=0)
-    column = np.floor((points[:, 0] - lo[0]) / cell_m).astype(np.int64)
-    row = np.floor((points[:, 1] - lo[1]) / cell_m).astype(np.int64)
-    cell = column * (row.max() + 1) + row
-    del column, row
-    if len(cell) and cell.max() < 2**31:  # the same ids in half the memory
-        cell = cell.astype(np.int32)
-    # One argsort of cell + z scaled into [0, 0.5) sorts by cell, then z: ~4× np.lexsort on 30 M points.
+    # The cell ids chunk by chunk: no N-point int64 temporaries. floor is monotonic, so the largest row and
+    # column are those of the largest coordinates.
+    lo, hi = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
+    rows = int(np.floor((hi[1] - lo[1]) / cell_m)) + 1
+    cells = int(np.floor((hi[0] - lo[0]) / cell_m)) * rows + rows
+    cell = np.empty(len(points), dtype=np.int32 if cells < 2**31 else np.int64)
+    chunks = [slice(start, start + _CHUNK_POINTS) for start in range(0, len(points), _CHUNK_POINTS)]
+    for part in chunks:
+        column = np.floor((points[part, 0] - lo[0]) / cell_m).astype(np.int64)
+        column *= rows
+        column += np.floor((points[part, 1] - lo[1]) / cell_m).astype(np.int64)
+        cell[part] = column
     z = points[:, 2]
-    span = float(np.ptp(z))
-    key = np.subtract(z, z.min()) if span > 0 else np.zeros(len(z))
-    if span > 0:  # 0.5 * (z - min) / span + cell, in place
-        key *= 0.5
-        key /= span
-    key += cell
-    order = np.argsort(key)
-    del key
-    cell, z = cell[order], z[order]
+    lowest = np.full(cells, np.inf)
+    np.minimum.at(lowest, cell, z)
+    # Points within the threshold of their cell's lowest point, the lowest itself included. fl(z - z_min)
+    # grows with z, so the smallest of the others is the sorted gap just above the lowest, as computed below.
+    near = np.zeros(cells, dtype=np.int64)
+    for part in chunks:
+        near += np.bincount(cell[part][z[part] - lowest[cell[part]] < threshold_m], minlength=cells)
+    suspect = np.flatnonzero((near == 1)[cell])  # a lone lowest point (or a cell of one): its cell may hold noise
+    if len(suspect):
+        keep[suspect] = ~_elm_noise_sorted(cell[suspect], z[suspect], threshold_m)
+    return keep
 
+
+def _elm_noise_sorted(cell: np.ndarray, z: np.ndarray, threshold_m: float) -> np.ndarray:
+    """ELM's noise mask over whole cells: sorted by (cell, z), a point is noise when every gap from its
+    cell's lowest point up to and including its own is large."""
+    order = np.lexsort((z, cell))
+    cell, z = cell[order], z[order]
     # gap_ok[j]: sorted point j is close enough to the next one up, or is the top of its cell.
     gap_ok = np.ones(len(z), dtype=bool)
     same_cell = cell[1:] == cell[:-1]
@@ -434,8 +453,6 @@ def elm_low_noise(xyz: np.ndarray, cell_m: float = 10.0, threshold_m: float = 1.
     starts = np.flatnonzero(np.r_[True, ~same_cell])
     before = running[starts] - gap_ok[starts]
     sizes = np.diff(np.r_[starts, len(z)])
-    noise_sorted = running - np.repeat(before, sizes) == 0
-
-    keep = np.ones(len(points), dtype=bool)
-    keep[order[noise_sorted]] = False
-    return keep
+    noise = np.zeros(len(z), dtype=bool)
+    noise[order] = running - np.repeat(before, sizes) == 0
+    return noise
