@@ -45,6 +45,8 @@ class _Format:
     read: Callable[[Path], _Read]
     write: Callable[[PointCloud, Path], None]
     sidecar_crs: bool  # the format holds no CRS: it goes in <file>.prj
+    # writes a subset in chunks, write(cloud, path, keep=mask), with no selected copy of the whole cloud
+    writes_subsets: bool = False
 
 
 # --- the public interface ------------------------------------------------------------------------
@@ -83,17 +85,27 @@ def read_cloud(path: os.PathLike | str, crs=None) -> PointCloud:
     return PointCloud(xyz, override if override is not None else file_crs, None, attributes)
 
 
-def write_cloud(cloud: PointCloud, path: os.PathLike | str) -> None:
-    """Write `cloud` to `path` in the format its suffix names, atomically, with its CRS and attributes."""
+def write_cloud(cloud: PointCloud, path: os.PathLike | str, keep: np.ndarray | None = None) -> None:
+    """Write `cloud` to `path` in the format its suffix names, atomically, with its CRS and attributes.
+
+    `keep` (a boolean mask) writes only those points, as `cloud.select(keep)` would; LAS and LAZ pick them
+    chunk by chunk, so a subset of 30 M points costs no second copy of the cloud.
+    """
     path = Path(path)
     fmt = _format_for(path)
-    if len(cloud) == 0:
+    if keep is not None:
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (len(cloud),):
+            raise ValueError(f"keep has shape {keep.shape}, expected one flag per point ({len(cloud)},)")
+    if (len(cloud) if keep is None else int(np.count_nonzero(keep))) == 0:
         raise CloudFileError(path, "the cloud has no points, and a file of none could not be read back")
     if not path.parent.is_dir():
         raise CloudFileError(path, f"directory {path.parent} does not exist")
+    if keep is not None and not fmt.writes_subsets:
+        cloud, keep = cloud.select(keep), None
     try:
         with replaced_atomically(path) as tmp:
-            fmt.write(cloud, tmp)
+            fmt.write(cloud, tmp) if keep is None else fmt.write(cloud, tmp, keep=keep)
             if fmt.sidecar_crs:
                 _write_sidecar_crs(path, cloud.crs)  # settled just before the data replaces the old file
     except CloudFileError:
@@ -248,13 +260,12 @@ def _read_las(path: Path) -> _Read:
     return xyz, attributes, crs
 
 
-def _las_grid(world: np.ndarray, crs: pyproj.CRS | None) -> tuple[np.ndarray, np.ndarray]:
+def _las_grid(lo: np.ndarray, hi: np.ndarray, crs: pyproj.CRS | None) -> tuple[np.ndarray, np.ndarray]:
     """Offsets and scales: a millimetre grid about whole units near the centre, coarser only where int32
-    cannot reach the cloud's extent."""
+    cannot reach the cloud's extent (`lo`, `hi`: its bounding box)."""
     horizontal_m, vertical_m = _metres_per_unit(crs)
     scales = np.array([10.0 ** math.floor(math.log10(_LAS_PRECISION_M / m) + 1e-9) for m in
                        (horizontal_m, horizontal_m, vertical_m)])
-    lo, hi = world.min(axis=0), world.max(axis=0)
     offsets = np.floor(0.5 * (lo + hi))
     reach = np.maximum(hi - offsets, offsets - lo)
     while (reach / scales > _INT32_REACH).any():
@@ -262,30 +273,41 @@ def _las_grid(world: np.ndarray, crs: pyproj.CRS | None) -> tuple[np.ndarray, np
     return offsets, scales
 
 
-def _write_las(cloud: PointCloud, tmp: Path, compress: bool) -> None:
+def _write_las(cloud: PointCloud, tmp: Path, compress: bool, keep: np.ndarray | None = None) -> None:
     import laspy
 
     attributes = cloud.attributes
+    world = cloud.world_xyz
+    # The points written, chunk by chunk of _LAS_CHUNK_POINTS: a slice, or the index of `keep`'s points in it.
+    starts = range(0, len(cloud), _LAS_CHUNK_POINTS)
+    if keep is None:
+        chunks = [slice(start, start + _LAS_CHUNK_POINTS) for start in starts]
+    else:
+        chunks = [start + np.flatnonzero(keep[start:start + _LAS_CHUNK_POINTS]) for start in starts]
+        chunks = [index for index in chunks if len(index)]
     intensity = attributes.get("intensity")
-    lossless = intensity is None or bool(
-        np.all((intensity >= 0) & (intensity <= 65535) & (np.round(intensity) == intensity))
-    )
+    lossless = intensity is None or all(_whole_uint16(intensity[index]) for index in chunks)
     coloured = any(name in attributes for name in _LAS_RGB)
     header = laspy.LasHeader(point_format=_LAS_POINT_FORMAT_RGB if coloured else _LAS_POINT_FORMAT, version="1.4")
     extra = [name for name in _LAS_EXTRA if name in attributes] + ([] if lossless else [_LAS_FLOAT_INTENSITY])
     header.add_extra_dims(
         [laspy.ExtraBytesParams(name, ATTRIBUTE_DTYPES.get(name, np.dtype(np.float32))) for name in extra]
     )
-    world = cloud.world_xyz
-    header.offsets, header.scales = _las_grid(world, cloud.crs)
+    lo = np.min([world[index].min(axis=0) for index in chunks], axis=0)
+    hi = np.max([world[index].max(axis=0) for index in chunks], axis=0)
+    header.offsets, header.scales = _las_grid(lo, hi, cloud.crs)
     if cloud.crs is not None:
         header.add_crs(cloud.crs)
-    # In chunks of _LAS_CHUNK_POINTS: never a whole-file laspy record beside the cloud.
+    # In chunks of _LAS_CHUNK_POINTS: never a whole-file laspy record (or selected copy) beside the cloud.
     with laspy.open(str(tmp), mode="w", header=header, do_compress=compress) as writer:
-        for start in range(0, len(cloud), _LAS_CHUNK_POINTS):
-            part = slice(start, start + _LAS_CHUNK_POINTS)
-            writer.write_points(_las_points(header, world[part], {name: v[part] for name, v in attributes.items()},
-                                            intensity if intensity is None else intensity[part], lossless))
+        for index in chunks:
+            writer.write_points(_las_points(header, world[index], {name: v[index] for name, v in attributes.items()},
+                                            intensity if intensity is None else intensity[index], lossless))
+
+
+def _whole_uint16(values: np.ndarray) -> bool:
+    """Whether every value is an integer LAS intensity (0..65535) exactly."""
+    return bool(np.all((values >= 0) & (values <= 65535) & (np.round(values) == values)))
 
 
 def _las_points(header, world: np.ndarray, attributes: dict[str, np.ndarray], intensity, lossless: bool):
@@ -515,8 +537,8 @@ def _write_text(cloud: PointCloud, tmp: Path) -> None:
 
 
 _FORMATS: dict[str, _Format] = {
-    ".las": _Format("LAS", _read_las, partial(_write_las, compress=False), False),
-    ".laz": _Format("LAZ", _read_las, partial(_write_las, compress=True), False),
+    ".las": _Format("LAS", _read_las, partial(_write_las, compress=False), False, writes_subsets=True),
+    ".laz": _Format("LAZ", _read_las, partial(_write_las, compress=True), False, writes_subsets=True),
     ".ply": _Format("PLY", partial(_read_open3d, count_points=_ply_point_count), _write_open3d, True),
     ".pcd": _Format("PCD", partial(_read_open3d, count_points=_pcd_point_count), _write_open3d, True),
     ".xyz": _Format("text", _read_text, _write_text, True),

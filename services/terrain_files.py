@@ -2,7 +2,9 @@
 
 All four are written into a hidden staging folder inside the output folder
 and renamed into place only when every one succeeded, so a failure never
-leaves a partial set behind.
+leaves a partial set behind. ground.laz, the slow one (LAZ compression of
+most of the cloud), is written on a thread while the others are made: lazrs
+releases the GIL while it compresses.
 """
 
 from __future__ import annotations
@@ -11,10 +13,12 @@ import io
 import os
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from mapping.cloud import GROUND_CLASS, PointCloud
 from mapping.terrain.pipeline import TerrainResult
 
 OUTPUT_NAMES = ("dem.tif", "mesh.ply", "ground.laz", "terrain.png")
@@ -25,35 +29,46 @@ UNKNOWN_COLOUR = "#b0c4de"  # lightsteelblue
 
 def write_terrain(result: TerrainResult, out_dir: Path) -> list[Path]:
     """Write the four terrain files into out_dir; returns their paths."""
-    from mapping.io import write_cloud
     from mapping.terrain.export import write_geotiff, write_mesh
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out_dir, prefix=".terrain-"))
     try:
-        dem = result.dem
-        layers = {
-            "elevation": dem.elevation,
-            "variance": dem.variance,
-            "count": dem.count.astype(np.float32),
-            "filled": dem.filled.astype(np.float32),
-            "traversability": result.traversability,
-        }
-        write_geotiff(staging / "dem.tif", dem, layers, result.cloud.crs, result.frame)
-        write_mesh(staging / "mesh.ply", dem, result.frame)
-        write_cloud(result.ground_cloud, staging / "ground.laz")
-        (staging / "terrain.png").write_bytes(terrain_png(result))
-        written = []
-        for name in OUTPUT_NAMES:
-            os.replace(staging / name, out_dir / name)
-            written.append(out_dir / name)
-        for sidecar in staging.iterdir():  # e.g. mesh.ply.prj
-            os.replace(sidecar, out_dir / sidecar.name)
-            written.append(out_dir / sidecar.name)
-        return written
+        with ThreadPoolExecutor(max_workers=1) as background:
+            ground_laz = background.submit(write_ground_cloud, result, staging / "ground.laz")
+            dem = result.dem
+            layers = {
+                "elevation": dem.elevation,
+                "variance": dem.variance,
+                "count": dem.count.astype(np.float32),
+                "filled": dem.filled.astype(np.float32),
+                "traversability": result.traversability,
+            }
+            write_geotiff(staging / "dem.tif", dem, layers, result.cloud.crs, result.frame)
+            write_mesh(staging / "mesh.ply", dem, result.frame)
+            (staging / "terrain.png").write_bytes(terrain_png(result))
+            ground_laz.result()
+            written = []
+            for name in OUTPUT_NAMES:
+                os.replace(staging / name, out_dir / name)
+                written.append(out_dir / name)
+            for sidecar in staging.iterdir():  # e.g. mesh.ply.prj
+                os.replace(sidecar, out_dir / sidecar.name)
+                written.append(out_dir / sidecar.name)
+            return written
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def write_ground_cloud(result: TerrainResult, path: Path) -> None:
+    """The ground points as class 2 (`result.ground_cloud`), picked chunk by chunk: no copy of the cloud."""
+    from mapping.io import write_cloud
+
+    cloud = result.cloud
+    classes = np.full(len(cloud), GROUND_CLASS, dtype=np.uint8)  # only the ground points' are written
+    labelled = PointCloud(cloud.xyz, cloud.crs, cloud.origin, {**cloud.attributes, "classification": classes})
+    write_cloud(labelled, path, keep=result.ground)
 
 
 def terrain_png(result: TerrainResult) -> bytes:
