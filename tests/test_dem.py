@@ -351,3 +351,34 @@ def test_lidar_dem_from_smrf_ground_is_within_15_cm():
 
 
 # Radar through the whole pipeline (filters, noise-adapted SMRF): tests/test_terrain_pipeline.py.
+
+
+def test_chunked_fusion_and_cell_ids_are_the_whole_cloud_arithmetic_exactly(monkeypatch):
+    import mapping.terrain.dem as dem_module
+
+    monkeypatch.setattr(dem_module, "_CHUNK_POINTS", 777)  # many chunks, one ragged
+    rng = np.random.default_rng(5)
+    n = 10_000
+    xyz = np.c_[rng.random(n) * 40 - 3, rng.random(n) * 30 + 2, rng.normal(100, 3, n)]
+    grid = dem_module.Grid.covering(xyz[:, 0] + 5, xyz[:, 1], 0.5)  # some points fall outside
+    rows, cols, inside = grid.cell_of(xyz[:, 0], xyz[:, 1])
+    cell, flat_inside = grid.flat_cell_of(xyz[:, 0], xyz[:, 1])
+    assert np.array_equal(flat_inside, inside) and not inside.all()
+    assert np.array_equal(cell[inside], (rows * grid.nx + cols)[inside])
+    cell, z, variance = cell[inside], xyz[inside, 2], rng.random(inside.sum()) * 0.01 + 1e-4
+    elevation, fused, count = dem_module.fuse_cells(cell, z, variance, grid.nx * grid.ny)
+    weight = 1.0 / variance
+    information = np.bincount(cell, weights=weight, minlength=grid.nx * grid.ny)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        expected = np.bincount(cell, weights=weight * z, minlength=grid.nx * grid.ny) / information
+    assert np.array_equal(elevation, expected, equal_nan=True)  # bit for bit, not approximately
+    assert np.array_equal(fused, np.where(count > 0, 1.0 / information, np.nan), equal_nan=True)
+
+
+def test_build_dem_leaves_the_callers_points_and_variances_alone():
+    rng = np.random.default_rng(6)
+    xyz = np.c_[rng.random((2000, 2)) * 20, rng.normal(50, 1, 2000)]
+    variance = rng.random(2000) * 0.01 + 1e-4
+    xyz_before, variance_before = xyz.copy(), variance.copy()
+    build_dem(xyz, 1.0, variance)
+    assert np.array_equal(xyz, xyz_before) and np.array_equal(variance, variance_before)

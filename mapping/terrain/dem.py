@@ -79,6 +79,8 @@ from mapping.frame import checked_metric_xyz
 
 # A grid beyond this many cells is a unit or resolution mistake, not a terrain (10 km × 10 km at 1 m).
 MAX_GRID_CELLS = 100_000_000
+# Points per chunk where the DEM works through a large cloud piecewise, to bound its temporaries.
+_CHUNK_POINTS = 2_000_000
 # The robust sigma of a normal sample is 1.4826 × its median absolute deviation.
 MAD_TO_SIGMA = 1.4826
 
@@ -173,6 +175,19 @@ class Grid:
         row[outside] = -1
         return row.astype(np.int64), col.astype(np.int64), inside
 
+    def flat_cell_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(row × nx + col, inside) of points, as cell_of gives them, in chunks: no N-point float or second
+        int64 temporaries; int32 ids when the grid has fewer than 2³¹ cells."""
+        cell = np.empty(len(x), dtype=np.int32 if self.nx * self.ny < 2**31 else np.int64)
+        inside = np.empty(len(x), dtype=bool)
+        for start in range(0, len(x), _CHUNK_POINTS):
+            part = slice(start, start + _CHUNK_POINTS)
+            rows, cols, inside[part] = self.cell_of(x[part], y[part])
+            rows *= self.nx
+            rows += cols
+            cell[part] = rows
+        return cell, inside
+
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         """x of each column's centre (nx,) and y of each row's centre (ny,), north first."""
         x = self.x0 + (np.arange(self.nx) + 0.5) * self.resolution
@@ -253,15 +268,14 @@ def build_dem(
     variance = _checked_variance(variance_m2, len(xyz), config.default_variance_m2)
     if grid is None:
         grid = Grid.covering(xyz[:, 0], xyz[:, 1], resolution_m, config.max_cells)
-    cell, cols, inside = grid.cell_of(xyz[:, 0], xyz[:, 1])
-    cell *= grid.nx  # rows × nx + cols, in place
-    cell += cols
-    del cols
+    cell, inside = grid.flat_cell_of(xyz[:, 0], xyz[:, 1])
     if not inside.all():
         cell, xyz, variance = cell[inside], xyz[inside], variance[inside]
-    # Heights relative to a reference keep Σ(z/σ²) well conditioned whatever the datum.
-    z_ref = float(np.median(xyz[:, 2])) if len(xyz) else 0.0
-    z = xyz[:, 2] - z_ref
+    # Heights relative to a reference keep Σ(z/σ²) well conditioned whatever the datum. The median
+    # partitions z's own buffer (no copy of 30 M heights), which then takes the heights.
+    z = np.array(xyz[:, 2])
+    z_ref = float(np.median(z, overwrite_input=True)) if len(z) else 0.0
+    np.subtract(xyz[:, 2], z_ref, out=z)
 
     if config.outlier_gate_sigmas is not None and len(z):
         progress("gating outliers against cell medians")
@@ -288,10 +302,18 @@ def build_dem(
 def fuse_cells(
     cell: np.ndarray, z: np.ndarray, variance: np.ndarray, cells: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inverse-variance (static Kalman) fusion per cell: mean, variance, count; NaN where empty."""
-    weight = 1.0 / variance
-    information = np.bincount(cell, weights=weight, minlength=cells)
-    weighted_z = np.bincount(cell, weights=weight * z, minlength=cells)
+    """Inverse-variance (static Kalman) fusion per cell: mean, variance, count; NaN where empty.
+
+    The weights chunk by chunk, summed in point order by np.add.at: np.bincount's sums exactly, without
+    two N-point weight arrays.
+    """
+    information, weighted_z = np.zeros(cells), np.zeros(cells)
+    for start in range(0, len(cell), _CHUNK_POINTS):
+        part = slice(start, start + _CHUNK_POINTS)
+        weight = 1.0 / variance[part]
+        np.add.at(information, cell[part], weight)
+        weight *= z[part]
+        np.add.at(weighted_z, cell[part], weight)
     count = np.bincount(cell, minlength=cells)
     with np.errstate(divide="ignore", invalid="ignore"):
         elevation = weighted_z / information
@@ -537,7 +559,8 @@ def _checked_variance(variance_m2: np.ndarray | None, n: int, default: float) ->
     variance = np.asarray(variance_m2, dtype=np.float64)
     if variance.shape != (n,):
         raise ValueError(f"variance_m2 must have one value per point, shape ({n},), got {variance.shape}")
-    variance = np.where(np.isnan(variance), default, variance)
+    if np.isnan(variance).any():  # otherwise no copy of the caller's array
+        variance = np.where(np.isnan(variance), default, variance)
     bad = ~(np.isfinite(variance) & (variance > 0))
     if bad.any():
         raise ValueError(
