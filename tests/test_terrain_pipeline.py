@@ -149,3 +149,45 @@ def test_dbscan_ground_far_from_the_sensed_level_is_a_clear_error():
     config = TerrainConfig(ground="dbscan", dbscan=DBSCANGroundConfig(sensed_ground_z_m=ORIGIN[2] + 40))
     with pytest.raises(CloudError, match="sensed ground level"):
         build_terrain(cloud, config)
+
+
+def test_packed_rows_is_the_selection_written_over_the_arrays_own_front():
+    from mapping.terrain.pipeline import packed_rows
+
+    rng = np.random.default_rng(4)
+    for shape in ((1003, 3), (1003,)):
+        array = rng.random(shape)
+        mask = rng.random(1003) < 0.6
+        expected = array[mask]
+        buffer = array.__array_interface__["data"][0]
+        packed = packed_rows(array, mask, chunk=97)  # chunks that straddle what is already written
+        assert np.array_equal(packed, expected)
+        assert packed.__array_interface__["data"][0] == buffer  # no second array
+
+
+def test_a_cloud_with_low_noise_is_segmented_and_gridded_on_its_kept_points_alone():
+    from mapping.frame import MetricFrame
+    from mapping.terrain.dem import build_dem
+    from mapping.terrain.pipeline import MIN_POINT_SIGMA_M, noise_adapted, remove_outliers, segment_ground
+
+    scan = ParkingLot().simulate(0.03, 0.0, 20.0, seed=3)
+    xyz = scan.xyz_m.copy()
+    low = np.random.default_rng(1).choice(len(xyz), 30, replace=False)
+    xyz[low, 2] -= 8.0  # pits no laser sees: ELM's low noise
+    variance = np.random.default_rng(2).random(len(xyz)) * 1e-3 + 1e-4
+    cloud = PointCloud(xyz + ORIGIN, UTM33, attributes={"variance": variance})
+    config = TerrainConfig(resolution_m=1.0)
+    result = build_terrain(cloud, config)
+    assert 0 < (~result.kept).sum() and not result.kept.all()  # some pits are removed: the packed path runs
+
+    frame = MetricFrame.for_cloud(cloud)
+    xyz_m = frame.to_metric(cloud.world_xyz)
+    adapted = noise_adapted(config, result.noise_sigma_m)
+    kept = remove_outliers(xyz_m, adapted.outliers)
+    ground = np.zeros(len(xyz_m), dtype=bool)
+    ground[kept] = segment_ground(xyz_m[kept], adapted, frame)
+    assert np.array_equal(result.kept, kept) and np.array_equal(result.ground, ground)
+    stored = cloud.attributes["variance"].astype(np.float64)  # as the cloud holds it (float32)
+    sigmas = np.maximum(np.sqrt(stored) * frame.units.vertical_m, MIN_POINT_SIGMA_M)  # point_sigmas' figure
+    dem = build_dem(xyz_m[ground], 1.0, np.square(sigmas[ground]), adapted.dem)
+    assert np.array_equal(result.dem.elevation, dem.elevation, equal_nan=True)

@@ -292,19 +292,22 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
     progress(f"segmenting ground ({config.ground})")
     with stopwatch.stage("ground"):
         ground = np.zeros(len(xyz), dtype=bool)
-        every = kept.all()  # a LiDAR cloud keeps every point: no copy of 30 M points for SMRF
+        if not kept.all():  # the outliers let go: the metric arrays packed to the kept points, not copied
+            xyz, sigmas = packed_rows(xyz, kept), packed_rows(sigmas, kept)
         # Per-point bands on noisy clouds only: a LiDAR cloud keeps SMRF's published band everywhere.
-        bands = None if sigma_m <= NOISY_SIGMA_M else sigmas if every else sigmas[kept]
-        ground[np.flatnonzero(kept)] = segment_ground(xyz if every else xyz[kept], config, frame, progress, bands)
+        bands = None if sigma_m <= NOISY_SIGMA_M else sigmas
+        ground[kept] = segment_ground(xyz, config, frame, progress, bands)
     if ground.sum() < 3:
         raise CloudError(f"ground segmentation kept only {int(ground.sum())} points; a DEM needs at least 3")
 
     progress(f"gridding at {config.resolution_m:g} m")
     with stopwatch.stage("dem"):
         # Inverse-variance fusion with each point's own sigma: a camera point seen from far counts for less.
-        # The points split once and the whole-cloud metric arrays let go: build_dem's temporaries take their place.
-        ground_xyz, other_xyz = xyz[ground], xyz[kept & ~ground]
-        ground_variance = sigmas[ground]
+        # The points split once, the ground packed into the front of the whole-cloud metric arrays themselves
+        # (no second 30 M-point copy beside them): build_dem's temporaries take the rest's place.
+        kept_ground = ground[kept]  # xyz and sigmas hold the kept points
+        other_xyz = xyz[~kept_ground]
+        ground_xyz, ground_variance = packed_rows(xyz, kept_ground), packed_rows(sigmas, kept_ground)
         del xyz, sigmas
         dem = build_dem(ground_xyz, config.resolution_m, np.square(ground_variance, out=ground_variance),
                         config.dem, progress=progress)
@@ -333,6 +336,20 @@ def remove_outliers(xyz_m: np.ndarray, config: OutlierConfig) -> np.ndarray:
         index = np.flatnonzero(kept)
         kept[index] = statistical_outliers(xyz_m[index], config.statistical_k, config.statistical_std_ratio)
     return kept
+
+
+def packed_rows(array: np.ndarray, mask: np.ndarray, chunk: int = 2_000_000) -> np.ndarray:
+    """`array[mask]`, written over the front of `array` itself, which it consumes: no second N-row array.
+
+    Chunk by chunk in order, each chunk's rows copied out before they are written: a row only moves
+    towards the front, over rows already read.
+    """
+    filled = 0
+    for start in range(0, len(array), chunk):
+        rows = array[start : start + chunk][mask[start : start + chunk]]
+        array[filled : filled + len(rows)] = rows
+        filled += len(rows)
+    return array[:filled]
 
 
 def segment_ground(
