@@ -469,3 +469,46 @@ def test_autzen_reprojected_to_its_utm_zone_has_the_same_metric_extent(autzen):
     lambert_m = np.linalg.norm(in_metres[pairs[far, 0], :2] - in_metres[pairs[far, 1], :2], axis=1)
     utm_m = np.linalg.norm(in_utm.xyz[pairs[far, 0], :2] - in_utm.xyz[pairs[far, 1], :2], axis=1)
     assert np.abs(utm_m / lambert_m - 1).max() < 5e-4
+
+
+# --- writing a subset (keep=) ----------------------------------------------------------------------
+
+
+def _cloud_with_a_fractional_intensity_outside_the_subset(n: int = 5000) -> tuple[PointCloud, np.ndarray]:
+    rng = np.random.default_rng(7)
+    world = np.array([500_000.0, 6_480_000.0, 100.0]) + rng.random((n, 3)) * [300, 200, 20]
+    intensity = rng.integers(0, 65535, n).astype(np.float64)
+    keep = rng.random(n) < 0.7
+    intensity[np.flatnonzero(~keep)[0]] = 0.5  # in the cloud, not in the subset: the subset is lossless
+    world[np.flatnonzero(~keep)[1]] = [400_000.0, 6_000_000.0, -50.0]  # far outside the subset's box
+    cloud = PointCloud(world, 32633, attributes={"intensity": intensity, "time": rng.random(n) * 1e3,
+                                                 "sensor": rng.integers(0, 4, n), "classification": np.full(n, 2)})
+    return cloud, keep
+
+
+@pytest.mark.parametrize("suffix", [".laz", ".las", ".ply"])
+def test_writing_with_keep_is_writing_the_selected_cloud(tmp_path, suffix, monkeypatch):
+    import mapping.io as cloud_io
+
+    monkeypatch.setattr(cloud_io, "_LAS_CHUNK_POINTS", 1000)  # several chunks, each with a different count kept
+    cloud, keep = _cloud_with_a_fractional_intensity_outside_the_subset()
+    write_cloud(cloud, tmp_path / f"kept{suffix}", keep=keep)
+    write_cloud(cloud.select(keep), tmp_path / f"selected{suffix}")
+    kept, selected = read_cloud(tmp_path / f"kept{suffix}"), read_cloud(tmp_path / f"selected{suffix}")
+    assert len(kept) == keep.sum()
+    assert_same_cloud(kept, selected, 0.0)
+    if suffix != ".ply":  # the same grid (from the subset's box) and no float intensity column
+        a, b = laspy.read(tmp_path / f"kept{suffix}"), laspy.read(tmp_path / f"selected{suffix}")
+        assert np.array_equal(a.header.offsets, b.header.offsets) and np.array_equal(a.header.scales, b.header.scales)
+        assert list(a.point_format.extra_dimension_names) == list(b.point_format.extra_dimension_names)
+        assert "intensity_f32" not in a.point_format.extra_dimension_names
+        assert bytes(a.points.array) == bytes(b.points.array)
+
+
+def test_keep_must_flag_each_point_and_pick_at_least_one(tmp_path):
+    cloud = three_points()
+    with pytest.raises(ValueError, match="one flag per point"):
+        write_cloud(cloud, tmp_path / "cloud.laz", keep=np.array([True, False]))
+    with pytest.raises(CloudFileError, match="no points"):
+        write_cloud(cloud, tmp_path / "cloud.laz", keep=np.zeros(3, dtype=bool))
+    assert not (tmp_path / "cloud.laz").exists()

@@ -233,6 +233,37 @@ def test_elm_keeps_low_points_within_the_threshold_of_each_other_as_pdal_does():
     assert keep.all()
 
 
+def _elm_reference(xyz: np.ndarray, cell_m: float, threshold_m: float) -> np.ndarray:
+    """ELM as its docstring states it, cell by cell in plain Python: the test's independent reference."""
+    lo = xyz[:, :2].min(axis=0)
+    cells = {}
+    for i, (x, y, z) in enumerate(xyz):
+        cells.setdefault((int(np.floor((x - lo[0]) / cell_m)), int(np.floor((y - lo[1]) / cell_m))), []).append(i)
+    keep = np.ones(len(xyz), dtype=bool)
+    for members in cells.values():
+        members.sort(key=lambda i: xyz[i, 2])
+        for lower, upper in zip(members, members[1:]):
+            if xyz[upper, 2] - xyz[lower, 2] < threshold_m:
+                break
+            keep[lower] = False
+    return keep
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_elm_matches_a_per_cell_reference_with_ties_chains_and_lone_points(seed):
+    rng = np.random.default_rng(seed)
+    n = 3000
+    xyz = np.c_[rng.random((n, 2)) * 60, np.round(rng.normal(0, 0.4, n), 2)]  # cm steps: ties happen
+    chains = rng.random(n) < 0.04
+    xyz[chains, 2] -= np.round(rng.random(chains.sum()) * 12, 1)  # low points, some 1 m apart from each other
+    xyz[:40, :2] = 200 + rng.random((40, 2)) * 100  # sparse cells, many holding one point
+    xyz[40:60] = [30.0, 30.0, -5.0]  # a tie at the bottom of a cell: the tied points protect each other
+    for cell_m, threshold_m in ((10.0, 1.0), (3.0, 0.5)):
+        keep = F.elm_low_noise(xyz, cell_m, threshold_m)
+        assert np.array_equal(keep, _elm_reference(xyz, cell_m, threshold_m))
+    assert (~F.elm_low_noise(xyz, 10.0, 1.0)).sum() > 20  # the case holds noise to find
+
+
 # --------------------------------------------------------------------------- arguments, empty input, configs
 
 
