@@ -284,6 +284,7 @@ def build_dem(
 
     progress(f"fusing {len(z):,} points into {grid.ny} × {grid.nx} cells")
     elevation, fused_variance, count = fuse_cells(cell, z, variance, grid.nx * grid.ny)
+    del cell, z, variance, inside  # the points' arrays let go before the hole filling's own
     elevation, fused_variance, count = (a.reshape(grid.shape) for a in (elevation, fused_variance, count))
 
     if config.smoothing_sigma_cells > 0:
@@ -305,16 +306,17 @@ def fuse_cells(
     """Inverse-variance (static Kalman) fusion per cell: mean, variance, count; NaN where empty.
 
     The weights chunk by chunk, summed in point order by np.add.at: np.bincount's sums exactly, without
-    two N-point weight arrays.
+    two N-point weight arrays (nor the int64 copy of the ids np.bincount makes of int32 ones).
     """
     information, weighted_z = np.zeros(cells), np.zeros(cells)
+    count = np.zeros(cells, dtype=np.int64)
     for start in range(0, len(cell), _CHUNK_POINTS):
         part = slice(start, start + _CHUNK_POINTS)
         weight = 1.0 / variance[part]
         np.add.at(information, cell[part], weight)
         weight *= z[part]
         np.add.at(weighted_z, cell[part], weight)
-    count = np.bincount(cell, minlength=cells)
+        count += np.bincount(cell[part], minlength=cells)  # on all of an int32 `cell`, an int64 copy of it
     with np.errstate(divide="ignore", invalid="ignore"):
         elevation = weighted_z / information
         fused_variance = 1.0 / information
