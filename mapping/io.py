@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
+import queue
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -120,6 +123,54 @@ def supported_suffixes() -> tuple[str, ...]:
 
 
 # --- shared helpers ------------------------------------------------------------------------------
+
+
+@contextmanager
+def _prefetched(items: Iterable) -> Iterator[Iterator]:
+    """`items`, made one ahead on a thread: the next chunk's laspy record is made while lazrs compresses
+    this one (without the GIL, on its own threads). Errors reach the consumer; leaving early stops the thread.
+
+    Reading gains nothing this way (measured: lazrs's parallel decompression already keeps both cores busy).
+    """
+    ready: queue.Queue = queue.Queue(maxsize=1)
+    stop = threading.Event()
+    done = object()
+
+    def produce() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        ready.put((item, None), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            ready.put((done, None))
+        except BaseException as exc:  # handed to the consumer, raised there
+            ready.put((done, exc))
+
+    def consume() -> Iterator:
+        while True:
+            item, exc = ready.get()
+            if exc is not None:
+                raise exc
+            if item is done:
+                return
+            yield item
+
+    producer = threading.Thread(target=produce, name="laz-prefetch", daemon=True)
+    producer.start()
+    try:
+        yield consume()
+    finally:
+        stop.set()
+        while producer.is_alive():  # unblock a producer waiting to put, then let it finish
+            try:
+                ready.get(timeout=0.1)
+            except queue.Empty:
+                pass
 
 
 def _format_for(path: Path) -> _Format:
@@ -299,10 +350,12 @@ def _write_las(cloud: PointCloud, tmp: Path, compress: bool, keep: np.ndarray | 
     if cloud.crs is not None:
         header.add_crs(cloud.crs)
     # In chunks of _LAS_CHUNK_POINTS: never a whole-file laspy record (or selected copy) beside the cloud.
-    with laspy.open(str(tmp), mode="w", header=header, do_compress=compress) as writer:
-        for index in chunks:
-            writer.write_points(_las_points(header, world[index], {name: v[index] for name, v in attributes.items()},
-                                            intensity if intensity is None else intensity[index], lossless))
+    records = (_las_points(header, world[index], {name: v[index] for name, v in attributes.items()},
+                           intensity if intensity is None else intensity[index], lossless) for index in chunks)
+    with laspy.open(str(tmp), mode="w", header=header, do_compress=compress) as writer, \
+            _prefetched(records) as prepared:
+        for points in prepared:
+            writer.write_points(points)
 
 
 def _whole_uint16(values: np.ndarray) -> bool:

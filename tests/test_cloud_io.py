@@ -512,3 +512,26 @@ def test_keep_must_flag_each_point_and_pick_at_least_one(tmp_path):
     with pytest.raises(CloudFileError, match="no points"):
         write_cloud(cloud, tmp_path / "cloud.laz", keep=np.zeros(3, dtype=bool))
     assert not (tmp_path / "cloud.laz").exists()
+
+
+def test_a_failure_while_the_next_chunk_is_made_on_the_thread_reaches_the_caller(tmp_path, monkeypatch):
+    import threading
+
+    import mapping.io as cloud_io
+
+    monkeypatch.setattr(cloud_io, "_LAS_CHUNK_POINTS", 1000)
+    made = []
+    real = cloud_io._las_points
+
+    def failing_on_the_third(*args):
+        made.append(1)
+        if len(made) == 3:
+            raise MemoryError("no room for chunk 3")
+        return real(*args)
+
+    monkeypatch.setattr(cloud_io, "_las_points", failing_on_the_third)
+    cloud, _ = _cloud_with_a_fractional_intensity_outside_the_subset()
+    with pytest.raises(CloudFileError, match="no room for chunk 3"):
+        write_cloud(cloud, tmp_path / "cloud.laz")
+    assert list(tmp_path.iterdir()) == []
+    assert not [t for t in threading.enumerate() if t.name == "laz-prefetch"]  # the thread has ended
