@@ -371,8 +371,9 @@ def test_chunked_fusion_and_cell_ids_are_the_whole_cloud_arithmetic_exactly(monk
     information = np.bincount(cell, weights=weight, minlength=grid.nx * grid.ny)
     with np.errstate(divide="ignore", invalid="ignore"):
         expected = np.bincount(cell, weights=weight * z, minlength=grid.nx * grid.ny) / information
+        expected_variance = np.where(count > 0, 1.0 / information, np.nan)
     assert np.array_equal(elevation, expected, equal_nan=True)  # bit for bit, not approximately
-    assert np.array_equal(fused, np.where(count > 0, 1.0 / information, np.nan), equal_nan=True)
+    assert np.array_equal(fused, expected_variance, equal_nan=True)
 
 
 def test_build_dem_leaves_the_callers_points_and_variances_alone():
