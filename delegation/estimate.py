@@ -51,7 +51,7 @@ def choose_survey(
     why = ""
     for sensor in sensors:
         try:
-            swath = swath_width(sensor.type, sensor.fov_deg, sensor.range_m, alt)
+            swath = swath_width(sensor.type, sensor.fov_deg, sensor.ground_range_m(alt), alt)
         except CoverageError as exc:
             why = f"{agent.id}'s {sensor.type} at {alt:g} m: {exc}"
             continue

@@ -8,6 +8,7 @@ a multicopter carrying a TI mmWave radar flying low.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -26,8 +27,19 @@ DEFAULT_CAPABILITIES: dict[str, list[str]] = {
 }
 
 
+#: Remission the planner assumes for the ground it scans: grass and soil at a LiDAR's 905 nm are 0.2–0.4
+#: (the simulated world's ground is 0.30).
+GROUND_REMISSION = 0.30
+
+
 class Sensor(BaseModel):
-    """A mapping sensor. fov_deg is the cross-track field of view that sets the swath."""
+    """A mapping sensor. fov_deg is the cross-track field of view that sets the swath.
+
+    `range_m` is the farthest a return can come from. A LiDAR reaches it only on
+    bright surfaces: its data sheet also gives the range on a dark target,
+    `reference_range_m` at `reference_remission` (the SICK LMS511's 40 m at
+    10 %), and that sets how far it sees the ground (`ground_range_m`).
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     type: SensorType
@@ -35,6 +47,26 @@ class Sensor(BaseModel):
     range_m: Annotated[float, Field(gt=0)]
     rate_hz: Annotated[float, Field(gt=0)]
     name: str | None = None
+    reference_range_m: Annotated[float, Field(gt=0)] | None = None
+    reference_remission: Annotated[float, Field(gt=0, le=1)] = 0.10
+
+    @model_validator(mode="after")
+    def _reference_within_range(self) -> Sensor:
+        if self.reference_range_m is not None and self.reference_range_m > self.range_m:
+            raise ValueError(f"reference_range_m {self.reference_range_m} is beyond range_m {self.range_m}")
+        return self
+
+    def ground_range_m(self, altitude_m: float, ground_remission: float = GROUND_REMISSION) -> float:
+        """The slant range within which the sensor sees flat ground of `ground_remission` from `altitude_m`.
+
+        A return is detected while ρ · cos i / r² ≥ ρ_ref / r_ref² (the data sheet's figure, as
+        agents.sim.lidar models it); on flat ground seen from height h, cos i = h / r, so
+        r³ ≤ ρ · h · r_ref² / ρ_ref. Capped at range_m; range_m itself without a reference figure.
+        """
+        if self.reference_range_m is None:
+            return self.range_m
+        reach = (ground_remission * altitude_m * self.reference_range_m**2 / self.reference_remission) ** (1 / 3)
+        return min(self.range_m, reach) if math.isfinite(reach) else self.range_m
 
 
 class LonLat(BaseModel):

@@ -1,6 +1,7 @@
 """Coverage planning: what a plan must guarantee, on small parts drawn here in metres."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,6 +66,44 @@ def test_radar_swath_is_the_25_degree_cone_capped_by_range():
     assert swath_width("radar", 30.0, 25.0, 10.0) == pytest.approx(2 * 10 * math.tan(math.radians(15)))
     # at 20 m a 21 m range reaches only sqrt(21² − 20²) = 6.4 m out, short of the cone's 9.3 m
     assert swath_width("radar", 120.0, 21.0, 20.0) == pytest.approx(2 * math.sqrt(21**2 - 20**2))
+
+
+def test_the_planned_lidar_swath_is_the_ground_the_simulated_lms511_sees():
+    # The fleet's LMS511 reaches 80 m on bright targets but 40 m at 10 % remission: on 30 % ground seen from
+    # 48 m its returns stop at ρ·cos i / r² = 0.1 / 40², about 38 m off the track, not sqrt(80² − 48²) = 64 m.
+    from agents.sim.lidar import LidarConfig, LineScanLidar
+    from agents.sim.world import World
+    from delegation.profiles import Fleet
+    from mapping.integrate import integrate_points
+    from mapping.pose import Pose, Trajectory
+    from services.inputs import read_model
+
+    fleet = read_model(Path(__file__).parent.parent / "examples" / "motala" / "fleet.yaml", Fleet)
+    sensor = next(s for agent in fleet.agents for s in agent.sensors if s.type == "lidar")
+    planned = swath_width(sensor.type, sensor.fov_deg, sensor.ground_range_m(48.0), 48.0)
+    config = LidarConfig(max_range_m=sensor.range_m, reference_range_m=sensor.reference_range_m,
+                         reference_reflectivity=sensor.reference_remission, dropout=0.0)
+    world = World.build((60.0, 200.0))  # flat ground, remission 0.30
+    t = np.arange(0.0, 2.0 + 1e-9, 0.01)
+    trajectory = Trajectory(t, np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1)),
+                            np.column_stack([10.0 + 6.0 * t, np.full(len(t), 100.0), np.full(len(t), 48.0)]))
+    returns = LineScanLidar(config).capture(world, trajectory, 0.0, 2.0, rng=0)
+    xyz = integrate_points(returns.points_body, returns.times, Pose.identity(), trajectory)
+    seen = np.abs(xyz[:, 1] - 100.0).max()
+    assert seen == pytest.approx(planned / 2, rel=0.03)
+    assert planned < 0.7 * swath_width("lidar", sensor.fov_deg, sensor.range_m, 48.0)
+
+
+def test_a_sensor_without_a_dark_target_figure_sees_the_ground_to_its_range():
+    from delegation.profiles import Sensor
+
+    plain = Sensor(type="lidar", fov_deg=190, range_m=80, rate_hz=25)
+    assert plain.ground_range_m(48.0) == 80.0
+    dark = Sensor(type="lidar", fov_deg=190, range_m=80, rate_hz=25, reference_range_m=40)
+    assert dark.ground_range_m(48.0) == pytest.approx((0.3 * 48 * 40**2 / 0.1) ** (1 / 3))
+    assert dark.ground_range_m(48.0, ground_remission=1.0) == 80.0  # bright ground: capped at the range
+    with pytest.raises(ValueError, match="reference_range_m 90.0 is beyond range_m 80.0"):
+        Sensor(type="lidar", fov_deg=190, range_m=80, rate_hz=25, reference_range_m=90)
 
 
 @pytest.mark.parametrize(

@@ -136,13 +136,13 @@ class RefusingModule(DelegationModule):
 
 
 def test_a_refused_award_goes_to_the_next_bidder(fleet):
-    cheap = RefusingModule(fleet.get("rmax0"))  # starts next to the small leaf, so bids lowest
-    broker = LocalBroker([cheap, DelegationModule(fleet.get("fw0"))])
+    cheap = RefusingModule(fleet.get("fw0"))  # its 140 m camera swath sweeps the small leaf fastest: it bids lowest
+    broker = LocalBroker([cheap, DelegationModule(fleet.get("rmax0"))])
     delegator = Delegator(broker)
     out = delegator.delegate("operator", "gs", scan_leaf(), DelegationContext(mission_start=START))
-    assert out.ok and out.node.agent == "fw0"
+    assert out.ok and out.node.agent == "rmax0"
     outcomes = [(e.delegatee, e.outcome) for e in delegator.events]
-    assert outcomes == [("rmax0", "awarded"), ("rmax0", "refused"), ("fw0", "awarded"), ("fw0", "accepted")]
+    assert outcomes == [("fw0", "awarded"), ("fw0", "refused"), ("rmax0", "awarded"), ("rmax0", "accepted")]
 
 
 def test_a_sequence_of_leaves_goes_to_one_agent(fleet):
@@ -298,9 +298,12 @@ def test_when_a_part_cannot_be_placed_delegation_expands_again_with_one_agent_fe
 
     from tst.constraints import TimeWindowConstraint
 
-    # A radar multicopter with a nearly flat battery, and a deadline 5 s past the two-agent plan:
-    # nobody can fly the radar's share in time, so the three-way expansion fails.
-    weak = Fleet(agents=[a.model_copy(update={"endurance_s": 60.0}) if a.id == "radar0" else a for a in radar_fleet.agents])
+    # A radar multicopter with a nearly flat battery, a helicopter whose battery holds its two-way share
+    # but not that and the radar's share after it, and a deadline 5 s past the two-agent plan: nobody
+    # can fly the radar's share in time, so the three-way expansion fails.
+    endurance = {"radar0": 60.0, "rmax0": 1700.0}
+    weak = Fleet(agents=[a.model_copy(update={"endurance_s": endurance.get(a.id, a.endurance_s)})
+                         for a in radar_fleet.agents])
     goal = read_tst(EXAMPLE / "goal.json")
     deadline = example_plan.mission_start + timedelta(seconds=example_plan.makespan_s + 5)
     window = TimeWindowConstraint(not_before=example_plan.mission_start, not_after=deadline)

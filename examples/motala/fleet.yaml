@@ -5,7 +5,7 @@ agents:
   - id: rmax0
     platform: rotary-wing
     sensors:
-      - {type: lidar, name: SICK LMS511, fov_deg: 190, range_m: 80, rate_hz: 25}
+      - {type: lidar, name: SICK LMS511, fov_deg: 190, range_m: 80, reference_range_m: 40, rate_hz: 25}
     cruise_speed_mps: 6
     endurance_s: 3600
     min_altitude_m: 10
