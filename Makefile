@@ -18,6 +18,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/plan_scale.py --runs 3
 	$(BIN)/python benchmarks/mapping_throughput.py --runs 5
 	$(BIN)/python benchmarks/terrain_accuracy.py --runs 5
+	$(BIN)/python benchmarks/sensor_terrain.py --runs 3
 	$(BIN)/python benchmarks/registration_table.py --runs 3
 	$(BIN)/python benchmarks/radar_pipeline.py
 	$(BIN)/python benchmarks/estimation_accuracy.py
