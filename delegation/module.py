@@ -103,7 +103,7 @@ class DelegationModule:
         return Commitment(busy_s=result.end_s, position=position, airborne_s=result.airborne_s, leaves=before.leaves + 1)
 
     def _fill(self, node: Node, result: CanDo) -> Node:
-        """The node as this agent will fly it: its id, and for scans the sensor, altitude and path."""
+        """The node as this agent will fly it: its id, and for scans the sensor, altitude, path and way home."""
         update: dict = {"agent": self.id}
         est = result.estimate
         if node.kind == "scan-map-single" and est is not None and est.survey is not None:
@@ -124,5 +124,9 @@ class DelegationModule:
                 alt = est.survey.altitude_m
                 params["path"] = [Waypoint(lon=float(a), lat=float(b), alt=alt) for a, b in zip(lon, lat)]
                 params["path_length_m"] = est.path.length_m
+                # the way home's bends (not its ends: the path's last waypoint, and home, where RTL lands)
+                bends = est.path.homing[1:-1]
+                lon, lat = utm2lonlat(bends[:, 0], bends[:, 1], result.crs)
+                params["homing"] = [Waypoint(lon=float(a), lat=float(b), alt=alt) for a, b in zip(lon, lat)]
             update["params"] = node.params.model_copy(update=params)
         return node.model_copy(update=update)

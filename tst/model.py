@@ -142,6 +142,9 @@ class ScanMapSingleParams(_Params):
     path: list[Waypoint] = []
     path_length_m: Annotated[float, Field(ge=0)] | None = None
     duration_s: Annotated[float, Field(ge=0)] | None = None  # estimated flight time, transit included
+    # The way home's bends after the path, routed round the no-fly zones and their margin; the last one sees
+    # home in a straight line that keeps the margin (empty: straight home from the path's end already does).
+    homing: list[Waypoint] = []
 
 
 class TimePoint(BaseModel):
