@@ -7,11 +7,12 @@ delegation module beside the platform's executor. Here:
   `delegation.module.DelegationModule` (issue 2's cost model: a quick Can-do
   with an estimated completion time, then the exact coverage path).
 - **Execution** (`Agent.fly`): a `scan-map-single` leaf's `params.path` (the
-  winning bid's coverage waypoints, WGS84 with altitude above take-off) is
-  flown through the MAVLink bridge (`agents.mavlink.bridge.MavlinkBridge`:
-  upload, arm, take off, start, progress from MISSION_ITEM_REACHED; abort →
-  RTL). While it flies, the sensor captures the world along the SITL's *true*
-  trajectory (the bridge's `truth_poses()`, simulation only), and every return
+  winning bid's coverage waypoints, WGS84 with altitude above take-off), then
+  its way home's bends `params.homing`, is flown through the MAVLink bridge
+  (`agents.mavlink.bridge.MavlinkBridge`: upload, arm, take off, start, progress
+  from MISSION_ITEM_REACHED; abort → RTL). From the first waypoint to the
+  path's last (not on the way home), the sensor captures the world along the
+  SITL's *true* trajectory (the bridge's `truth_poses()`, simulation only), and every return
   is georeferenced with the *estimated* pose interpolated at its own timestamp
   (`mapping.integrate`, the paper's direct georeferencing, §3.2). A vehicle
   whose estimate is biased therefore yields a cloud offset by that bias:
@@ -413,7 +414,7 @@ class FlightProgress:
     points: int
     chunks: int
     vehicle_time_s: float | None
-    state: str  # "flying", "capturing", "done", "aborted"
+    state: str  # "flying", "capturing", "homing" (the way home's bends, not captured), "done", "aborted"
 
 
 def capture_chunk(
@@ -658,8 +659,9 @@ class LeafFlight:
             self.report = self.bridge.fly_waypoints(
                 list(self.leaf.params.path),
                 speed_mps=c.speed_mps or self.leaf.params.speed_mps,
+                homing=list(self.leaf.params.homing),  # flown after the path, under the mission: not captured
                 on_progress=lambda item, report: self._events.put(
-                    (item, len(report.mission))
+                    (item, len(report.mission), report.mission.waypoint_seqs[-1])
                 ),
                 timeout_s=c.flight_timeout_s,
                 cancel=self._cancel,  # set when the iteration is left early: the bridge aborts (RTL or land)
@@ -719,10 +721,15 @@ class LeafFlight:
         self._worker = threading.Thread(
             target=self._fly, name=f"fly-{self.leaf.id.hex[:8]}", daemon=True
         )
+        # The link's reader thread hands out mission progress and poses in the order they came, the worker's
+        # events may lag both: this inbox tells when the survey has ended before the worker's event says at what
+        # time, so no chunk runs on into the way home meanwhile.
+        progress = bridge.link.inbox(["MISSION_ITEM_REACHED", "MISSION_CURRENT"])
         self._worker.start()
-        reached, total = 0, None
+        reached, total, survey_end = 0, None, None
         capture_from = None if not c.capture_during_transit else -np.inf
-        capture_to = None  # the last item's time, once reached
+        capture_to = None  # the last survey waypoint's time, once reached (the way home's bends come after it)
+        survey_over = False  # the vehicle has gone past the survey's last waypoint (capture_to may not be known yet)
         t0 = None
         finished = False
         try:
@@ -732,8 +739,11 @@ class LeafFlight:
                 )  # read first: everything before it is in the streams
                 if self.ins is not None:
                     self.ins.update()
+                times = (_latest_time(truth), self._latest_pose_time(estimate))  # before the progress, as it came
+                while (msg := progress.get(0.0)) is not None:
+                    survey_over = survey_over or (survey_end is not None and _past(msg, survey_end))
                 while not self._events.empty():
-                    item, total = self._events.get()
+                    item, total, survey_end = self._events.get()
                     reached += 1
                     if (
                         capture_from is None
@@ -743,16 +753,12 @@ class LeafFlight:
                         capture_from = (
                             item.time_s
                         )  # the survey starts at the first waypoint
-                    if total is not None and item.seq == total - 1:
+                    if item.seq == survey_end:
                         capture_to = item.time_s
-                    self._progress(
-                        reached,
-                        total,
-                        estimate,
-                        "flying" if capture_from is None else "capturing",
-                    )
-                times = (_latest_time(truth), self._latest_pose_time(estimate))
+                    self._progress(reached, total, estimate, _flight_state(capture_from, capture_to))
                 latest = None if None in times else min(times)
+                if survey_over and capture_to is None:
+                    latest = None  # hold until the worker's event gives the survey's end time
                 if capture_from is not None and latest is not None:
                     if t0 is None:
                         t0 = max(
@@ -766,7 +772,7 @@ class LeafFlight:
                         t0 += c.chunk_s
                         if chunk is not None:
                             yield chunk
-                            self._progress(reached, total, estimate, "capturing")
+                            self._progress(reached, total, estimate, _flight_state(capture_from, capture_to))
                 if finished:
                     break
                 time.sleep(0.02)
@@ -785,6 +791,7 @@ class LeafFlight:
             )
             self._progress(reached, total, estimate, state)
         finally:
+            progress.close()
             if not self._done.is_set():  # left early: the bridge's fly_waypoints aborts (RTL or land) and returns
                 self._cancel.set()
                 self._worker.join(_CANCEL_JOIN_S)
@@ -853,6 +860,20 @@ class LeafFlight:
         """Wait for the worker (the bridge's fly_waypoints) to return."""
         if self._worker is not None:
             self._worker.join(timeout_s)
+
+
+def _past(msg, survey_end: int) -> bool:
+    """A MISSION_ITEM_REACHED or MISSION_CURRENT that says the vehicle is done with item `survey_end`."""
+    if msg.get_type() == "MISSION_ITEM_REACHED":
+        return msg.seq >= survey_end
+    return survey_end < msg.seq < 0xFFFF  # MISSION_CURRENT: the item now flown to (0xFFFF: none)
+
+
+def _flight_state(capture_from, capture_to) -> str:
+    """What a flight is doing, for its progress: before the survey, in it, or on the way home after it."""
+    if capture_from is None:
+        return "flying"
+    return "capturing" if capture_to is None else "homing"
 
 
 # Wall seconds to wait for fly_waypoints to honour its cancel event (it polls it every ~0.1 s; a set-up step in

@@ -4,9 +4,11 @@ Flies one scan-map-single leaf against a running vehicle (`skyfuse sitl`) with
 `agents.agent.Agent`, and writes what it captured: one LAZ per chunk (or one
 merged cloud.laz), poses.csv (the estimated poses the cloud was georeferenced
 with: the autopilot's, or with --pose-source ins the agent's own INS/GNSS
-filter's at the IMU rate) and flight.json (a summary). Once the last item is reached the vehicle is told
-`--on-complete` (rtl by default, or land, or hold: through the bridge's BridgeConfig.after_mission), so it
-does not hover at the last waypoint until its battery fails. Everything is written to a staging
+filter's at the IMU rate) and flight.json (a summary). The mission is the leaf's path, then its way home's
+bends (params.homing, routed round the no-fly zones; not captured, as the take-off and transit are not). Once
+the last item is reached the vehicle is told `--on-complete` (rtl by default, or land, or hold: through the
+bridge's BridgeConfig.after_mission), so it does not hover at the last waypoint until its battery fails; after
+the way home, RTL's straight leg is the routed one's last. Everything is written to a staging
 directory and moved into DIR at the end, so a failed run leaves nothing.
 Heavy modules are imported inside the command, so `skyfuse --help` is instant.
 """
@@ -214,7 +216,7 @@ def _fly(
                 transient=False,
             ) as progress:
                 task = progress.add_task(
-                    "flying", total=len(leaf.params.path) + 1, points=0, chunks=0
+                    "flying", total=len(leaf.params.path) + len(leaf.params.homing) + 1, points=0, chunks=0
                 )
 
                 def show(p) -> None:
@@ -262,6 +264,7 @@ def _fly(
                 "time_base": "vehicle seconds (MAVLink time_boot_ms / 1000; simulated on skyfuse sitl)",
                 "items_reached": len(report.reached),
                 "items_total": len(report.mission),
+                "homing_items": len(report.mission.homing_seqs),  # the way home's bends, flown after the survey
                 "chunks": len(poses),
                 "points": int(sum(len(c) for c in poses)),
                 "vehicle": {"sysid": info.system_id, "autopilot": info.autopilot},

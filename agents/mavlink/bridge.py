@@ -3,13 +3,15 @@
 `MavlinkBridge.fly_waypoints` reads like the procedure a ground station follows:
 
     wait_heartbeat                    autopilot dialect from HEARTBEAT.autopilot (PX4, ArduPilot, generic)
-    plan_mission + upload_mission     take-off item first, speed item if asked, one NAV_WAYPOINT per waypoint
+    plan_mission + upload_mission     take-off item first, speed item if asked, one NAV_WAYPOINT per waypoint,
+                                      then one per bend of the way home (routed round the no-fly zones)
     PX4 / generic:                    arm → NAV_TAKEOFF (param7 AMSL) → climb → DO_SET_MODE AUTO.MISSION → MISSION_START
     ArduPilot Copter:                 DO_SET_MODE GUIDED → arm → NAV_TAKEOFF (param7 above home) → climb → AUTO → MISSION_START
     ArduPilot Plane:                  arm → DO_SET_MODE AUTO → MISSION_START (the mission's take-off item launches it)
     follow MISSION_ITEM_REACHED       until the last item, the timeout (→ abort), the caller's cancel event or
                                       interrupt (→ abort)
-    after the last item               BridgeConfig.after_mission: RTL, land, or hold (nothing commanded)
+    after the last item               BridgeConfig.after_mission: RTL, land, or hold (nothing commanded); with
+                                      the way home flown, RTL starts with home in sight
 
 Completion does not hang on one message. MISSION_ITEM_REACHED travels once, over
 UDP, and can be lost; the flight then completes from other evidence, and the items
@@ -172,13 +174,14 @@ class ReachedItem:
     inferred: False when the vehicle's MISSION_ITEM_REACHED for it arrived; True when the bridge concluded it
     without that message (it was lost): from MISSION_CURRENT.mission_state == COMPLETE, from MISSION_CURRENT or
     a later MISSION_ITEM_REACHED moving past it, or (last waypoint, autopilots without mission_state) from the
-    vehicle's position. time_s is then when the bridge concluded it.
+    vehicle's position. time_s is then when the next item became current, if MISSION_CURRENT said so, else
+    when the bridge concluded it.
     """
 
     seq: int
-    kind: str  # "takeoff", "speed", "waypoint", "home"
+    kind: str  # "takeoff", "speed", "waypoint", "homing", "home"
     waypoint_index: int | None
-    time_s: float | None  # vehicle clock (time_boot_ms / 1000 of the latest timestamped message)
+    time_s: float | None  # vehicle clock (time_boot_ms / 1000 of the latest timestamped message when it came)
     received_s: float  # local time.monotonic()
     inferred: bool = False
 
@@ -237,6 +240,10 @@ class _VehicleState:
     heartbeat: object | None = None
     mission_current: int | None = None
     mission_current_changes: int = 0
+    # Vehicle times, taken on the reader thread in the order the messages came (the worker that follows the
+    # mission may read them later): each item's MISSION_ITEM_REACHED, and when MISSION_CURRENT first named it.
+    reached_at: dict = field(default_factory=dict)
+    current_from: dict = field(default_factory=dict)
 
 
 class MavlinkBridge:
@@ -299,9 +306,13 @@ class MavlinkBridge:
                     self._request_home(msg.get_srcSystem(), msg.get_srcComponent())
                 self._state.heartbeat = msg
             return
+        if kind == "MISSION_ITEM_REACHED":
+            self._state.reached_at[msg.seq] = self._tracker.vehicle_time_s
+            return
         if kind == "MISSION_CURRENT":
             if msg.seq != self._state.mission_current:
                 self._state.mission_current_changes += 1
+                self._state.current_from.setdefault(msg.seq, self._tracker.vehicle_time_s)
             self._state.mission_current = msg.seq
             return
         out = self._tracker.feed(msg)
@@ -505,7 +516,8 @@ class MavlinkBridge:
 
     # -- missions ----------------------------------------------------------
 
-    def plan(self, waypoints: list[Waypoint], *, speed_mps: float | None = None, takeoff_alt_m: float | None = None) -> MissionPlan:
+    def plan(self, waypoints: list[Waypoint], *, speed_mps: float | None = None, takeoff_alt_m: float | None = None,
+             homing: list[Waypoint] = ()) -> MissionPlan:
         v = self._require_vehicle()
         home = self.home
         return plan_mission(
@@ -517,13 +529,15 @@ class MavlinkBridge:
             fixed_wing=v.fixed_wing,
             home=(home.lat_deg, home.lon_deg, home.alt_amsl_m) if home is not None else None,
             acceptance_radius_m=self.config.acceptance_radius_m,
+            homing=homing,
         )
 
     def upload_mission(
-        self, waypoints: list[Waypoint], speed_mps: float | None = None, *, takeoff_alt_m: float | None = None
+        self, waypoints: list[Waypoint], speed_mps: float | None = None, *, takeoff_alt_m: float | None = None,
+        homing: list[Waypoint] = (),
     ) -> MissionPlan:
-        """Plan and upload the mission for `waypoints`; returns the plan that the vehicle ACKed."""
-        plan = self.plan(waypoints, speed_mps=speed_mps, takeoff_alt_m=takeoff_alt_m)
+        """Plan and upload the mission for `waypoints` (then `homing`); returns the plan that the vehicle ACKed."""
+        plan = self.plan(waypoints, speed_mps=speed_mps, takeoff_alt_m=takeoff_alt_m, homing=homing)
         upload_mission(self.link, self.target, plan, timeout_s=self.config.mission_timeout_s, retries=self.config.mission_retries)
         return plan
 
@@ -531,8 +545,9 @@ class MavlinkBridge:
         return download_mission(self.link, self.target, timeout_s=self.config.mission_timeout_s, retries=self.config.mission_retries)
 
     def fly_leaf(self, leaf, **kwargs) -> FlightReport:
-        """Fly a `scan-map-single` (params.path) or `fly-waypoints` (params.waypoints) leaf; see fly_waypoints
-        (keyword arguments, e.g. on_progress, timeout_s and cancel, are passed on to it)."""
+        """Fly a `scan-map-single` (params.path, then its way home params.homing) or `fly-waypoints`
+        (params.waypoints) leaf; see fly_waypoints (keyword arguments, e.g. on_progress, timeout_s and cancel,
+        are passed on to it)."""
         kind = getattr(leaf, "kind", None)
         label = getattr(leaf, "label", repr(leaf))
         if kind == "scan-map-single":
@@ -546,6 +561,8 @@ class MavlinkBridge:
         kwargs.setdefault("speed_mps", leaf.params.speed_mps)
         if kind == "scan-map-single" and leaf.params.altitude_m is not None:
             kwargs.setdefault("takeoff_alt_m", leaf.params.altitude_m)
+        if kind == "scan-map-single":
+            kwargs.setdefault("homing", list(leaf.params.homing))
         return self.fly_waypoints(waypoints, **kwargs)
 
     def _check_cancel(self) -> None:
@@ -590,11 +607,13 @@ class MavlinkBridge:
         *,
         speed_mps: float | None = None,
         takeoff_alt_m: float | None = None,
+        homing: list[Waypoint] = (),
         on_progress: Callable[[ReachedItem, FlightReport], None] | None = None,
         timeout_s: float = 900.0,
         cancel: threading.Event | None = None,
     ) -> FlightReport:
-        """Upload, arm, take off, start, and follow the mission to its last item.
+        """Upload, arm, take off, start, and follow the mission to its last item (the way home's last bend,
+        when `homing` is given: the survey's `waypoints` come first).
 
         on_progress runs on the calling thread for each newly reached item (inferred ones too, in seq order).
         Set-up failures (upload refused, arm denied, no take-off) raise; once the vehicle is armed, a timeout
@@ -605,7 +624,9 @@ class MavlinkBridge:
         """
         self._require_vehicle()
         self.wait_position()
-        report = FlightReport(self.upload_mission(waypoints, speed_mps, takeoff_alt_m=takeoff_alt_m))
+        report = FlightReport(self.upload_mission(waypoints, speed_mps, takeoff_alt_m=takeoff_alt_m, homing=homing))
+        self._state.reached_at.clear()  # an earlier mission's
+        self._state.current_from.clear()
         lost_before = self.link.counters.links_lost
         alt = next(it.z for it in report.mission.items if it.kind == "takeoff")
         flown = [it.seq for it in report.mission.items if it.kind != "home"]  # ArduPilot never flies its home item
@@ -622,8 +643,9 @@ class MavlinkBridge:
                     continue
                 seen.add(seq)
                 item = report.mission.items[seq]
-                done = ReachedItem(seq, item.kind, item.waypoint_index, self._tracker.vehicle_time_s, time.monotonic(),
-                                   inferred=inferred or seq != upto)
+                concluded = inferred or seq != upto
+                done = ReachedItem(seq, item.kind, item.waypoint_index, self._reached_time(seq), time.monotonic(),
+                                   inferred=concluded)
                 report.reached.append(done)
                 if on_progress is not None:
                     on_progress(done, report)
@@ -675,6 +697,14 @@ class MavlinkBridge:
         report.after_mission = self._after_mission()
         return report
 
+    def _reached_time(self, seq: int) -> float | None:
+        """When item `seq` was reached, on the vehicle clock: its MISSION_ITEM_REACHED's arrival, else when the
+        next item became current, else (neither came yet, e.g. both lost) now."""
+        for known in (self._state.reached_at.get(seq), self._state.current_from.get(seq + 1)):
+            if known is not None:
+                return known
+        return self._tracker.vehicle_time_s
+
     def _after_mission(self) -> CommandResult | None:
         """Command config.after_mission once the last item is done: RTL, land, or nothing ("hold": the vehicle
         holds on its own, as PX4 and ArduPilot do at a mission's end). A refusal is returned, not raised: the
@@ -707,7 +737,7 @@ class MavlinkBridge:
         """Vehicle time since which the vehicle has been near the last waypoint with it current (None: it is not)."""
         item = report.mission.items[flown[-1]]
         pose, home, current = self._latest, self.home, self._state.mission_current
-        if item.kind != "waypoint" or pose is None or home is None:
+        if item.kind not in ("waypoint", "homing") or pose is None or home is None:
             return None
         if current != item.seq and not (current is None and all(seq in seen for seq in flown[:-1])):
             return None

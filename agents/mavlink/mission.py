@@ -3,7 +3,10 @@
 The mission (MAVLink mission protocol, https://mavlink.io/en/services/mission.html):
 
 - PX4 / generic: seq 0 is NAV_TAKEOFF to the take-off altitude, then
-  DO_CHANGE_SPEED if a speed is given, then one NAV_WAYPOINT per waypoint.
+  DO_CHANGE_SPEED if a speed is given, then one NAV_WAYPOINT per waypoint, then
+  one per bend of the way home (a leaf's `homing`, routed round the no-fly zones),
+  so the vehicle flies them under the mission and an RTL after it starts where
+  home is in sight.
 - ArduPilot: seq 0 is the home position (ArduPilot overwrites it with home and
   never flies it), then the same items from seq 1.
 
@@ -34,7 +37,7 @@ if TYPE_CHECKING:
 
 mavlink = mavutil.mavlink
 
-ItemKind = Literal["home", "takeoff", "speed", "waypoint"]
+ItemKind = Literal["home", "takeoff", "speed", "waypoint", "homing"]
 
 
 class MissionError(ValueError):
@@ -86,7 +89,12 @@ class MissionPlan:
 
     @property
     def waypoint_seqs(self) -> list[int]:
+        """The survey's waypoints (the way home's bends are not among them)."""
         return [it.seq for it in self.items if it.kind == "waypoint"]
+
+    @property
+    def homing_seqs(self) -> list[int]:
+        return [it.seq for it in self.items if it.kind == "homing"]
 
 
 def _e7(deg: float) -> int:
@@ -103,14 +111,16 @@ def plan_mission(
     fixed_wing: bool = False,
     home: tuple[float, float, float] | None = None,
     acceptance_radius_m: float = 2.0,
+    homing: list[Waypoint] = (),
 ) -> MissionPlan:
-    """The mission for `waypoints` (lon, lat, alt above take-off).
+    """The mission for `waypoints` (lon, lat, alt above take-off), then the way home's bends `homing`.
 
     home_item: put home at seq 0 (default: for the "ardupilot" dialect), as ArduPilot expects.
     home: (lat, lon, alt AMSL) of the take-off point; the take-off item is placed
     there (else at the first waypoint's horizontal position). takeoff_alt_m defaults
     to the first waypoint's altitude. speed_mps adds a DO_CHANGE_SPEED (ground speed
-    for rotorcraft, airspeed for fixed-wing) after the take-off.
+    for rotorcraft, airspeed for fixed-wing) after the take-off. homing: the way home's bends, flown
+    after the survey as items of kind "homing" (no waypoint_index: they are not the survey's).
     """
     if not waypoints:
         raise MissionError("a mission needs at least one waypoint")
@@ -137,10 +147,13 @@ def plan_mission(
         speed_type = mavlink.SPEED_TYPE_AIRSPEED if fixed_wing else mavlink.SPEED_TYPE_GROUNDSPEED
         items.append(MissionItem(len(items), mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_FRAME_MISSION, 0, 0, 0.0,
                                  param1=float(speed_type), param2=float(speed_mps), param3=-1.0, kind="speed"))
-    for i, wp in enumerate(waypoints):
-        # NAV_WAYPOINT: param1 hold s, param2 acceptance radius m, param3 pass radius, param4 yaw (NaN: autopilot's choice).
-        items.append(MissionItem(len(items), mavlink.MAV_CMD_NAV_WAYPOINT, rel, _e7(wp.lat), _e7(wp.lon), float(wp.alt),
-                                 param2=acceptance_radius_m, param4=math.nan, kind="waypoint", waypoint_index=i))
+    legs = [("waypoint", waypoints), ("homing", homing)]
+    for kind, points in legs:
+        for i, wp in enumerate(points):
+            # NAV_WAYPOINT: param1 hold s, param2 acceptance radius m, param3 pass radius, param4 yaw (NaN: autopilot's choice).
+            items.append(MissionItem(len(items), mavlink.MAV_CMD_NAV_WAYPOINT, rel, _e7(wp.lat), _e7(wp.lon),
+                                     float(wp.alt), param2=acceptance_radius_m, param4=math.nan, kind=kind,
+                                     waypoint_index=i if kind == "waypoint" else None))
     items[0] = replace(items[0], current=1)
     return MissionPlan(tuple(items), dialect)
 
