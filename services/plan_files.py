@@ -48,7 +48,10 @@ def _goal_areas(goal: Node):
 
 
 def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
-    """RFC 7946 FeatureCollection in WGS84: region, no-fly zones, each agent's part and path, starts.
+    """RFC 7946 FeatureCollection in WGS84: region, no-fly zones, each agent's part, path and way home, starts.
+
+    The way home ("homing") runs from the path's last waypoint through the leaf's `homing` bends to the
+    agent's start, where RTL lands it: the whole leg flown after the survey.
 
     Polygons wind as §3.1.6 asks: exteriors counter-clockwise, holes clockwise.
     Positions are 2D: a third coordinate would be read as metres above the
@@ -81,9 +84,20 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
                 node=str(leaf.id), length_m=round(p.path_length_m or 0.0, 1), speed_mps=p.speed_mps,
                 swath_m=p.swath_m, cost_s=round(row.cost_s, 1) if row else None, keep_out_m=p.keep_out_m,
                 altitude_above_takeoff_m=p.altitude_m)  # the survey altitude every waypoint is flown at
+        if p.path and (home := _home(fleet, leaf.agent)) is not None:
+            way = shapely.LineString([(w.lon, w.lat) for w in [p.path[-1], *p.homing]] + [home])
+            add(way, role="homing", agent=leaf.agent, node=str(leaf.id), bends=len(p.homing),
+                length_m=round(geometry_lonlat2utm(way, result.crs).length, 1), keep_out_m=p.keep_out_m,
+                altitude_above_takeoff_m=p.altitude_m)
     for agent in fleet.agents:
         add(shapely.Point(agent.start.lon, agent.start.lat), role="start", agent=agent.id, platform=agent.platform)
     return {"type": "FeatureCollection", "features": features}
+
+
+def _home(fleet: Fleet, agent_id: str) -> tuple[float, float] | None:
+    """Where the agent took off and comes home to (lon, lat): its start."""
+    agent = next((a for a in fleet.agents if a.id == agent_id), None)
+    return None if agent is None else (agent.start.lon, agent.start.lat)
 
 
 def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
@@ -126,6 +140,10 @@ def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
             path = geometry_lonlat2utm(shapely.LineString(list(zip(lon, lat))), crs)
             xy = np.asarray(path.coords) - (x0, y0)
             ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.8, label=f"{leaf.agent} ({leaf.params.sensor}, {leaf.params.altitude_m:g} m)")
+            if (home := _home(fleet, leaf.agent)) is not None:  # the way home, dashed
+                way = [(w.lon, w.lat) for w in [leaf.params.path[-1], *leaf.params.homing]] + [home]
+                xy = np.asarray(geometry_lonlat2utm(shapely.LineString(way), crs).coords) - (x0, y0)
+                ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.8, ls=":")
     for zone in no_fly:
         ax.add_patch(patch(geometry_lonlat2utm(zone, crs), facecolor="red", alpha=0.35, edgecolor="red", hatch="//", label="no-fly"))
     margin = max((row.keep_out_m for row in result.agents), default=0.0)
