@@ -79,20 +79,36 @@ def flown_with_rtl(items, home_lonlat) -> list[tuple[float, float]]:
     return [home_lonlat, *moves, home_lonlat]
 
 
+def straight_home_cuts_the_margin(leaf, agent, crs, zones) -> bool:
+    end, home = leaf.params.path[-1], (agent.start.lon, agent.start.lat)
+    return closest_approach([(end.lon, end.lat), home], crs, zones) < leaf.params.keep_out_m
+
+
 @pytest.fixture(scope="module")
 def zone_on_the_way_home():
-    """The Motala example with a 50 m square no-fly zone 60 % of the way from rmax0's start to its leaf's end."""
+    """The Motala example with a 50 m square no-fly zone on each agent's straight way home.
+
+    Each zone sits a fraction of the way from the agent's start to where its leaf ends; a zone moves the
+    parts, and so the ends, so the first fraction after which both straight lines home still cut the margin
+    is the scenario.
+    """
     goal, fleet = read_tst(EXAMPLE / "goal.json"), read_model(EXAMPLE / "fleet.yaml", Fleet)
     first = plan_mission(goal, fleet)
     assert first.ok, first.reason
-    crs, rmax = first.crs, fleet.get("rmax0")
-    end = leaves(first.plan)["rmax0"].params.path[-1]
-    home = utm_xy(rmax.start.lon, rmax.start.lat, crs)
-    centre = home + 0.6 * (utm_xy(end.lon, end.lat, crs) - home)
-    goal = with_zone(goal, shapely.box(*(centre - 25.0), *(centre + 25.0)), crs)
-    result = plan_mission(goal, fleet)
-    assert result.ok, result.reason
-    return goal, fleet, result
+    crs = first.crs
+    for fraction in (0.6, 0.5, 0.7, 0.4, 0.8):
+        with_zones = goal
+        for agent_id, leaf in leaves(first.plan).items():
+            start, end = fleet.get(agent_id).start, leaf.params.path[-1]
+            home = utm_xy(start.lon, start.lat, crs)
+            centre = home + fraction * (utm_xy(end.lon, end.lat, crs) - home)
+            with_zones = with_zone(with_zones, shapely.box(*(centre - 25.0), *(centre + 25.0)), crs)
+        result = plan_mission(with_zones, fleet)
+        zones = zones_of(with_zones, crs)
+        if result.ok and all(straight_home_cuts_the_margin(leaf, fleet.get(a), crs, zones)
+                             for a, leaf in leaves(result.plan).items()):
+            return with_zones, fleet, result
+    pytest.fail("no zone placement left both straight lines home across the margin")
 
 
 def test_every_leaf_carries_its_way_home_round_a_zone_and_its_mission_keeps_the_margin_to_home(zone_on_the_way_home):
@@ -229,9 +245,9 @@ def test_the_example_leafs_mission_read_back_from_the_vehicle_keeps_the_margin_o
     zones = zones_of(goal, result.crs)
     home = (start.lon, start.lat)
     assert closest_approach(flown_with_rtl(items, home), result.crs, zones) >= leaf.params.keep_out_m - TOL
-    # the same mission without its last items, the way home: RTL's straight leg would cross the zone
+    # the same mission without its last items, the way home: RTL's straight leg would cut the margin
     survey = items[: len(items) - len(leaf.params.homing)]
-    assert closest_approach(flown_with_rtl(survey, home), result.crs, zones) == 0.0
+    assert closest_approach(flown_with_rtl(survey, home), result.crs, zones) < leaf.params.keep_out_m
 
 
 # A small site beside the SITL's default home, in metres east and north of it: one lane at 30 m, and a zone
