@@ -16,6 +16,7 @@ from mapping.terrain.ground import (
     disc_opening,
     ground_errors,
     inpaint,
+    nearest_fill,
     smrf_ground,
 )
 
@@ -126,6 +127,39 @@ def test_smrf_rejects_low_outliers_without_losing_the_ground_around_them():
     ground = smrf_ground(np.vstack([xyz, pits]))
     assert not ground[-3:].any()
     assert ground[:-3].mean() > 0.995
+
+
+def _barn_seen_in_lanes(rng: np.random.Generator):
+    """A low-flying radar's view of a gable barn: 1 m lanes every 8 m, no ground seen within 3 m of the walls.
+
+    Returns xyz and a roof mask.
+    """
+    n = 100 * 100 * 8
+    x, y = rng.uniform(0, 100, n), rng.uniform(0, 100, n)
+    lane = (y % 8.0) < 1.0
+    x, y = x[lane], y[lane]
+    roof = (x > 30) & (x < 54) & (y > 20) & (y < 33)
+    beside = (x > 27) & (x < 57) & (y > 17) & (y < 36) & ~roof  # the walls' shadow: nothing returns
+    x, y, roof = x[~beside], y[~beside], roof[~beside]
+    ridge = 5.0 + 3.0 * (1 - np.abs(y - 26.5) / 6.5)  # eaves at 5 m, the ridge at 8 m
+    z = np.where(roof, ridge, 0.0) + rng.normal(0, 0.1, len(x))
+    return np.column_stack([x, y, z]), roof
+
+
+def test_smrf_rejects_a_roof_seen_only_in_lanes_with_its_surroundings_unseen():
+    # Spring-inpainted empty cells ramp from the roof strips down to the ground lanes; the openings then
+    # shave the ramp a little per radius and about a third of the roof stayed ground.
+    xyz, roof = _barn_seen_in_lanes(np.random.default_rng(0))
+    ground = smrf_ground(xyz, SMRFConfig(threshold_m=0.8))
+    assert ground[roof].mean() < 0.02
+    assert ground[~roof].mean() > 0.99
+
+
+def test_nearest_fill_gives_each_empty_cell_its_nearest_cells_value():
+    grid = np.array([[1.0, np.nan, np.nan, np.nan, 5.0]])
+    filled = nearest_fill(grid)
+    assert filled[0, 1] == 1.0 and filled[0, 3] == 5.0 and filled[0, 2] in (1.0, 5.0)
+    assert np.isnan(nearest_fill(np.full((2, 2), np.nan))).all()
 
 
 def test_smrf_refuses_a_non_n_by_3_array_and_returns_an_empty_mask_for_no_points():

@@ -49,6 +49,11 @@ class SMRFConfig(BaseModel):
     low_outlier_window_m: float = Field(1.0, gt=0)
     # How the provisional DEM and its slope are read at each point; the paper found cubic splines best.
     interpolation: Literal["nearest", "linear", "cubic"] = "cubic"
+    # How empty cells of the minimum surface are filled before the openings. The paper inpaints them
+    # (springs), which draws a gentle ramp from a roof seen in strips (a radar's lanes) across the unseen
+    # ground beside it: the openings then cut it a little per radius, never past the threshold, and the
+    # roof stays ground. "nearest" gives each empty cell its nearest cell's z, which keeps a wall a step.
+    empty_cells: Literal["nearest", "spring"] = "nearest"
 
 
 @dataclass(frozen=True)
@@ -164,11 +169,13 @@ def smrf_ground(
 
     The paper's steps, on a grid of `cell_m` cells:
 
-    1. the minimum surface: the lowest z in each cell; empty cells inpainted
-       with the spring metaphor (D'Errico's inpaint_nans method 4, which the
-       paper uses): each cell is tied to its eight neighbours by zero-length
-       springs and the empty ones settle where the energy is lowest, a sparse
-       linear system solved exactly.
+    1. the minimum surface: the lowest z in each cell; empty cells take their
+       nearest cell's z (`empty_cells="nearest"`, the default), or are inpainted
+       with the spring metaphor as in the paper (`"spring"`, D'Errico's
+       inpaint_nans method 4): each cell is tied to its eight neighbours by
+       zero-length springs and the empty ones settle where the energy is
+       lowest, a sparse linear system solved exactly. See SMRFConfig.empty_cells
+       for why nearest is the default.
     2. low outliers, as the paper flags them: the same progressive filter on
        the inverted surface, slope 500 %, one-cell window. Unlike PDAL, the flagged
        cells are removed and re-inpainted before step 3, so that a pit does not
@@ -178,7 +185,7 @@ def smrf_ground(
        the previous opened surface; a cell is an object when the last surface
        minus the opened one exceeds slope × radius × cell_m.
     4. the provisional DEM: the minimum surface with object, low and empty
-       cells removed, inpainted again.
+       cells removed, inpainted with springs (a smooth surface to classify against).
     5. classification: the DEM and its slope (gradient magnitude) are
        interpolated at every point (cubic spline by default, as the paper
        recommends; `scipy.ndimage.map_coordinates`) and a point is ground when
@@ -200,7 +207,8 @@ def smrf_ground(
     progress(f"SMRF minimum surface ({grid.rows} × {grid.cols} cells)")
     zmin = grid.minimum_surface(xyz)
     empty = np.isnan(zmin)
-    surface = inpaint(zmin, reach)
+    fill = nearest_fill if config.empty_cells == "nearest" else lambda grid: inpaint(grid, reach)
+    surface = fill(zmin)
 
     low = np.zeros_like(empty)
     if config.low_outliers:
@@ -208,7 +216,7 @@ def smrf_ground(
         low = progressive_filter(-surface, config.cell_m, config.low_outlier_slope, config.low_outlier_window_m)
         low &= ~empty
         if low.any():
-            surface = inpaint(np.where(low, np.nan, zmin), reach)
+            surface = fill(np.where(low, np.nan, zmin))
 
     progress("SMRF progressive opening")
     objects = progressive_filter(surface, config.cell_m, config.slope, config.window_m)
@@ -222,6 +230,15 @@ def smrf_ground(
     progress("SMRF classification")
     band = config.threshold_m if threshold_m is None else np.asarray(threshold_m, dtype=np.float64)
     return _classify(xyz, grid, dem, config, band)
+
+
+def nearest_fill(grid: np.ndarray) -> np.ndarray:
+    """NaN cells take the value of their nearest non-NaN cell (Euclidean); a grid with none is returned as is."""
+    unknown = np.isnan(grid)
+    if not unknown.any() or unknown.all():
+        return grid.copy()
+    nearest = ndimage.distance_transform_edt(unknown, return_distances=False, return_indices=True)
+    return grid[tuple(nearest)]
 
 
 def progressive_filter(surface: np.ndarray, cell_m: float, slope: float, window_m: float) -> np.ndarray:
