@@ -149,3 +149,51 @@ def test_dbscan_ground_far_from_the_sensed_level_is_a_clear_error():
     config = TerrainConfig(ground="dbscan", dbscan=DBSCANGroundConfig(sensed_ground_z_m=ORIGIN[2] + 40))
     with pytest.raises(CloudError, match="sensed ground level"):
         build_terrain(cloud, config)
+
+
+# --- object cells: what an object claims of the cells that saw no ground ---------------------------
+
+
+def _flat_dem(observed: np.ndarray, resolution_m: float = 1.0):
+    """A DEM at z = 0 on a grid of `observed`'s shape (row 0 north); count 0 where no ground was seen."""
+    from mapping.terrain.dem import DEM, Grid
+
+    ny, nx = observed.shape
+    grid = Grid(0.0, ny * resolution_m, resolution_m, nx, ny)
+    count = observed.astype(np.int64) * 5
+    return DEM(np.zeros(observed.shape), np.full(observed.shape, 0.01), count, ~observed, grid)
+
+
+def _points_in(dem, cells, z: float) -> np.ndarray:
+    """One point at height z at the centre of each (row, col) in `cells`."""
+    x, y = dem.grid.centres()
+    return np.array([[x[c], y[r], z] for r, c in cells])
+
+
+def test_a_crown_claims_the_unseen_cells_under_it_but_not_the_ground_seen_beyond():
+    from mapping.terrain.pipeline import object_cells
+
+    observed = np.ones((9, 20), dtype=bool)
+    observed[2:7, 5:10] = False  # under the crown and in its shadow: no ground seen
+    dem = _flat_dem(observed)
+    crown = _points_in(dem, [(4, 4)], 6.0)  # the matcher got one edge of the crown only
+    objects = object_cells(dem, crown, 0.3, claim_m=4.0)
+    assert objects[2:7, 5:9].all()  # 4 m on through the unseen cells
+    assert not objects[observed & (np.arange(20) != 4)[None, :]].any()  # no seen-free ground is taken
+    # the adjacent unseen cells only, as before, with no claim
+    assert object_cells(dem, crown, 0.3, claim_m=0.0)[2:7, 5:10].sum() == 3
+
+
+def test_a_dark_roof_between_its_seen_walls_is_the_building_and_a_gap_past_the_span_is_not():
+    from mapping.terrain.pipeline import object_cells
+
+    observed = np.ones((8, 40), dtype=bool)
+    observed[2:6, 3:19] = False  # a roof 16 m across that returned nothing
+    observed[2:6, 22:38] = False  # the same gap with a wall on one side only
+    dem = _flat_dem(observed)
+    walls = _points_in(dem, [(r, c) for r in range(2, 6) for c in (2, 19, 21)], 3.0)
+    objects = object_cells(dem, walls, 0.3, claim_m=1.0, span_m=20.0)
+    assert objects[2:6, 2:20].all()
+    assert not objects[2:6, 24:38].any()  # one wall's 1 m claim (and 1 cell more) only
+    assert not object_cells(dem, walls, 0.3, claim_m=1.0, span_m=10.0)[2:6, 6:16].any()  # wider than the span
+    assert not object_cells(dem, walls, 0.3, claim_m=1.0)[2:6, 6:16].any()  # no span: the old rule

@@ -78,6 +78,13 @@ class TerrainConfig(BaseModel):
     # ... and at least this many in its 3 × 3 neighbourhood: a camera's lone mismatch floating metres above
     # open ground is no obstacle, while a tree crown's sparse points have neighbours.
     object_support_points: int = Field(1, ge=1)
+    # Cells that saw no ground (no ground point fused) beside an object are taken as the object's, up to
+    # this far from a cell with a return of its own, through such cells only: under a crown or an eave,
+    # in the shadow a tall object casts, nothing says the ground is free, and the DEM there is interpolated.
+    object_claim_m: float = Field(4.0, ge=0)
+    # ... and a run of such cells along a row or a column with object cells at both ends, up to this long,
+    # is the object too: a dark roof that returned nothing between the walls that did.
+    object_span_m: float = Field(20.0, ge=0)
 
 
 LIDAR_SIGMA_M = 0.03
@@ -313,7 +320,8 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
     progress("scoring traversability")
     with stopwatch.stage("traversability"):
         objects = object_cells(
-            dem, other_xyz, config.object_height_m, config.object_min_points, config.object_support_points
+            dem, other_xyz, config.object_height_m, config.object_min_points, config.object_support_points,
+            config.object_claim_m, config.object_span_m,
         )
         score = traversability(
             dem.elevation, config.resolution_m, config.traversability, variance=dem.variance, object_mask=objects
@@ -374,9 +382,16 @@ def density_eps(xyz_m: np.ndarray, min_points: int, sample: int = 20_000) -> flo
 
 
 def object_cells(
-    dem: DEM, other_xyz_m: np.ndarray, height_m: float, min_points: int = 1, support_points: int = 1
+    dem: DEM,
+    other_xyz_m: np.ndarray,
+    height_m: float,
+    min_points: int = 1,
+    support_points: int = 1,
+    claim_m: float = 0.0,
+    span_m: float = 0.0,
 ) -> np.ndarray:
-    """Cells where a non-ground point stands more than `height_m` above the surface, gaps closed."""
+    """Cells where a non-ground point stands more than `height_m` above the surface, with the cells beside
+    them that saw no ground: within `claim_m` of them, and spans up to `span_m` between them (TerrainConfig)."""
     objects = np.zeros(dem.elevation.shape, dtype=bool)
     if len(other_xyz_m) == 0:
         return objects
@@ -388,7 +403,33 @@ def object_cells(
     objects = hits >= min_points
     if support_points > 1:
         objects &= ndimage.convolve(hits, np.ones((3, 3), hits.dtype), mode="constant") >= support_points
-    # A sparse object leaves cells with no return of its own; where such a cell beside it saw no ground
-    # either (its elevation is interpolated: under a crown, an eave), the object claims it.
+    if not objects.any():
+        return objects
     unobserved = dem.count == 0
-    return objects | (ndimage.binary_dilation(objects, np.ones((3, 3), bool)) & unobserved)
+    # A sparse object leaves cells with no return of its own; where the cells beside it saw no ground
+    # either (its elevation is interpolated: under a crown, an eave), the object claims them: always the
+    # adjacent ones, and on through unobserved cells up to claim_m.
+    steps = max(1, int(round(claim_m / dem.grid.resolution)))
+    objects = ndimage.binary_dilation(objects, np.ones((3, 3), bool), iterations=steps, mask=unobserved | objects)
+    span = int(round(span_m / dem.grid.resolution))
+    if span > 0:
+        objects |= unobserved_spans(objects, unobserved, span) | unobserved_spans(objects.T, unobserved.T, span).T
+    return objects
+
+
+def unobserved_spans(objects: np.ndarray, unobserved: np.ndarray, max_cells: int) -> np.ndarray:
+    """Runs of unobserved non-object cells along each row, at most `max_cells` long, with an object cell at
+    both ends."""
+    gap = unobserved & ~objects
+    rows, cols = gap.shape
+    edges = np.diff(np.pad(gap, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+    row, start = np.nonzero(edges == 1)  # a run covers columns start … end − 1; nonzero keeps them paired
+    _, end = np.nonzero(edges == -1)
+    closed = (start > 0) & (end < cols) & (end - start <= max_cells)
+    row, start, end = row[closed], start[closed], end[closed]
+    bounded = objects[row, start - 1] & objects[row, end]
+    row, start, end = row[bounded], start[bounded], end[bounded]
+    marks = np.zeros((rows, cols + 1), dtype=np.int32)
+    np.add.at(marks, (row, start), 1)
+    np.add.at(marks, (row, end), -1)
+    return np.cumsum(marks, axis=1)[:, :cols] > 0
