@@ -32,7 +32,8 @@ from mapping.terrain.dem import MAX_GRID_CELLS, GridSizeError, finest_resolution
 
 
 class SMRFConfig(BaseModel):
-    """SMRF parameters; the defaults are the published ones (Pingel et al. 2013, PDAL filters.smrf).
+    """SMRF parameters; the defaults are the published ones (Pingel et al. 2013, PDAL filters.smrf), but for
+    how empty cells are filled (`empty_cells`, see there).
 
     Lengths are metres and slopes rise over run.
     """
