@@ -30,6 +30,7 @@ and a 3 × 3 raycast per cell for what stands there):
 
     python benchmarks/sensor_terrain.py              # 3 runs per method, full leaves, the 30 M case
     python benchmarks/sensor_terrain.py --quick      # the first 30 s of each leaf, 1 run, 300 k points
+    python benchmarks/sensor_terrain.py --runs 1 --sensor radar --no-scale --keep DIR   # one leaf, kept
 """
 
 from __future__ import annotations
@@ -300,6 +301,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="the first 30 s of each leaf, one run, 300 k points")
     parser.add_argument("--scale-points", type=int, default=None, help="points of the scale case (30 M; quick 300 k)")
     parser.add_argument("--keep", type=Path, default=None, help="keep the clouds and layers in this folder")
+    parser.add_argument("--sensor", action="append", choices=sorted(GOALS), default=None,
+                        help="fly only this sensor's leaf (repeatable; default: all three)")
+    parser.add_argument("--no-scale", action="store_true", help="skip the 30 M-point scale case")
     parser.add_argument("--baseline", nargs=2, metavar=("CLOUD", "NPZ"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.baseline:
@@ -313,6 +317,8 @@ def main() -> None:
     rows = []
     for leaf, start in planned_leaves():
         sensor = leaf.params.sensor
+        if args.sensor and sensor not in args.sensor:
+            continue
         out = work / sensor
         out.mkdir(parents=True, exist_ok=True)
         print(f"flying {leaf.agent} ({sensor})…", file=sys.stderr, flush=True)
@@ -327,11 +333,13 @@ def main() -> None:
             figures = score(layers, world_truth(world, leaf, layers))
             rows.append((sensor, method, points, figures, spent, peak))
 
-    print(f"scale case: {scale_points:,} points…", file=sys.stderr, flush=True)
-    scale_dir = work / "scale"
-    scale_dir.mkdir(parents=True, exist_ok=True)
-    big = scale_cloud(scale_points, scale_dir)
-    _, scale_seconds, scale_peak = skyfuse_terrain(big, scale_dir / "skyfuse", runs)
+    scale_seconds = scale_peak = float("nan")
+    if not args.no_scale:
+        print(f"scale case: {scale_points:,} points…", file=sys.stderr, flush=True)
+        scale_dir = work / "scale"
+        scale_dir.mkdir(parents=True, exist_ok=True)
+        big = scale_cloud(scale_points, scale_dir)
+        _, scale_seconds, scale_peak = skyfuse_terrain(big, scale_dir / "skyfuse", runs)
 
     print(f"median of {runs} run(s) per timing; {RESOLUTION_M:g} m cells; "
           f"{'first 30 s of each leaf' if args.quick else 'whole leaves'}\n")
@@ -343,7 +351,8 @@ def main() -> None:
         cells = (sensor, method, f"{points:,}", f"{f['rmse']:.3f}", f"{f['open']:.1%}", f"{f['blocked']:.1%}",
                  f"{f['unknown']:.1%}", f"{spent:.1f}", f"{peak:.2f}")
         print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
-    print(f"scale   skyfuse            {scale_points:,} points: {scale_seconds:.1f} s, {scale_peak:.2f} GB peak")
+    if not args.no_scale:
+        print(f"scale   skyfuse            {scale_points:,} points: {scale_seconds:.1f} s, {scale_peak:.2f} GB peak")
     print()
     for sensor in GOALS:
         ours = next((r for r in rows if r[0] == sensor and r[1] == "skyfuse"), None)
@@ -358,8 +367,9 @@ def main() -> None:
             verdicts.append(f"{sensor} RMSE {ours['rmse']:.3f} ≤ {goal} {'met' if ours['rmse'] <= goal else 'NOT met'}"
                             f"; open ≥ 90 % {'met' if ours['open'] >= 0.9 else 'NOT met'}"
                             f"; blocked ≥ 95 % {'met' if ours['blocked'] >= 0.95 else 'NOT met'}")
-    verdicts.append(f"scale {scale_points:,} points < 40 s {'met' if scale_seconds < 40 else 'NOT met'}, "
-                    f"< 3 GB {'met' if scale_peak < 3 else 'NOT met'}")
+    if not args.no_scale:
+        verdicts.append(f"scale {scale_points:,} points < 40 s {'met' if scale_seconds < 40 else 'NOT met'}, "
+                        f"< 3 GB {'met' if scale_peak < 3 else 'NOT met'}")
     print("Goals: " + "\n       ".join(verdicts))
     if args.keep:
         (work / "table.json").write_text(json.dumps([(*r[:3], r[3], r[4], r[5]) for r in rows], indent=2))
