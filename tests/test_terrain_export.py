@@ -161,3 +161,14 @@ def test_mesh_refuses_a_format_that_would_lose_precision_and_an_empty_surface(tm
     with pytest.raises(ValueError, match="no surface"):
         write_mesh(tmp_path / "mesh.ply", empty)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_cell_an_object_claimed_without_ground_is_blocked_not_unknown_in_the_traversability_band(tmp_path):
+    dem = _dem(nan_cell=(2, 3))
+    score = np.full(dem.grid.shape, 0.9)
+    score[2, 3] = 0.0  # no elevation, but a crown or a roof stands there (pipeline.object_cells)
+    layers = {"elevation": dem.elevation, "filled": dem.filled, "traversability": score}
+    path = write_geotiff(tmp_path / "dem.tif", dem, layers, UTM_33N, _utm_frame())
+    with rasterio.open(path) as tif:
+        elevation, filled, traversability = tif.read()
+    assert np.isnan(elevation[2, 3]) and np.isnan(filled[2, 3]) and traversability[2, 3] == 0.0

@@ -8,7 +8,9 @@ has pixels of resolution_m / 0.3048 ft and elevations in feet.
 - **GeoTIFF.** Float32 bands, one per layer, each named in its band
   description. Row 0 is the north edge, as in the DEM, so the affine
   transform is a plain north-up one. Nodata is NaN, and every band is NaN
-  where the DEM has no elevation, so one mask serves all bands. Elevation
+  where the DEM has no elevation, but for traversability 0 where an object
+  claimed such a cell (nothing seen of the ground, something seen standing
+  on it: blocked, not unknown). Elevation
   is in the CRS's vertical unit and variance in that unit squared. Other
   layers (count, filled as 0/1, traversability) have no unit and are
   written as given. A layer may be NaN where the elevation is not:
@@ -46,10 +48,13 @@ from mapping.terrain.dem import DEM
 # Layers that are lengths or squared lengths, and so change with the CRS's vertical unit.
 ELEVATION_LAYERS = frozenset({"elevation"})
 VARIANCE_LAYERS = frozenset({"variance"})
+# Layers in which a cell without elevation may still be known blocked (0): an object stands where no ground
+# was seen (pipeline.object_cells claims it). Elsewhere, no elevation is unknown in every band.
+BLOCKED_WITHOUT_ELEVATION = frozenset({"traversability"})
 # What a band's values mean, for layers whose NaN is a state of its own, not a missing value.
 BAND_MEANINGS = {
-    "traversability": "0 blocked .. 1 free; NaN (nodata) unknown: no data within the DEM's fill distance, "
-    "or too few cells for a plane",
+    "traversability": "0 blocked .. 1 free (0 also where an object stands on unseen ground); NaN (nodata) "
+    "unknown: no data within the DEM's fill distance, or too few cells for a plane",
     "filled": "1 interpolated from the TIN, 0 observed; NaN (nodata) unknown",
 }
 
@@ -80,7 +85,8 @@ def write_geotiff(
         array = np.asarray(layer, dtype=np.float64)
         if array.shape != dem.grid.shape:
             raise ValueError(f"layer {name!r} has shape {array.shape}, the DEM's grid {dem.grid.shape}")
-        bands.append(np.where(outside, np.nan, _to_crs_units(name, array, frame)).astype(np.float32))
+        unknown = outside & ~(array == 0.0) if name in BLOCKED_WITHOUT_ELEVATION else outside
+        bands.append(np.where(unknown, np.nan, _to_crs_units(name, array, frame)).astype(np.float32))
 
     grid, units = dem.grid, frame.units
     pixel = grid.resolution / units.horizontal_m
