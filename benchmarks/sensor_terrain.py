@@ -26,7 +26,10 @@ and a 3 × 3 raycast per cell for what stands there):
 - obstacles blocked: cells mostly covered (5 of 9 rays) by something ≥ 0.3 m above
   the ground, with traversability < 0.5 or unknown (a lamppost's pole covers no cell);
 - time and peak memory; and `skyfuse terrain` on a 30 M-point LiDAR cloud
-  (the rmax0 flight at its finest setting, tiled) for the scale goal.
+  (the rmax0 flight at its finest setting, tiled) for the scale goal, beside
+  the LAZ codec alone on the same file (laspy + lazrs read it and write it
+  back, 2 M points a chunk): the floor under any command that reads a LAZ
+  and writes its ground as one.
 
     python benchmarks/sensor_terrain.py              # 3 runs per method, full leaves, the 30 M case
     python benchmarks/sensor_terrain.py --quick      # the first 30 s of each leaf, 1 run, 300 k points
@@ -188,6 +191,15 @@ def baseline_main(cloud_path: str, target: str) -> None:
     np.savez(target, elevation=dem.elevation + origin[2], traversability=score, x=x + origin[0], y=y + origin[1])
 
 
+def codec_main(cloud_path: str, target: str) -> None:
+    """The floor under any terrain command on a LAZ cloud: laspy + lazrs read it and write it back, chunked."""
+    import laspy
+
+    with laspy.open(cloud_path) as reader, laspy.open(target, mode="w", header=reader.header) as writer:
+        for points in reader.chunk_iterator(2_000_000):
+            writer.write_points(points)
+
+
 # --- scoring against the world ----------------------------------------------------------------------
 
 
@@ -305,9 +317,13 @@ def main() -> None:
                         help="fly only this sensor's leaf (repeatable; default: all three)")
     parser.add_argument("--no-scale", action="store_true", help="skip the 30 M-point scale case")
     parser.add_argument("--baseline", nargs=2, metavar=("CLOUD", "NPZ"), help=argparse.SUPPRESS)
+    parser.add_argument("--codec", nargs=2, metavar=("CLOUD", "LAZ"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.baseline:
         baseline_main(*args.baseline)
+        return
+    if args.codec:
+        codec_main(*args.codec)
         return
     runs = 1 if args.quick else args.runs
     seconds = 30.0 if args.quick else None
@@ -340,6 +356,10 @@ def main() -> None:
         scale_dir.mkdir(parents=True, exist_ok=True)
         big = scale_cloud(scale_points, scale_dir)
         _, scale_seconds, scale_peak = skyfuse_terrain(big, scale_dir / "skyfuse", runs)
+        print("  the LAZ codec alone…", file=sys.stderr, flush=True)
+        codec_command = [sys.executable, __file__, "--codec", str(big), str(scale_dir / "codec.laz")]
+        codec = [run_measured(codec_command) for _ in range(runs)]
+        codec_seconds, codec_peak = statistics.median(c[0] for c in codec), max(c[1] for c in codec)
 
     print(f"median of {runs} run(s) per timing; {RESOLUTION_M:g} m cells; "
           f"{'first 30 s of each leaf' if args.quick else 'whole leaves'}\n")
@@ -353,6 +373,8 @@ def main() -> None:
         print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
     if not args.no_scale:
         print(f"scale   skyfuse            {scale_points:,} points: {scale_seconds:.1f} s, {scale_peak:.2f} GB peak")
+        print(f"scale   LAZ codec alone    {scale_points:,} points: {codec_seconds:.1f} s, {codec_peak:.2f} GB peak "
+              f"(laspy + lazrs: read the cloud, write it back; skyfuse / codec = {scale_seconds / codec_seconds:.2f}×)")
     print()
     for sensor in GOALS:
         ours = next((r for r in rows if r[0] == sensor and r[1] == "skyfuse"), None)
