@@ -248,3 +248,27 @@ def test_dbscan_ground_says_which_level_it_wanted_and_which_centroid_was_nearest
     xyz = np.vstack([_plane(0, 0, 10, 0.0), _plane(20, 0, 10, 5.0)])
     with pytest.raises(ValueError, match=r"sensed ground level 2\.000 m.*centroid at z = 0\.000 m"):
         dbscan_ground(xyz, sensed_ground_z_m=2.0)
+
+
+@pytest.mark.parametrize("interpolation", ["nearest", "linear", "cubic"])
+def test_smrf_classification_reads_the_provisional_dem_as_map_coordinates_does_bit_for_bit(monkeypatch, interpolation):
+    # The spline coefficients are computed once and the chunks read on threads: the same values as
+    # scipy's map_coordinates(mode="nearest") on every chunk, to the last bit, edges and beyond included.
+    from scipy import ndimage
+
+    from mapping.terrain import ground as smrf
+
+    rng = np.random.default_rng(3)
+    dem = rng.normal(0.0, 1.0, (37, 52)).cumsum(axis=0)
+    grid = smrf._Grid(x0=100.0, y0=200.0, cell_m=0.5, rows=37, cols=52)
+    xyz = np.column_stack([rng.uniform(99.0, 127.0, 5000), rng.uniform(199.0, 219.5, 5000), rng.normal(0, 2, 5000)])
+    config = smrf.SMRFConfig(interpolation=interpolation)
+    monkeypatch.setattr(smrf, "_CLASSIFY_CHUNK_POINTS", 700)
+    got = smrf._classify(xyz, grid, dem, config, config.threshold_m)
+    order = {"nearest": 0, "linear": 1, "cubic": 3}[interpolation]
+    where = grid.fractional_index(xyz)
+    slope = np.hypot(*smrf._gradient(dem, grid.cell_m))
+    surface_z = ndimage.map_coordinates(dem, where, order=order, mode="nearest")
+    point_slope = ndimage.map_coordinates(slope, where, order=min(order, 1), mode="nearest")
+    expected = np.abs(xyz[:, 2] - surface_z) <= config.threshold_m + config.scalar * point_slope
+    assert 0.05 < expected.mean() < 0.95 and np.array_equal(got, expected)
