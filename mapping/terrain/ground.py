@@ -19,7 +19,6 @@ Two methods, both on N×3 float64 local metres (`mapping.frame.MetricFrame`):
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
 
@@ -409,38 +408,20 @@ def _classify(xyz: np.ndarray, grid: _Grid, dem: np.ndarray, config: SMRFConfig,
     """SMRF step 5: ground where |z − DEM| ≤ threshold + scalar × slope, both read at the point."""
     slope = np.hypot(*_gradient(dem, grid.cell_m))
     order = {"nearest": 0, "linear": 1, "cubic": 3}[config.interpolation]
-    surface, shift = _spline_coefficients(dem, order)
-    # The points in chunks, a few chunk-sized temporaries instead of five arrays of every point, read on
-    # two threads: map_coordinates lets go of the GIL.
+    # The points in chunks: a few chunk-sized temporaries instead of five arrays of every point (each
+    # chunk's map_coordinates prefilters the small grid again, the same coefficients every time).
     ground = np.empty(len(xyz), dtype=bool)
-
-    def classify(start: int) -> None:
+    for start in range(0, len(xyz), _CLASSIFY_CHUNK_POINTS):
         part = slice(start, start + _CLASSIFY_CHUNK_POINTS)
         where = grid.fractional_index(xyz[part])
+        surface_z = ndimage.map_coordinates(dem, where, order=order, mode="nearest")
         point_slope = ndimage.map_coordinates(slope, where, order=min(order, 1), mode="nearest")
-        where += shift
-        surface_z = ndimage.map_coordinates(surface, where, order=order, mode="nearest", prefilter=False)
         chunk_band = band if np.ndim(band) == 0 else band[part]
         ground[part] = np.abs(xyz[part, 2] - surface_z) <= chunk_band + config.scalar * point_slope
-
-    with ThreadPoolExecutor(max_workers=_CLASSIFY_THREADS) as pool:
-        list(pool.map(classify, range(0, len(xyz), _CLASSIFY_CHUNK_POINTS)))
     return ground
 
 
-def _spline_coefficients(dem: np.ndarray, order: int) -> tuple[np.ndarray, float]:
-    """The grid's spline coefficients once, and the index shift to read them, for every chunk's
-    map_coordinates(prefilter=False): what map_coordinates(mode="nearest") computes on each call
-    (the grid edge-padded by 12 cells, then spline-filtered), so the values are the same, bit for bit."""
-    if order <= 1:
-        return dem, 0.0
-    padded = np.pad(dem, _SPLINE_PAD, mode="edge")
-    return ndimage.spline_filter(padded, order, output=np.float64, mode="nearest"), float(_SPLINE_PAD)
-
-
 _CLASSIFY_CHUNK_POINTS = 2_000_000
-_CLASSIFY_THREADS = 2
-_SPLINE_PAD = 12  # scipy's own padding for mode="nearest" before its spline filter
 
 
 def _gradient(dem: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
