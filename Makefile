@@ -9,6 +9,8 @@ STAMP := $(VENV)/.installed
 .PHONY: test demo bench clean system-deps
 
 test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest
 
 demo: $(STAMP)

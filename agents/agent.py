@@ -86,9 +86,7 @@ class LeafError(AgentError):
 # Leaves
 
 
-def load_leaf(
-    source: str | Path | dict | Any, *, ref: str | None = None
-) -> ScanMapSingleNode:
+def load_leaf(source: str | Path | dict | Any, *, ref: str | None = None) -> ScanMapSingleNode:
     """The `scan-map-single` leaf in `source`: a JSON file, its text, a dict, or a parsed node.
 
     `source` may be the leaf itself or a plan tree holding leaves (what
@@ -99,38 +97,26 @@ def load_leaf(
     """
     data = _leaf_data(source)
     try:
-        node = (
-            data
-            if hasattr(data, "kind") and hasattr(data, "walk")
-            else node_from_dict(data)
-        )
+        node = data if hasattr(data, "kind") and hasattr(data, "walk") else node_from_dict(data)
     except pydantic.ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"] if p != "root") or "the node"
         raise LeafError(f"not a valid TST node: {where}: {first['msg']}") from None
     leaves = [n for _, n in node.walk() if n.kind == "scan-map-single"]
     if ref is not None:
-        chosen = [
-            n for n in leaves if ref in (str(n.id), n.id.hex[:8], n.name, n.agent)
-        ]
+        chosen = [n for n in leaves if ref in (str(n.id), n.id.hex[:8], n.name, n.agent)]
         if not chosen:
-            raise LeafError(
-                f"no scan-map-single leaf matches {ref!r}; the tree holds: {_listing(leaves) or 'none'}"
-            )
+            raise LeafError(f"no scan-map-single leaf matches {ref!r}; the tree holds: {_listing(leaves) or 'none'}")
         leaves = chosen[:1]
     if not leaves:
-        raise LeafError(
-            f"the node is a {node.kind!r}, not a scan-map-single leaf, and holds none"
-        )
+        raise LeafError(f"the node is a {node.kind!r}, not a scan-map-single leaf, and holds none")
     if len(leaves) > 1:
         raise LeafError(
             f"the tree holds {len(leaves)} scan-map-single leaves ({_listing(leaves)}); pick one by id or agent"
         )
     leaf = leaves[0]
     if len(leaf.params.path) < 1:
-        raise LeafError(
-            f"leaf {leaf.label} has an empty path: plan it (delegation accept) before flying it"
-        )
+        raise LeafError(f"leaf {leaf.label} has an empty path: plan it (delegation accept) before flying it")
     return leaf
 
 
@@ -139,16 +125,12 @@ def _listing(leaves) -> str:
 
 
 def _leaf_data(source) -> Any:
-    if isinstance(source, Path) or (
-        isinstance(source, str) and not source.lstrip().startswith("{")
-    ):
+    if isinstance(source, Path) or (isinstance(source, str) and not source.lstrip().startswith("{")):
         path = Path(source)
         try:
             text = path.read_text()
         except OSError as exc:
-            raise LeafError(
-                f"cannot read leaf file {path}: {exc.strerror or exc}"
-            ) from None
+            raise LeafError(f"cannot read leaf file {path}: {exc.strerror or exc}") from None
         return _json(text, str(path))
     if isinstance(source, str):
         return _json(source, "leaf text")
@@ -159,18 +141,14 @@ def _json(text: str, where: str) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise LeafError(
-            f"{where} is not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}"
-        ) from None
+        raise LeafError(f"{where} is not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
 
 
 # ---------------------------------------------------------------------------
 # Poses and georeferencing
 
 
-def samples_to_local_trajectory(
-    samples: Iterable, to_local: Callable[[np.ndarray], np.ndarray]
-) -> Trajectory:
+def samples_to_local_trajectory(samples: Iterable, to_local: Callable[[np.ndarray], np.ndarray]) -> Trajectory:
     """Pose samples (anything with time_s, lon_deg, lat_deg, alt_amsl_m, quaternion_enu_flu) in a local frame.
 
     Positions go through their WGS84 coordinates (`to_local`: lon, lat, alt N×3
@@ -184,9 +162,7 @@ def samples_to_local_trajectory(
     order = np.argsort(times, kind="stable")
     keep = np.append(times[order][1:] != times[order][:-1], True)
     idx = order[keep]
-    lla = np.array(
-        [[samples[i].lon_deg, samples[i].lat_deg, samples[i].alt_amsl_m] for i in idx]
-    )
+    lla = np.array([[samples[i].lon_deg, samples[i].lat_deg, samples[i].alt_amsl_m] for i in idx])
     q = np.array([samples[i].quaternion_enu_flu for i in idx])
     return Trajectory(times[idx], q, to_local(lla))
 
@@ -207,9 +183,7 @@ def georeference(
     holds float64 coordinates in `crs`.
     """
     local = integrate_points(points_body, times, Pose.identity(), trajectory)
-    return PointCloud(
-        local + np.asarray(origin, dtype=np.float64), crs, None, dict(attributes or {})
-    )
+    return PointCloud(local + np.asarray(origin, dtype=np.float64), crs, None, dict(attributes or {}))
 
 
 def make_sensor(kind: str, config: BaseModel | dict | None = None):
@@ -224,17 +198,13 @@ def make_sensor(kind: str, config: BaseModel | dict | None = None):
         from agents.sim.radar import FmcwRadar as Sensor
         from agents.sim.radar import RadarSensorConfig as Config
     else:
-        raise AgentError(
-            f"unknown sensor {kind!r}; choose one of {', '.join(SENSOR_KINDS)}"
-        )
+        raise AgentError(f"unknown sensor {kind!r}; choose one of {', '.join(SENSOR_KINDS)}")
     if isinstance(config, dict):
         try:
             config = Config(**config)
         except pydantic.ValidationError as exc:
             first = exc.errors()[0]
-            raise AgentError(
-                f"bad {kind} config: {'.'.join(map(str, first['loc']))}: {first['msg']}"
-            ) from None
+            raise AgentError(f"bad {kind} config: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
     return Sensor(config)
 
 
@@ -264,9 +234,7 @@ def world_for_leaf(
         max(float(np.max(y)) + margin_m - y0, 160.0),
     )
     corner_lon, corner_lat = utm2lonlat(x0, y0, crs)
-    return World.generate(
-        seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=alt0
-    )
+    return World.generate(seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=alt0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -305,23 +273,15 @@ class AgentConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    sensor: SensorKind = Field(
-        "lidar", description="Which simulated sensor captures: lidar, camera or radar."
-    )
+    sensor: SensorKind = Field("lidar", description="Which simulated sensor captures: lidar, camera or radar.")
     sensor_config: dict[str, Any] | None = Field(
         None,
         description="The sensor's config fields (agents.sim LidarConfig, CameraConfig or RadarSensorConfig).",
     )
-    chunk_s: float = Field(
-        2.0, gt=0, le=60, description="Vehicle seconds of capture per cloud chunk."
-    )
+    chunk_s: float = Field(2.0, gt=0, le=60, description="Vehicle seconds of capture per cloud chunk.")
     seed: int = Field(0, description="Seed of the sensor noise.")
-    flight_timeout_s: float = Field(
-        600.0, gt=0, description="Wall seconds the whole flight may take."
-    )
-    speed_mps: float | None = Field(
-        None, gt=0, description="Mission speed; default the leaf's speed_mps."
-    )
+    flight_timeout_s: float = Field(600.0, gt=0, description="Wall seconds the whole flight may take.")
+    speed_mps: float | None = Field(None, gt=0, description="Mission speed; default the leaf's speed_mps.")
     capture_during_transit: bool = Field(
         False,
         description="Also capture before the first waypoint is reached (take-off and transit).",
@@ -394,13 +354,9 @@ class Agent:
         """
         leaf = load_leaf(leaf)
         if leaf.agent is not None and leaf.agent != self.id:
-            raise LeafError(
-                f"leaf {leaf.label} is allocated to {leaf.agent!r}, not to this agent ({self.id!r})"
-            )
+            raise LeafError(f"leaf {leaf.label} is allocated to {leaf.agent!r}, not to this agent ({self.id!r})")
         if self.world is None:
-            raise AgentError(
-                "the agent has no world to capture in: give Agent(world=...) (agents.sim.World)"
-            )
+            raise AgentError("the agent has no world to capture in: give Agent(world=...) (agents.sim.World)")
         sensor = make_sensor(self.config.sensor, self.config.sensor_config)
         return LeafFlight(self, leaf, bridge, sensor, on_progress)
 
@@ -635,9 +591,7 @@ class LeafFlight:
     joined before the iteration ends, so nothing is left running.
     """
 
-    def __init__(
-        self, agent: Agent, leaf: ScanMapSingleNode, bridge, sensor, on_progress
-    ):
+    def __init__(self, agent: Agent, leaf: ScanMapSingleNode, bridge, sensor, on_progress):
         self.agent, self.leaf, self.bridge, self.sensor = agent, leaf, bridge, sensor
         self.on_progress = on_progress
         self.report = None
@@ -689,9 +643,7 @@ class LeafFlight:
         bridge, world, c = self.bridge, self.agent.world, self.agent.config
         truth = bridge.truth_poses()
         if truth is None:
-            raise AgentError(
-                "the vehicle sends no simulator truth (SIM_STATE): the simulated sensors need it"
-            )
+            raise AgentError("the vehicle sends no simulator truth (SIM_STATE): the simulated sensors need it")
         estimate = bridge.poses()
         to_local = world.lonlatalt_to_local
         try:
@@ -718,9 +670,7 @@ class LeafFlight:
     def _run(self, truth, estimate, to_local) -> Iterator[CloudChunk]:
         bridge, c = self.bridge, self.agent.config
         rng = np.random.default_rng(c.seed)
-        self._worker = threading.Thread(
-            target=self._fly, name=f"fly-{self.leaf.id.hex[:8]}", daemon=True
-        )
+        self._worker = threading.Thread(target=self._fly, name=f"fly-{self.leaf.id.hex[:8]}", daemon=True)
         # The link's reader thread hands out mission progress and poses in the order they came, the worker's
         # events may lag both: this inbox tells when the survey has ended before the worker's event says at what
         # time, so no chunk runs on into the way home meanwhile.
@@ -734,9 +684,7 @@ class LeafFlight:
         finished = False
         try:
             while True:
-                finished = (
-                    self._done.is_set()
-                )  # read first: everything before it is in the streams
+                finished = self._done.is_set()  # read first: everything before it is in the streams
                 if self.ins is not None:
                     self.ins.update()
                 times = (_latest_time(truth), self._latest_pose_time(estimate))  # before the progress, as it came
@@ -745,14 +693,8 @@ class LeafFlight:
                 while not self._events.empty():
                     item, total, survey_end = self._events.get()
                     reached += 1
-                    if (
-                        capture_from is None
-                        and item.kind == "waypoint"
-                        and item.time_s is not None
-                    ):
-                        capture_from = (
-                            item.time_s
-                        )  # the survey starts at the first waypoint
+                    if capture_from is None and item.kind == "waypoint" and item.time_s is not None:
+                        capture_from = item.time_s  # the survey starts at the first waypoint
                     if item.seq == survey_end:
                         capture_to = item.time_s
                     self._progress(reached, total, estimate, _flight_state(capture_from, capture_to))
@@ -761,14 +703,10 @@ class LeafFlight:
                     latest = None  # hold until the worker's event gives the survey's end time
                 if capture_from is not None and latest is not None:
                     if t0 is None:
-                        t0 = max(
-                            capture_from, _first_time(truth), self._first_pose_time(estimate)
-                        )
+                        t0 = max(capture_from, _first_time(truth), self._first_pose_time(estimate))
                     end = latest if capture_to is None else min(latest, capture_to)
                     while t0 is not None and t0 + c.chunk_s <= end:
-                        chunk = self._chunk(
-                            t0, t0 + c.chunk_s, truth, estimate, to_local, rng
-                        )
+                        chunk = self._chunk(t0, t0 + c.chunk_s, truth, estimate, to_local, rng)
                         t0 += c.chunk_s
                         if chunk is not None:
                             yield chunk
@@ -786,9 +724,7 @@ class LeafFlight:
                 chunk = self._chunk(t0, end, truth, estimate, to_local, rng)
                 if chunk is not None:
                     yield chunk
-            state = (
-                "aborted" if self.report is not None and self.report.aborted else "done"
-            )
+            state = "aborted" if self.report is not None and self.report.aborted else "done"
             self._progress(reached, total, estimate, state)
         finally:
             progress.close()
@@ -879,6 +815,7 @@ def _flight_state(capture_from, capture_to) -> str:
 # Wall seconds to wait for fly_waypoints to honour its cancel event (it polls it every ~0.1 s; a set-up step in
 # flight, e.g. a mission upload with its retries, finishes its own timeout first).
 _CANCEL_JOIN_S = 15.0
+
 
 def _set_raw_streams(bridge, interval: float) -> None:
     """MAV_CMD_SET_MESSAGE_INTERVAL for both raw streams: 0 their default rate, −1 off. Best effort: refusals are logged."""

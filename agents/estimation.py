@@ -135,12 +135,8 @@ class InsGnssConfig(BaseModel):
     accel_noise_density: Positive = Field(
         1e-2, description="Accelerometer white noise (velocity random walk), m/s²/√Hz."
     )
-    gyro_bias_random_walk: Positive = Field(
-        1e-5, description="Gyro bias random walk, rad/s²/√Hz."
-    )
-    accel_bias_random_walk: Positive = Field(
-        1e-4, description="Accelerometer bias random walk, m/s³/√Hz."
-    )
+    gyro_bias_random_walk: Positive = Field(1e-5, description="Gyro bias random walk, rad/s²/√Hz.")
+    accel_bias_random_walk: Positive = Field(1e-4, description="Accelerometer bias random walk, m/s³/√Hz.")
     gnss_position_sigma_m: Positive = Field(
         1.0,
         description="σ of a GNSS position fix per axis, m, used when a fix carries no σ of its own.",
@@ -153,25 +149,13 @@ class InsGnssConfig(BaseModel):
         (0.0, 0.0, 0.0),
         description="GNSS antenna position in the IMU's body frame (FRD), m.",
     )
-    gravity_mps2: Positive = Field(
-        9.80665, description="Gravity, m/s², along +down in the NED frame."
-    )
-    initial_position_sigma_m: Positive = Field(
-        2.0, description="Initial position σ per axis, m."
-    )
-    initial_velocity_sigma_mps: Positive = Field(
-        0.5, description="Initial velocity σ per axis, m/s."
-    )
-    initial_tilt_sigma_rad: Positive = Field(
-        0.02, description="Initial roll/pitch σ, rad."
-    )
+    gravity_mps2: Positive = Field(9.80665, description="Gravity, m/s², along +down in the NED frame.")
+    initial_position_sigma_m: Positive = Field(2.0, description="Initial position σ per axis, m.")
+    initial_velocity_sigma_mps: Positive = Field(0.5, description="Initial velocity σ per axis, m/s.")
+    initial_tilt_sigma_rad: Positive = Field(0.02, description="Initial roll/pitch σ, rad.")
     initial_yaw_sigma_rad: Positive = Field(0.1, description="Initial heading σ, rad.")
-    initial_gyro_bias_sigma: Positive = Field(
-        2e-3, description="Initial gyro bias σ per axis, rad/s."
-    )
-    initial_accel_bias_sigma: Positive = Field(
-        0.05, description="Initial accelerometer bias σ per axis, m/s²."
-    )
+    initial_gyro_bias_sigma: Positive = Field(2e-3, description="Initial gyro bias σ per axis, rad/s.")
+    initial_accel_bias_sigma: Positive = Field(0.05, description="Initial accelerometer bias σ per axis, m/s².")
     innovation_gate: Positive | None = Field(
         21.1,
         description="Reject a fix whose position innovation, normalised by its covariance (χ², 3 dof), exceeds "
@@ -221,10 +205,8 @@ class InsGnssConfig(BaseModel):
         """
         imu_hz = float(error_model.imu_rate_hz)
         values = {
-            "gyro_noise_density": max(error_model.gyro_noise_rad_s, 1e-6)
-            / math.sqrt(imu_hz),
-            "accel_noise_density": max(error_model.accel_noise_mps2, 1e-5)
-            / math.sqrt(imu_hz),
+            "gyro_noise_density": max(error_model.gyro_noise_rad_s, 1e-6) / math.sqrt(imu_hz),
+            "accel_noise_density": max(error_model.accel_noise_mps2, 1e-5) / math.sqrt(imu_hz),
             "gnss_position_sigma_m": max(float(np.max(error_model.gnss_sigma_m)), 0.01),
         }
         values.update(overrides)
@@ -257,9 +239,7 @@ def _increasing(times: np.ndarray, name: str) -> None:
     steps = np.diff(times)
     if np.any(steps <= 0):
         i = int(np.argmax(steps <= 0)) + 1
-        raise EstimationError(
-            f"{name} must be strictly increasing: [{i}] = {times[i]!r} after {times[i - 1]!r}"
-        )
+        raise EstimationError(f"{name} must be strictly increasing: [{i}] = {times[i]!r} after {times[i - 1]!r}")
 
 
 @dataclass(frozen=True)
@@ -277,9 +257,7 @@ class ImuSamples:
         g = _array(self.gyro_frd, (3,), "gyro_frd")
         a = _array(self.accel_frd, (3,), "accel_frd")
         if not len(t) == len(g) == len(a):
-            raise EstimationError(
-                f"IMU: {len(t)} times, {len(g)} gyro and {len(a)} accel samples; give one of each"
-            )
+            raise EstimationError(f"IMU: {len(t)} times, {len(g)} gyro and {len(a)} accel samples; give one of each")
         if self.mag_frd is not None:
             m = np.asarray(self.mag_frd, dtype=np.float64)
             if m.shape != (len(t), 3):
@@ -314,15 +292,9 @@ class GnssFixes:
             value = getattr(self, name)
             if value is not None:
                 s = np.asarray(value, dtype=np.float64)
-                s = (
-                    _array(s, (3,), f"GNSS {name}")
-                    if s.ndim == 2
-                    else _array(s, (), f"GNSS {name}")
-                )
+                s = _array(s, (3,), f"GNSS {name}") if s.ndim == 2 else _array(s, (), f"GNSS {name}")
                 if len(s) != len(t) or np.any(s <= 0):
-                    raise EstimationError(
-                        f"GNSS {name} must hold one positive σ per fix ({len(t)})"
-                    )
+                    raise EstimationError(f"GNSS {name} must hold one positive σ per fix ({len(t)})")
                 object.__setattr__(self, name, s)
         if self.velocity_ned is not None:
             v = _array(self.velocity_ned, (3,), "GNSS velocity_ned")
@@ -363,15 +335,11 @@ class InitialState:
         for name in ("position_ned", "velocity_ned", "gyro_bias", "accel_bias"):
             v = np.asarray(getattr(self, name), dtype=np.float64)
             if v.shape != (3,) or not np.all(np.isfinite(v)):
-                raise EstimationError(
-                    f"initial {name} must be 3 finite numbers, got {getattr(self, name)!r}"
-                )
+                raise EstimationError(f"initial {name} must be 3 finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
         q = np.asarray(self.q_ned_frd, dtype=np.float64)
         if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
-            raise EstimationError(
-                f"initial q_ned_frd must be a quaternion (w, x, y, z), got {self.q_ned_frd!r}"
-            )
+            raise EstimationError(f"initial q_ned_frd must be a quaternion (w, x, y, z), got {self.q_ned_frd!r}")
         object.__setattr__(self, "q_ned_frd", quat_normalize(q))
 
 
@@ -395,9 +363,7 @@ def align_static(
     window = imu.times <= t0 + duration_s
     fixes = gnss.times <= t0 + duration_s
     if not np.any(fixes):
-        raise EstimationError(
-            f"no GNSS fix within the first {duration_s} s of IMU data to align on"
-        )
+        raise EstimationError(f"no GNSS fix within the first {duration_s} s of IMU data to align on")
     f = imu.accel_frd[window].mean(axis=0)
     norm = float(np.linalg.norm(f))
     if abs(norm - gravity_mps2) > 0.05 * gravity_mps2:
@@ -422,9 +388,7 @@ def align_static(
 class InsGnssFilter:
     """The error-state EKF, one sample at a time: `predict_imu` at the IMU rate, `update_gnss` at each fix."""
 
-    def __init__(
-        self, config: InsGnssConfig | None = None, initial: InitialState | None = None
-    ):
+    def __init__(self, config: InsGnssConfig | None = None, initial: InitialState | None = None):
         self.config = config or InsGnssConfig()
         self._lever = np.array(self.config.gnss_lever_arm_m, dtype=np.float64)
         self._g = np.array([0.0, 0.0, self.config.gravity_mps2])
@@ -448,9 +412,7 @@ class InsGnssFilter:
         self._q = initial.q_ned_frd.copy()
         self._bg = initial.gyro_bias.copy()
         self._ba = initial.accel_bias.copy()
-        self._held: tuple[float, np.ndarray, np.ndarray] | None = (
-            None  # the last IMU sample (t, gyro, accel)
-        )
+        self._held: tuple[float, np.ndarray, np.ndarray] | None = None  # the last IMU sample (t, gyro, accel)
         # The attitude's initial σ is given as tilt and heading in n; the error state lives in b.
         r = quat_to_matrix(self._q)
         att_n = np.diag(
@@ -470,9 +432,7 @@ class InsGnssFilter:
 
     def _require(self) -> None:
         if self._time is None:
-            raise EstimationError(
-                "the filter has no state yet: initialize it first (InitialState or align_static)"
-            )
+            raise EstimationError("the filter has no state yet: initialize it first (InitialState or align_static)")
 
     @property
     def time_s(self) -> float:
@@ -520,9 +480,7 @@ class InsGnssFilter:
 
     # --- predict -----------------------------------------------------------
 
-    def predict_imu(
-        self, time_s: float, gyro_frd: np.ndarray, accel_frd: np.ndarray
-    ) -> None:
+    def predict_imu(self, time_s: float, gyro_frd: np.ndarray, accel_frd: np.ndarray) -> None:
         """Mechanise up to this IMU sample, then hold it for the next interval.
 
         Over [t_state, t] the rate and specific force are taken at the
@@ -582,9 +540,7 @@ class InsGnssFilter:
     def _propagate(self, t: float, gyro: np.ndarray, accel: np.ndarray, force_at_end: bool = False) -> None:
         dt = t - self._time
         if dt < 0:
-            raise EstimationError(
-                f"measurement at t = {t!r} s is older than the filter's state (t = {self._time!r} s)"
-            )
+            raise EstimationError(f"measurement at t = {t!r} s is older than the filter's state (t = {self._time!r} s)")
         if dt > self.config.max_imu_gap_s:
             raise EstimationError(
                 f"an IMU gap of {dt:.3f} s (to t = {t!r} s) exceeds max_imu_gap_s = {self.config.max_imu_gap_s} s"
@@ -654,20 +610,12 @@ class InsGnssFilter:
         y = np.asarray(position_ned, dtype=np.float64) - (self._p + r @ self._lever)
         noise = sigma**2
         if velocity_ned is not None:
-            sv = (
-                c.gnss_velocity_sigma_mps
-                if velocity_sigma_mps is None
-                else velocity_sigma_mps
-            )
+            sv = c.gnss_velocity_sigma_mps if velocity_sigma_mps is None else velocity_sigma_mps
             hv = np.zeros((3, STATE_SIZE))
             hv[:, _V] = _I3
             h = np.vstack([h, hv])
-            y = np.concatenate(
-                [y, np.asarray(velocity_ned, dtype=np.float64) - self._v]
-            )
-            noise = np.concatenate(
-                [noise, np.broadcast_to(np.asarray(sv, float), (3,)) ** 2]
-            )
+            y = np.concatenate([y, np.asarray(velocity_ned, dtype=np.float64) - self._v])
+            noise = np.concatenate([noise, np.broadcast_to(np.asarray(sv, float), (3,)) ** 2])
         ok = self._correct(h, y, np.diag(noise))
         if ok:
             self.accepted += 1
@@ -737,9 +685,7 @@ class InsGnssFilter:
         k = ph @ s_inv
         dx = k @ y
         ikh = np.eye(STATE_SIZE) - k @ h
-        cov = (
-            ikh @ self._cov @ ikh.T + k @ noise @ k.T
-        )  # Joseph form: stays symmetric positive definite
+        cov = ikh @ self._cov @ ikh.T + k @ noise @ k.T  # Joseph form: stays symmetric positive definite
         self._inject(dx)
         # Reset: the new error is measured about the corrected attitude, G = I − [δθ/2]×.
         g = np.eye(STATE_SIZE)
@@ -798,9 +744,7 @@ def run_ins_gnss(
     start = int(np.searchsorted(imu.times, initial.time_s, side="left"))
     n = len(imu.times) - start
     if n < 1:
-        raise EstimationError(
-            f"no IMU sample at or after the initial time {initial.time_s!r} s"
-        )
+        raise EstimationError(f"no IMU sample at or after the initial time {initial.time_s!r} s")
     out = {
         name: np.empty((n, k))
         for name, k in (
@@ -818,9 +762,7 @@ def run_ins_gnss(
     for j, k in enumerate(range(start, len(imu.times))):
         t = imu.times[k]
         while fix < len(gnss) and gnss.times[fix] <= t:
-            if (
-                filt._held is not None or gnss.times[fix] <= filt.time_s
-            ):  # else nothing to propagate with
+            if filt._held is not None or gnss.times[fix] <= filt.time_s:  # else nothing to propagate with
                 filt.update_gnss(
                     gnss.times[fix],
                     gnss.position_ned[fix],
@@ -976,12 +918,14 @@ class InsGnssStream:
             if t <= filt.time_s:
                 self.dropped_imu += 1  # a repeat, or older than the state
                 continue
-            fix = self._fixes(filt, ready_gnss, fix, lambda tf: tf < t)  # fixes between samples
+            fix = self._fixes(filt, ready_gnss, fix, lambda tf, t=t: tf < t)  # fixes between samples
             self._bridge(filt, t)
             filt.predict_imu(t, gyro, accel)
             if mag is not None:
                 filt.update_mag(t, mag)
-            fix = self._fixes(filt, ready_gnss, fix, lambda tf: tf <= t)  # a fix at the sample's own time: after it
+            fix = self._fixes(
+                filt, ready_gnss, fix, lambda tf, t=t: tf <= t
+            )  # a fix at the sample's own time: after it
             self._times.append(t)
             self._p.append(filt._p.copy())
             self._q.append(filt._q.copy())

@@ -53,26 +53,38 @@ class PlatformModel(BaseModel):
 
     name: str = Field("rmax", description="Preset name (rmax, techpod, quad) or any label.")
     kind: Literal["rotary", "fixed_wing", "multicopter"] = Field("rotary", description="Airframe class.")
-    cruise_speed_mps: float = Field(8.0, gt=0, description="Horizontal speed flown between waypoints unless told otherwise.")
+    cruise_speed_mps: float = Field(
+        8.0, gt=0, description="Horizontal speed flown between waypoints unless told otherwise."
+    )
     max_speed_mps: float = Field(10.0, gt=0, description="Upper bound on any commanded horizontal speed.")
     min_speed_mps: float = Field(0.0, ge=0, description="Minimum airspeed in flight (stall margin); 0 for rotorcraft.")
-    max_accel_mps2: float = Field(2.5, gt=0, description="Bound on horizontal acceleration (speed changes and braking).")
+    max_accel_mps2: float = Field(
+        2.5, gt=0, description="Bound on horizontal acceleration (speed changes and braking)."
+    )
     climb_rate_mps: float = Field(3.0, gt=0, description="Maximum climb rate.")
     sink_rate_mps: float = Field(2.0, gt=0, description="Maximum descent rate.")
     max_yaw_rate_rad_s: float = Field(math.radians(45.0), gt=0, description="Rotorcraft yaw-rate limit.")
-    min_turn_radius_m: float = Field(0.0, ge=0, description="Fixed-wing minimum turn radius (at any speed); 0 for rotorcraft.")
+    min_turn_radius_m: float = Field(
+        0.0, ge=0, description="Fixed-wing minimum turn radius (at any speed); 0 for rotorcraft."
+    )
     max_tilt_rad: float = Field(math.radians(25.0), gt=0, lt=math.pi / 2, description="Rotorcraft thrust-tilt limit.")
-    loiter_radius_m: float = Field(0.0, ge=0, description="Fixed-wing loiter radius (>= min_turn_radius_m); 0 for rotorcraft.")
+    loiter_radius_m: float = Field(
+        0.0, ge=0, description="Fixed-wing loiter radius (>= min_turn_radius_m); 0 for rotorcraft."
+    )
     speed_tau_s: float = Field(1.0, gt=0, description="Time constant of the first-order speed response.")
     vertical_tau_s: float = Field(1.0, gt=0, description="Time constant of the first-order climb-rate response.")
     turn_tau_s: float = Field(0.5, gt=0, description="Time constant of the turn-rate (roll) response, fixed-wing.")
     mass_kg: float = Field(94.0, gt=0, description="Take-off mass; sets the climb power m·g·ḣ.")
-    battery_wh: float = Field(4000.0, gt=0, description="Usable energy at full charge (fuel as its energy equivalent for the RMAX).")
+    battery_wh: float = Field(
+        4000.0, gt=0, description="Usable energy at full charge (fuel as its energy equivalent for the RMAX)."
+    )
     battery_cells: int = Field(12, ge=1, description="Series cells, for the reported voltage (3.5–4.2 V per cell).")
     hover_power_w: float = Field(4000.0, ge=0, description="Rotorcraft power at hover; 0 for the fixed-wing.")
     cruise_power_w: float = Field(4200.0, gt=0, description="Power in level flight at cruise speed.")
     idle_power_w: float = Field(20.0, ge=0, description="Avionics power when armed on the ground.")
-    reserve_fraction: float = Field(0.2, ge=0, lt=1, description="Battery fraction kept in reserve: endurance stops there.")
+    reserve_fraction: float = Field(
+        0.2, ge=0, lt=1, description="Battery fraction kept in reserve: endurance stops there."
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> PlatformModel:
@@ -177,7 +189,12 @@ def quat_from_euler_ned(roll: float, pitch: float, yaw: float) -> np.ndarray:
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
     return np.array(
-        [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
     )
 
 
@@ -230,7 +247,12 @@ class VehicleState:
 
 
 def step(
-    model: PlatformModel, state: VehicleState, target_ned: np.ndarray | None, dt: float, *, speed_mps: float | None = None
+    model: PlatformModel,
+    state: VehicleState,
+    target_ned: np.ndarray | None,
+    dt: float,
+    *,
+    speed_mps: float | None = None,
 ) -> VehicleState:
     """Advance the true state by `dt` seconds toward `target_ned` (local NED, m), or hold/loiter when it is None.
 
@@ -271,7 +293,9 @@ def _fall(model: PlatformModel, state: VehicleState, dt: float) -> VehicleState:
     landed = p[2] >= 0.0
     p[2] = min(p[2], 0.0)
     v = np.zeros(3) if landed else np.array([0.0, 0.0, model.sink_rate_mps])
-    return _level_attitude(replace(state, time_s=state.time_s + dt, position_ned_m=p, velocity_ned_mps=v, landed=landed, speed_mps=0.0))
+    return _level_attitude(
+        replace(state, time_s=state.time_s + dt, position_ned_m=p, velocity_ned_mps=v, landed=landed, speed_mps=0.0)
+    )
 
 
 def _vertical(model: PlatformModel, state: VehicleState, down_target: float, dt: float) -> float:
@@ -293,7 +317,9 @@ def _land_clamp(p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, b
 _BRAKING = 0.6  # fraction of max_accel planned for braking, so that the lagged speed still stops on the target
 
 
-def _step_rotor(model: PlatformModel, state: VehicleState, target: np.ndarray | None, dt: float, speed: float) -> VehicleState:
+def _step_rotor(
+    model: PlatformModel, state: VehicleState, target: np.ndarray | None, dt: float, speed: float
+) -> VehicleState:
     p, v = state.position_ned_m, state.velocity_ned_mps
     v_h = v[:2]
     if target is None:
@@ -343,7 +369,9 @@ def _rotor_attitude(model: PlatformModel, accel_ned: np.ndarray, yaw: float) -> 
     return matrix_to_quat(np.column_stack([x_body, y_body, z_body]))
 
 
-def _step_fixed_wing(model: PlatformModel, state: VehicleState, target: np.ndarray | None, dt: float, speed: float) -> VehicleState:
+def _step_fixed_wing(
+    model: PlatformModel, state: VehicleState, target: np.ndarray | None, dt: float, speed: float
+) -> VehicleState:
     p = state.position_ned_m
     heading = state.heading_rad
     loiter_center = state.loiter_center_ned
@@ -351,7 +379,11 @@ def _step_fixed_wing(model: PlatformModel, state: VehicleState, target: np.ndarr
         v_air = max(state.speed_mps, model.min_speed_mps)
     else:
         v_air = state.speed_mps
-    v_air = float(np.clip(_lag(v_air, speed, dt, model.speed_tau_s, model.max_accel_mps2), model.min_speed_mps, model.max_speed_mps))
+    v_air = float(
+        np.clip(
+            _lag(v_air, speed, dt, model.speed_tau_s, model.max_accel_mps2), model.min_speed_mps, model.max_speed_mps
+        )
+    )
     if target is None:
         if loiter_center is None:  # orbit clockwise about a centre abeam to the right: the current track is tangent
             right = np.array([-math.sin(heading), math.cos(heading), 0.0])
@@ -366,14 +398,18 @@ def _step_fixed_wing(model: PlatformModel, state: VehicleState, target: np.ndarr
         down_target = float(target[2])
         feedforward = 0.0
     max_rate = v_air / model.min_turn_radius_m  # never tighter than the minimum radius at the current speed
-    rate_cmd = float(np.clip(feedforward + _wrap(desired - heading) / max(2.0 * model.turn_tau_s, dt), -max_rate, max_rate))
+    rate_cmd = float(
+        np.clip(feedforward + _wrap(desired - heading) / max(2.0 * model.turn_tau_s, dt), -max_rate, max_rate)
+    )
     rate = _lag(state.turn_rate_rad_s, rate_cmd, dt, model.turn_tau_s, math.inf)
     rate = float(np.clip(rate, -max_rate, max_rate))
     heading_new = _wrap(heading + rate * dt)
     vd = _vertical(model, state, down_target, dt)
     mean_heading = heading + 0.5 * rate * dt
     v_new = np.array([v_air * math.cos(heading_new), v_air * math.sin(heading_new), vd])
-    v_mid = np.array([v_air * math.cos(mean_heading), v_air * math.sin(mean_heading), 0.5 * (vd + state.velocity_ned_mps[2])])
+    v_mid = np.array(
+        [v_air * math.cos(mean_heading), v_air * math.sin(mean_heading), 0.5 * (vd + state.velocity_ned_mps[2])]
+    )
     p_new = p + v_mid * dt
     landed = False
     if p_new[2] >= 0.0:
@@ -408,7 +444,9 @@ def _drain(model: PlatformModel, old: VehicleState, new: VehicleState, dt: float
         power = model.idle_power_w
     else:
         climb = -0.5 * float(old.velocity_ned_mps[2] + new.velocity_ned_mps[2])
-        power = model.power_w(new.speed_mps, climb)  # speed_mps: the rotorcraft's ground speed, the fixed-wing's airspeed
+        power = model.power_w(
+            new.speed_mps, climb
+        )  # speed_mps: the rotorcraft's ground speed, the fixed-wing's airspeed
     fraction = max(0.0, old.battery_fraction - power * dt / (model.battery_wh * 3600.0))
     time_s = old.time_s + dt
     return replace(new, time_s=time_s, battery_fraction=fraction)

@@ -50,8 +50,9 @@ def one_run(seed: int) -> dict[str, float]:
     vehicle = ErrorModel.per_vehicle(seed=11)
     no_wander = vehicle.model_copy(update={"gnss_walk_m": 0.0})
     rng_start = np.random.default_rng(seed + 1000)
-    start = InitialState(0.0, p[0] + rng_start.normal(0, 1.0, 3), v[0],
-                         quat_multiply(q[0], quat_from_euler_ned(0.01, -0.01, 0.05)))  # ~1 m, 0.6° tilt, 3° heading
+    start = InitialState(
+        0.0, p[0] + rng_start.normal(0, 1.0, 3), v[0], quat_multiply(q[0], quat_from_euler_ned(0.01, -0.01, 0.05))
+    )  # ~1 m, 0.6° tilt, 3° heading
     rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
 
     def flown(model, magnetometer=False):
@@ -102,12 +103,17 @@ def main() -> None:
     for label, base, ours in rows:
         b, o = statistics.median(r[base] for r in runs), statistics.median(r[ours] for r in runs)
         print(f"{label:<36}{b:>10.3f}{o:>10.3f}{o / b:>8.2f}   " + " ".join(f"{r[ours]:.3f}" for r in runs))
-    for label, key in (("tilt RMS, mrad", "tilt_mrad"), ("heading RMS on straight legs, mrad", "heading_legs_mrad"),
-                       ("  … with the magnetometer, mrad", "heading_legs_mag_mrad")):
+    for label, key in (
+        ("tilt RMS, mrad", "tilt_mrad"),
+        ("heading RMS on straight legs, mrad", "heading_legs_mrad"),
+        ("  … with the magnetometer, mrad", "heading_legs_mag_mrad"),
+    ):
         o = statistics.median(r[key] for r in runs)
         print(f"{label:<36}{'—':>10}{o:>10.2f}{'':>8}   " + " ".join(f"{r[key]:.1f}" for r in runs))
-    print("\nThe receiver's bias and slow wander are shared by fixes and filter (GNSS cannot observe them), which is"
-          "\nwhy the RMSE gains little while the noise drops.")
+    print(
+        "\nThe receiver's bias and slow wander are shared by fixes and filter (GNSS cannot observe them), which is"
+        "\nwhy the RMSE gains little while the noise drops."
+    )
 
 
 if __name__ == "__main__":

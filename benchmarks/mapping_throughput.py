@@ -112,11 +112,13 @@ def per_point_loop(points: np.ndarray, times: np.ndarray, extrinsic: Pose, traje
         w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
         p0, p1 = positions[i], positions[i + 1]
         tx, ty, tz = (c0 + u * (c1 - c0) for c0, c1 in zip(p0, p1))
-        out.append((
-            (1 - 2 * (qy * qy + qz * qz)) * bx + 2 * (qx * qy - w * qz) * by + 2 * (qx * qz + w * qy) * bz + tx,
-            2 * (qx * qy + w * qz) * bx + (1 - 2 * (qx * qx + qz * qz)) * by + 2 * (qy * qz - w * qx) * bz + ty,
-            2 * (qx * qz - w * qy) * bx + 2 * (qy * qz + w * qx) * by + (1 - 2 * (qx * qx + qy * qy)) * bz + tz,
-        ))
+        out.append(
+            (
+                (1 - 2 * (qy * qy + qz * qz)) * bx + 2 * (qx * qy - w * qz) * by + 2 * (qx * qz + w * qy) * bz + tx,
+                2 * (qx * qy + w * qz) * bx + (1 - 2 * (qx * qx + qz * qz)) * by + 2 * (qy * qz - w * qx) * bz + ty,
+                2 * (qx * qz - w * qy) * bx + 2 * (qy * qz + w * qx) * by + (1 - 2 * (qx * qx + qy * qy)) * bz + tz,
+            )
+        )
     return np.array(out)
 
 
@@ -147,10 +149,24 @@ def pose_section(n_points: int, runs: int) -> list[tuple]:
     ours_rate = n_points / ours_s
     return [
         ("pose", "skyfuse integrate_points", n_points, ours_s, ours_rate, 1.0, "goal ≥ 5 M pts/s"),
-        ("pose", "scipy Slerp+apply (peer)", n_points, peer_s, n_points / peer_s, ours_rate / (n_points / peer_s),
-         f"max |Δ| {peer_diff:.1e} m"),
-        ("pose", "per-point Python loop", subset, loop_s, subset / loop_s, ours_rate / (subset / loop_s),
-         f"{subset // 1000} k subset, rate extrapolated; max |Δ| {loop_diff:.1e} m"),
+        (
+            "pose",
+            "scipy Slerp+apply (peer)",
+            n_points,
+            peer_s,
+            n_points / peer_s,
+            ours_rate / (n_points / peer_s),
+            f"max |Δ| {peer_diff:.1e} m",
+        ),
+        (
+            "pose",
+            "per-point Python loop",
+            subset,
+            loop_s,
+            subset / loop_s,
+            ours_rate / (subset / loop_s),
+            f"{subset // 1000} k subset, rate extrapolated; max |Δ| {loop_diff:.1e} m",
+        ),
     ]
 
 
@@ -194,8 +210,9 @@ def dem_section(n_points: int, side_m: float, resolution_m: float, runs: int, gr
         return []
     xyz = terrain(n_points, side_m)
     cells = round(side_m / resolution_m) ** 2
-    print(f"DEM: {n_points:,} points over {side_m:g} m × {side_m:g} m at {resolution_m:g} m ({cells:,} cells)",
-          flush=True)
+    print(
+        f"DEM: {n_points:,} points over {side_m:g} m × {side_m:g} m at {resolution_m:g} m ({cells:,} cells)", flush=True
+    )
     ours_s, _ = median_time(lambda: build_dem(xyz, resolution_m), runs)
     print(f"  skyfuse done ({ours_s:.3f} s median)", flush=True)
     tile = None if griddata_full else GRIDDATA_TILE_POINTS

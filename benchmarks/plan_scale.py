@@ -17,7 +17,7 @@ import math
 import statistics
 import sys
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,7 @@ from delegation.profiles import AgentProfile, Fleet  # noqa: E402
 from mapping.geo import geometry_utm2lonlat, utm2lonlat, utm_crs_for_bounds  # noqa: E402
 from tst.model import node_from_dict  # noqa: E402
 
-START = datetime(2026, 6, 12, 11, 0, tzinfo=timezone.utc)
+START = datetime(2026, 6, 12, 11, 0, tzinfo=UTC)
 CRS = utm_crs_for_bounds(15.0, 58.53, 15.0, 58.53)
 ORIGIN = (500_000.0, 6_487_700.0)  # UTM 33N, near Motala
 STAGES = ("expansion", "auction", "partitioning", "coverage", "schedule")
@@ -58,21 +58,51 @@ def scenario(n_agents: int, area_km2: float, seed: int = 7):
         lon, lat = utm2lonlat(sx, sy, CRS)
         common = {"id": f"{kind}{i:03d}", "start": {"lon": float(lon), "lat": float(lat)}}
         if kind == "lidar":
-            agents.append(AgentProfile(platform="rotary-wing", sensors=[{"type": "lidar", "fov_deg": 190, "range_m": 80, "rate_hz": 25}],
-                                       cruise_speed_mps=6, endurance_s=3600 * scale, survey_altitude_m=48, min_altitude_m=10, **common))
+            agents.append(
+                AgentProfile(
+                    platform="rotary-wing",
+                    sensors=[{"type": "lidar", "fov_deg": 190, "range_m": 80, "rate_hz": 25}],
+                    cruise_speed_mps=6,
+                    endurance_s=3600 * scale,
+                    survey_altitude_m=48,
+                    min_altitude_m=10,
+                    **common,
+                )
+            )
         elif kind == "camera":
-            agents.append(AgentProfile(platform="fixed-wing", sensors=[{"type": "camera", "fov_deg": 70, "range_m": 1000, "rate_hz": 1}],
-                                       cruise_speed_mps=12, endurance_s=5400 * scale, survey_altitude_m=100, min_altitude_m=60,
-                                       min_turn_radius_m=30, **common))
+            agents.append(
+                AgentProfile(
+                    platform="fixed-wing",
+                    sensors=[{"type": "camera", "fov_deg": 70, "range_m": 1000, "rate_hz": 1}],
+                    cruise_speed_mps=12,
+                    endurance_s=5400 * scale,
+                    survey_altitude_m=100,
+                    min_altitude_m=60,
+                    min_turn_radius_m=30,
+                    **common,
+                )
+            )
         else:
-            agents.append(AgentProfile(platform="multicopter", sensors=[{"type": "radar", "fov_deg": 120, "range_m": 25, "rate_hz": 10}],
-                                       cruise_speed_mps=4, endurance_s=1500 * scale, survey_altitude_m=10, min_altitude_m=5, **common))
+            agents.append(
+                AgentProfile(
+                    platform="multicopter",
+                    sensors=[{"type": "radar", "fov_deg": 120, "range_m": 25, "rate_hz": 10}],
+                    cruise_speed_mps=4,
+                    endurance_s=1500 * scale,
+                    survey_altitude_m=10,
+                    min_altitude_m=5,
+                    **common,
+                )
+            )
     to_lonlat = lambda g: shapely.geometry.mapping(geometry_utm2lonlat(g, CRS))  # noqa: E731
-    goal = node_from_dict({
-        "kind": "goal", "name": f"bench-{n_agents}",
-        "params": {"goal": "map-region", "region": to_lonlat(region), "no_fly": [to_lonlat(no_fly)]},
-        "constraints": [{"type": "time-window", "not_after": "2026-06-14T00:00:00Z"}],
-    })
+    goal = node_from_dict(
+        {
+            "kind": "goal",
+            "name": f"bench-{n_agents}",
+            "params": {"goal": "map-region", "region": to_lonlat(region), "no_fly": [to_lonlat(no_fly)]},
+            "constraints": [{"type": "time-window", "not_after": "2026-06-14T00:00:00Z"}],
+        }
+    )
     return goal, Fleet(agents=agents), region.difference(no_fly).area
 
 
@@ -107,8 +137,17 @@ def strip_partition(region, weights, starts, config=None) -> PartitionResult:
     areas = np.array([p.area for p in parts])
     targets = fractions * total
     perimeters = np.array([p.length for p in parts])
-    return PartitionResult(parts, targets, areas, (areas - targets) / targets, 4 * np.pi * areas / perimeters**2,
-                           0.0, 0, np.array([[p.centroid.x, p.centroid.y] for p in parts]), 0)
+    return PartitionResult(
+        parts,
+        targets,
+        areas,
+        (areas - targets) / targets,
+        4 * np.pi * areas / perimeters**2,
+        0.0,
+        0,
+        np.array([[p.centroid.x, p.centroid.y] for p in parts]),
+        0,
+    )
 
 
 def run_once(goal, fleet, free_area, partitioner):
@@ -162,14 +201,19 @@ def main() -> None:
         for name, partitioner in (("skyfuse", partition_region), ("strips", strip_partition)):
             rows[name] = median_of([run_once(goal, fleet, free_area, partitioner) for _ in range(runs)])
             r = rows[name]
-            print(f"{label:<22}{name:<10}{r['total']:>7.2f}" + "".join(f"{r[s]:>10.3f}" for s in STAGES)
-                  + f"{r['makespan_min']:>9.1f}m{r['area_error']:>9.2%}{r['compactness']:>8.2f}{r['covered']:>9.1%}"
-                  + f"{r['kept_out']:>9.1%}")
+            print(
+                f"{label:<22}{name:<10}{r['total']:>7.2f}"
+                + "".join(f"{r[s]:>10.3f}" for s in STAGES)
+                + f"{r['makespan_min']:>9.1f}m{r['area_error']:>9.2%}{r['compactness']:>8.2f}{r['covered']:>9.1%}"
+                + f"{r['kept_out']:>9.1%}"
+            )
             sys.stdout.flush()
         ours, base = rows["skyfuse"], rows["strips"]
-        print(f"{'':<22}{'ratio':<10}{ours['total'] / base['total']:>7.2f}  "
-              f"(skyfuse/strips: makespan {ours['makespan_min'] / base['makespan_min']:.2f}, "
-              f"compactness {ours['compactness'] / max(base['compactness'], 1e-9):.2f})")
+        print(
+            f"{'':<22}{'ratio':<10}{ours['total'] / base['total']:>7.2f}  "
+            f"(skyfuse/strips: makespan {ours['makespan_min'] / base['makespan_min']:.2f}, "
+            f"compactness {ours['compactness'] / max(base['compactness'], 1e-9):.2f})"
+        )
     print("\nGoals: 3 agents < 1 s, 100 agents < 10 s (total).")
 
 

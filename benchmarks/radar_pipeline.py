@@ -110,8 +110,14 @@ sensorStart
 """
 
 # (range m, radial velocity m/s, azimuth deg, elevation deg): spread over the map, off the bin centres.
-TRUTH = [(1.53, 0.0, 0.0, 0.0), (2.71, -1.23, 12.0, 5.0), (4.06, 0.61, -25.0, 0.0),
-         (5.93, 2.44, 35.0, -8.0), (7.48, -3.05, -10.0, 10.0), (9.37, 1.88, 20.0, 0.0)]
+TRUTH = [
+    (1.53, 0.0, 0.0, 0.0),
+    (2.71, -1.23, 12.0, 5.0),
+    (4.06, 0.61, -25.0, 0.0),
+    (5.93, 2.44, 35.0, -8.0),
+    (7.48, -3.05, -10.0, 10.0),
+    (9.37, 1.88, 20.0, 0.0),
+]
 
 
 def bench_config() -> RadarConfig:
@@ -121,14 +127,22 @@ def bench_config() -> RadarConfig:
 def bench_chain(radar: RadarConfig) -> radar_chain.RawChainConfig:
     """The skyfuse chain of the comparison: the steps OpenRadar has, with the cfg's 15 dB threshold."""
     return radar_chain.RawChainConfig.from_radar_config(
-        radar, integration="log2", cfar_kind="ca", cfar_dimensions="range_doppler",
-        window="hann", doppler_window="hann", guard=(2, 4), training=(8, 8),
+        radar,
+        integration="log2",
+        cfar_kind="ca",
+        cfar_dimensions="range_doppler",
+        window="hann",
+        doppler_window="hann",
+        guard=(2, 4),
+        training=(8, 8),
     )
 
 
 def targets() -> list[Target]:
-    return [Target(range_m=r, velocity_mps=v, azimuth_rad=np.radians(az), elevation_rad=np.radians(el))
-            for r, v, az, el in TRUTH]
+    return [
+        Target(range_m=r, velocity_mps=v, azimuth_rad=np.radians(az), elevation_rad=np.radians(el))
+        for r, v, az, el in TRUTH
+    ]
 
 
 def median_ms_per_frame(methods: dict, frames: np.ndarray, runs: int) -> dict[str, tuple[float, list]]:
@@ -172,8 +186,12 @@ def skyfuse_stages(radar: RadarConfig, chain: radar_chain.RawChainConfig) -> lis
         rows, bins = radar_chain.candidate_cells(cfar, rd_map, chain)
         return np.column_stack([rows - radar.num_loops // 2, bins])
 
-    return [("range FFT", range_step), ("Doppler FFT + Σlog2", doppler_step), ("CFAR", cfar_step),
-            ("peak grouping", grouping_step)]
+    return [
+        ("range FFT", range_step),
+        ("Doppler FFT + Σlog2", doppler_step),
+        ("CFAR", cfar_step),
+        ("peak grouping", grouping_step),
+    ]
 
 
 def composed(stages: list[tuple[str, object]]):
@@ -203,10 +221,12 @@ def load_openradar(notes: list[str]):
         if importlib.util.find_spec("mmwave") is None:
             notes.append("OpenRadar is not installed (pip install openradar): only skyfuse rows are shown")
             return None
-        notes.append(f"`import mmwave` fails: {type(exc).__name__}: {exc}. mmwave/__init__.py imports "
-                     "mmwave.clustering, which needs scikit-learn (openradar declares no dependencies). "
-                     "mmwave.dsp itself needs only numpy and scipy, so it is loaded on its own, "
-                     "without running mmwave/__init__.py")
+        notes.append(
+            f"`import mmwave` fails: {type(exc).__name__}: {exc}. mmwave/__init__.py imports "
+            "mmwave.clustering, which needs scikit-learn (openradar declares no dependencies). "
+            "mmwave.dsp itself needs only numpy and scipy, so it is loaded on its own, "
+            "without running mmwave/__init__.py"
+        )
     try:
         spec = importlib.util.find_spec("mmwave")
         package = types.ModuleType("mmwave")
@@ -230,8 +250,11 @@ def openradar_stages(dsp, radar: RadarConfig, chain: radar_chain.RawChainConfig)
 
     def doppler_step(range_cube):
         det_matrix, _ = dsp.doppler_processing(
-            range_cube, num_tx_antennas=radar.num_tx, clutter_removal_enabled=False,
-            interleaved=True, window_type_2d=dsp.Window.HANNING,
+            range_cube,
+            num_tx_antennas=radar.num_tx,
+            clutter_removal_enabled=False,
+            interleaved=True,
+            window_type_2d=dsp.Window.HANNING,
         )
         return det_matrix  # (range, Doppler), Doppler not shifted
 
@@ -258,8 +281,12 @@ def openradar_stages(dsp, radar: RadarConfig, chain: radar_chain.RawChainConfig)
         doppler = grouped["dopplerIdx"].astype(np.int64)
         return np.column_stack([np.where(doppler >= loops // 2, doppler - loops, doppler), grouped["rangeIdx"]])
 
-    return [("range FFT", range_step), ("Doppler FFT + Σlog2", doppler_step), ("CFAR", cfar_step),
-            ("peak grouping", grouping_step)]
+    return [
+        ("range FFT", range_step),
+        ("Doppler FFT + Σlog2", doppler_step),
+        ("CFAR", cfar_step),
+        ("peak grouping", grouping_step),
+    ]
 
 
 def stage_breakdown(stages: list[tuple[str, object]], frame: np.ndarray, runs: int) -> list[float]:
@@ -280,14 +307,20 @@ def stage_breakdown(stages: list[tuple[str, object]], frame: np.ndarray, runs: i
 def openradar_probes(dsp, radar: RadarConfig, frame: np.ndarray, cells: np.ndarray, notes: list[str]) -> None:
     """Call OpenRadar's range-and-Doppler peak grouping and its angle step once; report what breaks."""
     range_cube = dsp.range_processing(frame, window_type_1d=dsp.Window.HANNING)
-    det_matrix, aoa_input = dsp.doppler_processing(range_cube, num_tx_antennas=radar.num_tx, window_type_2d=dsp.Window.HANNING)
+    det_matrix, aoa_input = dsp.doppler_processing(
+        range_cube, num_tx_antennas=radar.num_tx, window_type_2d=dsp.Window.HANNING
+    )
     doppler = np.mod(cells[:, 0], radar.num_loops)
     raw = np.column_stack([cells[:, 1], doppler, det_matrix[cells[:, 1], doppler]]).astype(np.int64)
     try:
         dsp.peak_grouping(raw, det_matrix.ravel(), radar.num_loops, radar.num_range_bins - 1, 1, 1, 1)
         notes.append("dsp.peak_grouping (range and Doppler) runs")
     except Exception as exc:
-        why = " (it allocates its output with 0 rows: a bug of its own, not numpy 2's)" if isinstance(exc, IndexError) else ""
+        why = (
+            " (it allocates its output with 0 rows: a bug of its own, not numpy 2's)"
+            if isinstance(exc, IndexError)
+            else ""
+        )
         notes.append(f"dsp.peak_grouping (range and Doppler) fails: {type(exc).__name__}: {exc}{why}")
     try:
         dsp.naive_xyz(aoa_input[cells[:, 1], :, doppler].T, num_tx=radar.num_tx, num_rx=radar.num_rx)
@@ -345,8 +378,9 @@ def point_errors(per_frame_detections: list, radar: RadarConfig) -> tuple[np.nda
 def cells_of(detections, radar: RadarConfig) -> np.ndarray:
     """(signed Doppler bin, range bin) of skyfuse's points, from their range and velocity."""
     rng = np.linalg.norm(detections.xyz, axis=1)
-    return np.column_stack([np.round(detections.velocity / radar.velocity_resolution_mps),
-                            np.round(rng / radar.range_resolution_m)])
+    return np.column_stack(
+        [np.round(detections.velocity / radar.velocity_resolution_mps), np.round(rng / radar.range_resolution_m)]
+    )
 
 
 # --- one core ---------------------------------------------------------------------
@@ -356,16 +390,28 @@ def one_core_worker(frames_n: int, runs: int, snr_db: float, seed: int) -> None:
     radar = bench_config()
     chain = bench_chain(radar)
     frames = simulate_frames(radar, targets(), snr_db, frames_n, seed)
-    timed = median_ms_per_frame({"same": composed(skyfuse_stages(radar, chain)), "full": skyfuse_full_chain(radar, chain)},
-                                frames, runs)
+    timed = median_ms_per_frame(
+        {"same": composed(skyfuse_stages(radar, chain)), "full": skyfuse_full_chain(radar, chain)}, frames, runs
+    )
     same_ms, full_ms = timed["same"][0], timed["full"][0]
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     print(json.dumps({"same_ms": same_ms, "full_ms": full_ms, "cpus": cpus}))
 
 
 def one_core(frames_n: int, runs: int, snr_db: float, seed: int) -> dict | None:
-    command = [sys.executable, __file__, ONE_CORE_FLAG, "--frames", str(frames_n), "--runs", str(runs),
-               "--snr-db", str(snr_db), "--seed", str(seed)]
+    command = [
+        sys.executable,
+        __file__,
+        ONE_CORE_FLAG,
+        "--frames",
+        str(frames_n),
+        "--runs",
+        str(runs),
+        "--snr-db",
+        str(snr_db),
+        "--seed",
+        str(seed),
+    ]
     env = {**os.environ, **{name: "1" for name in THREAD_VARIABLES}}
     proc = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     if proc.returncode != 0:
@@ -394,12 +440,18 @@ def main() -> None:
     radar = bench_config()
     chain = bench_chain(radar)
     frames = simulate_frames(radar, targets(), args.snr_db, frames_n, args.seed)
-    print(f"cube: {radar.num_loops} chirps × {radar.num_virtual} virtual channels × {radar.num_samples} samples "
-          f"({radar.num_chirps_per_frame} chirps per frame, {radar.num_tx} Tx in TDM); {len(TRUTH)} targets, "
-          f"SNR {args.snr_db:g} dB per sample, {frames_n} frames; range bin {radar.range_resolution_m * 100:.2f} cm, "
-          f"Doppler bin {radar.velocity_resolution_mps:.3f} m/s", flush=True)
-    print(f"CFAR: CA along Doppler (guard {chain.guard[0]}, training {chain.training[0]}) and range "
-          f"(guard {chain.guard[1]}, training {chain.training[1]}), {chain.offset_db:g} dB on Σ log2|X|", flush=True)
+    print(
+        f"cube: {radar.num_loops} chirps × {radar.num_virtual} virtual channels × {radar.num_samples} samples "
+        f"({radar.num_chirps_per_frame} chirps per frame, {radar.num_tx} Tx in TDM); {len(TRUTH)} targets, "
+        f"SNR {args.snr_db:g} dB per sample, {frames_n} frames; range bin {radar.range_resolution_m * 100:.2f} cm, "
+        f"Doppler bin {radar.velocity_resolution_mps:.3f} m/s",
+        flush=True,
+    )
+    print(
+        f"CFAR: CA along Doppler (guard {chain.guard[0]}, training {chain.training[0]}) and range "
+        f"(guard {chain.guard[1]}, training {chain.training[1]}), {chain.offset_db:g} dB on Σ log2|X|",
+        flush=True,
+    )
 
     notes: list[str] = []
     methods = {"same": composed(skyfuse_stages(radar, chain)), "full": skyfuse_full_chain(radar, chain)}
@@ -417,22 +469,37 @@ def main() -> None:
     full_ms, full_detections = timed["full"]
     rows = [
         ["skyfuse same steps", same_ms, *score(same_cells, radar), "range/Doppler FFT, Σlog2, CA-CFAR, 2-D grouping"],
-        ["skyfuse full chain", full_ms, *score([cells_of(d, radar) for d in full_detections], radar),
-         f"+ TDM, angles, MOBF, xyz: {np.mean([len(d) for d in full_detections]):.1f} points/frame"],
+        [
+            "skyfuse full chain",
+            full_ms,
+            *score([cells_of(d, radar) for d in full_detections], radar),
+            f"+ TDM, angles, MOBF, xyz: {np.mean([len(d) for d in full_detections]):.1f} points/frame",
+        ],
     ]
     openradar_ms = None
     if "openradar" in timed:
         openradar_ms, openradar_cells = timed["openradar"]
-        rows.append(["OpenRadar same steps", openradar_ms, *score(openradar_cells, radar),
-                     "range_processing, doppler_processing, ca_ ×2, Doppler grouping"])
-        notes.append("OpenRadar's vectorised peak grouping compares Doppler neighbours only, so a target's range "
-                     "neighbours stay: its det/frame exceeds the targets found with no false alarm")
+        rows.append(
+            [
+                "OpenRadar same steps",
+                openradar_ms,
+                *score(openradar_cells, radar),
+                "range_processing, doppler_processing, ca_ ×2, Doppler grouping",
+            ]
+        )
+        notes.append(
+            "OpenRadar's vectorised peak grouping compares Doppler neighbours only, so a target's range "
+            "neighbours stay: its det/frame exceeds the targets found with no false alarm"
+        )
         try:
             openradar_probes(dsp, radar, frames[0], same_cells[0], notes)
         except Exception as exc:
             notes.append(f"OpenRadar probes fail: {type(exc).__name__}: {exc}")
-    print(f"  timed: skyfuse {same_ms:.2f} / {full_ms:.2f} ms per frame (same steps / full chain)"
-          + (f", OpenRadar {openradar_ms:.2f}" if openradar_ms is not None else ""), flush=True)
+    print(
+        f"  timed: skyfuse {same_ms:.2f} / {full_ms:.2f} ms per frame (same steps / full chain)"
+        + (f", OpenRadar {openradar_ms:.2f}" if openradar_ms is not None else ""),
+        flush=True,
+    )
 
     single = one_core(frames_n, runs, args.snr_db, args.seed)
     if single is not None:
@@ -440,19 +507,23 @@ def main() -> None:
         rows.append(["skyfuse full, one core", single["full_ms"], None, None, None, f"{where}, *_NUM_THREADS=1"])
         rows.append(["skyfuse same, one core", single["same_ms"], None, None, None, f"{where}, *_NUM_THREADS=1"])
 
-    print(f"\nmedian of {runs} run(s) over {frames_n} frame(s); found = targets detected within 1 range and "
-          "1 Doppler bin; FA = false alarms\n")
+    print(
+        f"\nmedian of {runs} run(s) over {frames_n} frame(s); found = targets detected within 1 range and "
+        "1 Doppler bin; FA = false alarms\n"
+    )
     header = f"{'method':<24}{'ms/frame':>9}{'found':>8}{'FA/frame':>10}{'det/frame':>11}  note"
     print(header)
     print("-" * len(header))
     for name, ms, found, fa, det, note in rows:
-        quality = (f"{found:>8.0%}{fa:>10.1f}{det:>11.1f}" if found is not None else f"{'':>8}{'':>10}{'':>11}")
+        quality = f"{found:>8.0%}{fa:>10.1f}{det:>11.1f}" if found is not None else f"{'':>8}{'':>10}{'':>11}"
         print(f"{name:<24}{ms:>9.2f}{quality}  {note}")
 
     elevation_error, velocity_error = np.abs(point_errors(full_detections, radar))
-    print(f"\nskyfuse full chain, its {len(elevation_error)} points on targets (5 of 6 velocities between Doppler "
-          f"bins): elevation error median {np.median(elevation_error):.2f}°, max {np.max(elevation_error):.2f}°; "
-          f"velocity error median {np.median(velocity_error):.3f}, max {np.max(velocity_error):.3f} bins")
+    print(
+        f"\nskyfuse full chain, its {len(elevation_error)} points on targets (5 of 6 velocities between Doppler "
+        f"bins): elevation error median {np.median(elevation_error):.2f}°, max {np.max(elevation_error):.2f}°; "
+        f"velocity error median {np.median(velocity_error):.3f}, max {np.max(velocity_error):.3f} bins"
+    )
 
     print("\nstages alone, ms (each on the previous stage's output, in cache: they add up to less than a frame)\n")
     stages = skyfuse_stages(radar, chain)
@@ -469,13 +540,17 @@ def main() -> None:
     print()
     if openradar_ms is not None:
         ratio = openradar_ms / same_ms
-        print(f"OpenRadar time / skyfuse time, same steps: {ratio:.1f}×  "
-              f"(goal ≥ 3×: {'met' if ratio >= 3 else 'NOT met'})")
+        print(
+            f"OpenRadar time / skyfuse time, same steps: {ratio:.1f}×  "
+            f"(goal ≥ 3×: {'met' if ratio >= 3 else 'NOT met'})"
+        )
     else:
         print("OpenRadar time / skyfuse time, same steps: not measured (goal ≥ 3×: NOT checked)")
     if single is not None:
         ok = single["full_ms"] < 10.0
-        print(f"skyfuse full chain on one core: {single['full_ms']:.2f} ms/frame (goal < 10 ms: {'met' if ok else 'NOT met'})")
+        print(
+            f"skyfuse full chain on one core: {single['full_ms']:.2f} ms/frame (goal < 10 ms: {'met' if ok else 'NOT met'})"
+        )
     for note in notes:
         print(f"note: {note}")
 

@@ -91,14 +91,28 @@ class Method:
         """The paper's parameters as the registration.api config of the method."""
         p = self.params
         if self.method in ("icp", "gicp"):
-            return {"max_correspondence_distance": p["d_c"], "max_iterations": p["iter_max"],
-                    "relative_fitness": p["eps_T"], "relative_rmse": p["eps_T"], "leaf_size": p["ls"]}
+            return {
+                "max_correspondence_distance": p["d_c"],
+                "max_iterations": p["iter_max"],
+                "relative_fitness": p["eps_T"],
+                "relative_rmse": p["eps_T"],
+                "leaf_size": p["ls"],
+            }
         if self.method == "ndt":
-            return {"voxel_size": p["dr"], "max_iterations": p["iter_max"], "transformation_epsilon": p["eps_T"],
-                    "leaf_size": p["ls"]}
+            return {
+                "voxel_size": p["dr"],
+                "max_iterations": p["iter_max"],
+                "transformation_epsilon": p["eps_T"],
+                "leaf_size": p["ls"],
+            }
         if self.method == "ipda":
-            return {"r_kd": p["r_kd"], "n_kd": p["n_kd"], "max_iterations": p["iter_max"], "leaf_size": p["ls"],
-                    "weights": p["weights"]}
+            return {
+                "r_kd": p["r_kd"],
+                "n_kd": p["n_kd"],
+                "max_iterations": p["iter_max"],
+                "leaf_size": p["ls"],
+                "weights": p["weights"],
+            }
         return dict(p)
 
     def describe(self) -> str:
@@ -123,22 +137,36 @@ TABLES = {
     "I": [
         Method("ICP", "icp", ICP_TABLE, (0.1992, 0.0091, 100)),
         Method("GICP", "gicp", ICP_TABLE, (4.075, 0.0473, 6)),
-        Method("NDT", "ndt", {"dx": 0.1, "dr": 0.1, "eps_T": 1e-16, "iter_max": 1000, "ls": 0.0},
-               (1.8213, 0.025, 1000)),
+        Method(
+            "NDT", "ndt", {"dx": 0.1, "dr": 0.1, "eps_T": 1e-16, "iter_max": 1000, "ls": 0.0}, (1.8213, 0.025, 1000)
+        ),
         Method("IPDA-Gaussian", "ipda", {"r_kd": 5.0, "n_kd": 50, "iter_max": 1000, "ls": 0.0, "weights": "gaussian"}),
-        Method("IPDA-t", "ipda", {"r_kd": 5.0, "n_kd": 50, "iter_max": 1000, "ls": 0.0, "weights": "student-t"},
-               (0.5160, 0.0129, 34)),
+        Method(
+            "IPDA-t",
+            "ipda",
+            {"r_kd": 5.0, "n_kd": 50, "iter_max": 1000, "ls": 0.0, "weights": "student-t"},
+            (0.5160, 0.0129, 34),
+        ),
         Method("small_gicp", "small_gicp", ICP_TABLE),
     ],
     "II": [
         Method("ICP", "icp", {**ICP_TABLE, "ls": 1.5}, (6.1891, 0.0278, 190)),
         Method("GICP", "gicp", {**ICP_TABLE, "ls": 0.1}, (2.6757, 0.0201, 33)),
-        Method("NDT", "ndt", {"dx": 0.1, "dr": 1.0, "eps_T": 1e-16, "iter_max": 500, "ls": 0.0},
-               (22.2777, 0.1126, 500)),
-        Method("IPDA-Gaussian", "ipda", {"r_kd": 5.0, "n_kd": 200, "iter_max": 200, "ls": 1.5, "weights": "gaussian"},
-               (3.3278, 0.0243, 80)),
-        Method("IPDA-t", "ipda", {"r_kd": 5.0, "n_kd": 200, "iter_max": 200, "ls": 1.5, "weights": "student-t"},
-               (0.1152, 0.011, 74)),
+        Method(
+            "NDT", "ndt", {"dx": 0.1, "dr": 1.0, "eps_T": 1e-16, "iter_max": 500, "ls": 0.0}, (22.2777, 0.1126, 500)
+        ),
+        Method(
+            "IPDA-Gaussian",
+            "ipda",
+            {"r_kd": 5.0, "n_kd": 200, "iter_max": 200, "ls": 1.5, "weights": "gaussian"},
+            (3.3278, 0.0243, 80),
+        ),
+        Method(
+            "IPDA-t",
+            "ipda",
+            {"r_kd": 5.0, "n_kd": 200, "iter_max": 200, "ls": 1.5, "weights": "student-t"},
+            (0.1152, 0.011, 74),
+        ),
         Method("small_gicp", "small_gicp", {**ICP_TABLE, "ls": 0.1}),
     ],
 }
@@ -277,8 +305,10 @@ class open3d_iteration_log:
         text = self._file.read().decode(errors="replace")
         self._file.close()
         # "Iteration #k" opens update k; "iteration k: too few effective residuals" refuses it (NDT).
-        events = [(int(opened or refused), bool(refused)) for opened, refused in
-                  re.findall(r"(?:ICP|NDT) Iteration #(\d+)|NDT iteration (\d+): too few", text)]
+        events = [
+            (int(opened or refused), bool(refused))
+            for opened, refused in re.findall(r"(?:ICP|NDT) Iteration #(\d+)|NDT iteration (\d+): too few", text)
+        ]
         # Within one call the numbers only grow; the first that does not starts the next call.
         restart = next((i for i in range(1, len(events)) if events[i][0] <= events[i - 1][0]), len(events))
         run = events[:restart]
@@ -299,8 +329,15 @@ def run_small_gicp(case: Case, method: Method):
     tree = small_gicp.KdTree(target, num_threads=threads)
     small_gicp.estimate_covariances(target, tree, num_neighbors=20, num_threads=threads)
     small_gicp.estimate_covariances(source, num_neighbors=20, num_threads=threads)
-    result = small_gicp.align(target, source, tree, registration_type="GICP", max_correspondence_distance=p["d_c"],
-                              max_iterations=p["iter_max"], num_threads=threads)
+    result = small_gicp.align(
+        target,
+        source,
+        tree,
+        registration_type="GICP",
+        max_correspondence_distance=p["d_c"],
+        max_iterations=p["iter_max"],
+        num_threads=threads,
+    )
     return np.array(result.T_target_source), result.iterations, result.converged
 
 
@@ -318,8 +355,13 @@ def measure(case: Case, method: Method, runs: int) -> dict:
     from registration.metrics import transform_errors
 
     e_trans, e_rot = transform_errors(shifted(estimate, case.centre), shifted(case.truth, case.centre))
-    return {"e_trans": e_trans, "e_rot": e_rot, "iterations": iterations, "converged": converged,
-            "seconds": statistics.median(seconds)}
+    return {
+        "e_trans": e_trans,
+        "e_rot": e_rot,
+        "iterations": iterations,
+        "converged": converged,
+        "seconds": statistics.median(seconds),
+    }
 
 
 def initial_errors(case: Case) -> tuple[float, float]:
@@ -343,8 +385,10 @@ def row(case: Case, method: Method, r: dict, peer: dict, initial: tuple[float, f
     ratio = f"{r['seconds'] / peer['seconds']:>7.2f}" if "seconds" in peer else f"{'—':>7}"
     iterations = r["iterations"] if r["iterations"] >= 0 else "?"
     worse = "  worse" if r["e_trans"] > initial[0] or r["e_rot"] > initial[1] else ""
-    return (f"{'':<8}{method.label:<15}{method.describe():<46}{r['e_trans']:>9.4f}{r['e_rot']:>9.4f}"
-            f"{iterations:>6}{'yes' if r['converged'] else 'no':>6}{r['seconds']:>9.2f}{ratio}   {paper:<28}{worse}")
+    return (
+        f"{'':<8}{method.label:<15}{method.describe():<46}{r['e_trans']:>9.4f}{r['e_rot']:>9.4f}"
+        f"{iterations:>6}{'yes' if r['converged'] else 'no':>6}{r['seconds']:>9.2f}{ratio}   {paper:<28}{worse}"
+    )
 
 
 def main() -> None:
@@ -360,24 +404,29 @@ def main() -> None:
     if not args.no_real:
         cases += real_cases(args.seed)
     angles, translation = case_ii_misalignment(args.seed + 2)
-    print(f"median of {runs} run(s) per method; e_trans in m, e_rot in rad, time in s; "
-          f"{os.cpu_count()} CPU(s)")
-    print(f"case II misalignment (seed {args.seed + 2}): roll {angles[0]:+.4f}, pitch {angles[1]:+.4f}, "
-          f"yaw {angles[2]:+.4f} rad; shift {translation[0]:+.2f}, {translation[1]:+.2f}, {translation[2]:+.2f} m")
+    print(f"median of {runs} run(s) per method; e_trans in m, e_rot in rad, time in s; {os.cpu_count()} CPU(s)")
+    print(
+        f"case II misalignment (seed {args.seed + 2}): roll {angles[0]:+.4f}, pitch {angles[1]:+.4f}, "
+        f"yaw {angles[2]:+.4f} rad; shift {translation[0]:+.2f}, {translation[1]:+.2f}, {translation[2]:+.2f} m"
+    )
     from registration.api import config_model
 
     ipda = config_model("ipda")()
     sigma = "estimated by EM" if ipda.sigma is None else f"{ipda.sigma:g} m"
     print(f"IPDA's σ and ν (not in the paper): the config defaults, σ {sigma}, ν {ipda.dof:g}\n")
-    header = (f"{'case':<8}{'method':<15}{'parameters':<46}{'e_trans':>9}{'e_rot':>9}{'iter':>6}{'conv':>6}"
-              f"{'time':>9}{'×peer':>7}   {'paper e_trans / e_rot / iter':<28}")
+    header = (
+        f"{'case':<8}{'method':<15}{'parameters':<46}{'e_trans':>9}{'e_rot':>9}{'iter':>6}{'conv':>6}"
+        f"{'time':>9}{'×peer':>7}   {'paper e_trans / e_rot / iter':<28}"
+    )
     print(header)
     print("-" * len(header))
     summary: dict[tuple[str, str], dict] = {}
     for case in cases:
         e0_trans, e0_rot = initial_errors(case)
-        print(f"{case.name:<8}{'initial':<15}{f'{len(case.source):,} source, {len(case.target):,} target points':<46}"
-              f"{e0_trans:>9.4f}{e0_rot:>9.4f}")
+        print(
+            f"{case.name:<8}{'initial':<15}{f'{len(case.source):,} source, {len(case.target):,} target points':<46}"
+            f"{e0_trans:>9.4f}{e0_rot:>9.4f}"
+        )
         methods = TABLES[case.table]
         peer_method = next(m for m in methods if m.method == "small_gicp")
         peer = progress(case, peer_method, runs)  # first: every row's ratio needs it
@@ -393,22 +442,31 @@ def main() -> None:
         ipda, gicp = summary.get((name, "IPDA-t"), {}), summary.get((name, "GICP"), {})
         if "seconds" in ipda and "seconds" in gicp:
             per = [f"{r['seconds'] / r['iterations']:.3f}" if r["iterations"] > 0 else "?" for r in (ipda, gicp)]
-            print(f"{name}: IPDA-t time / Open3D GICP time = {ipda['seconds'] / gicp['seconds']:.2f}× "
-                  f"(per iteration {per[0]} s and {per[1]} s)")
+            print(
+                f"{name}: IPDA-t time / Open3D GICP time = {ipda['seconds'] / gicp['seconds']:.2f}× "
+                f"(per iteration {per[0]} s and {per[1]} s)"
+            )
     print("\nGoals:")
     two = summary.get(("II", "IPDA-t"), {})
     if "e_trans" in two:
         met = two["e_trans"] <= 0.10 and two["e_rot"] <= 0.01
-        print(f"  IPDA-t on case II: e_trans {two['e_trans']:.4f} m ≤ 0.10 and e_rot {two['e_rot']:.4f} rad ≤ 0.01 "
-              f"(paper 0.115, 0.011): {'met' if met else 'NOT met'}")
-    ratios = [summary[(n, "IPDA-t")]["seconds"] / summary[(n, "GICP")]["seconds"] for n in ("I", "II")
-              if "seconds" in summary.get((n, "IPDA-t"), {}) and "seconds" in summary.get((n, "GICP"), {})]
+        print(
+            f"  IPDA-t on case II: e_trans {two['e_trans']:.4f} m ≤ 0.10 and e_rot {two['e_rot']:.4f} rad ≤ 0.01 "
+            f"(paper 0.115, 0.011): {'met' if met else 'NOT met'}"
+        )
+    ratios = [
+        summary[(n, "IPDA-t")]["seconds"] / summary[(n, "GICP")]["seconds"]
+        for n in ("I", "II")
+        if "seconds" in summary.get((n, "IPDA-t"), {}) and "seconds" in summary.get((n, "GICP"), {})
+    ]
     if args.quick:
         print("  IPDA-t within 3× Open3D GICP's time: judged at the paper's scale only (run without --quick)")
     elif ratios:
         met = max(ratios) <= 3.0
-        print(f"  IPDA-t within 3× Open3D GICP's time at the paper's scale: "
-              f"{', '.join(f'{r:.2f}×' for r in ratios)} (cases I, II): {'met' if met else 'NOT met'}")
+        print(
+            f"  IPDA-t within 3× Open3D GICP's time at the paper's scale: "
+            f"{', '.join(f'{r:.2f}×' for r in ratios)} (cases I, II): {'met' if met else 'NOT met'}"
+        )
 
 
 if __name__ == "__main__":

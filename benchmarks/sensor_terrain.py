@@ -141,8 +141,15 @@ def run_measured(command: list[str]) -> tuple[float, float]:
 
 def skyfuse_terrain(cloud: Path, out: Path, runs: int) -> tuple[dict, float, float]:
     """`skyfuse terrain` on `cloud`: its layers (from dem.tif), median seconds and peak GB."""
-    command = [str(Path(sys.executable).parent / "skyfuse"), "terrain", str(cloud), "--out", str(out),
-               "--resolution", f"{RESOLUTION_M:g}"]
+    command = [
+        str(Path(sys.executable).parent / "skyfuse"),
+        "terrain",
+        str(cloud),
+        "--out",
+        str(out),
+        "--resolution",
+        f"{RESOLUTION_M:g}",
+    ]
     measured = [run_measured(command) for _ in range(runs)]
     return read_dem(out / "dem.tif"), statistics.median(m[0] for m in measured), max(m[1] for m in measured)
 
@@ -166,8 +173,12 @@ def read_dem(path: Path) -> dict:
         t = tif.transform
         cols, rows = np.meshgrid(np.arange(tif.width), np.arange(tif.height))
         x, y = t * (cols + 0.5, rows + 0.5)
-    return {"elevation": elevation.astype(np.float64), "traversability": traversability.astype(np.float64),
-            "x": np.asarray(x), "y": np.asarray(y)}
+    return {
+        "elevation": elevation.astype(np.float64),
+        "traversability": traversability.astype(np.float64),
+        "x": np.asarray(x),
+        "y": np.asarray(y),
+    }
 
 
 def baseline_main(cloud_path: str, target: str) -> None:
@@ -236,8 +247,13 @@ def world_truth(world, leaf, layers: dict) -> dict:
     gy, gx = np.gradient(ground_z, RESOLUTION_M)
     flat = np.degrees(np.arctan(np.hypot(gx, gy))) < FLAT_SLOPE_DEG
     near = ndimage.binary_dilation(~kinds_ground | obstacle, iterations=int(OBJECT_MARGIN_M / RESOLUTION_M))
-    return {"inside": inside, "ground_z": ground_z + world.origin_utm[2], "ground": inside & kinds_ground,
-            "open": inside & kinds_ground & flat & ~near, "obstacle": obstacle}
+    return {
+        "inside": inside,
+        "ground_z": ground_z + world.origin_utm[2],
+        "ground": inside & kinds_ground,
+        "open": inside & kinds_ground & flat & ~near,
+        "obstacle": obstacle,
+    }
 
 
 def region_polygon(world, leaf):
@@ -313,8 +329,13 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="the first 30 s of each leaf, one run, 300 k points")
     parser.add_argument("--scale-points", type=int, default=None, help="points of the scale case (30 M; quick 300 k)")
     parser.add_argument("--keep", type=Path, default=None, help="keep the clouds and layers in this folder")
-    parser.add_argument("--sensor", action="append", choices=sorted(GOALS), default=None,
-                        help="fly only this sensor's leaf (repeatable; default: all three)")
+    parser.add_argument(
+        "--sensor",
+        action="append",
+        choices=sorted(GOALS),
+        default=None,
+        help="fly only this sensor's leaf (repeatable; default: all three)",
+    )
     parser.add_argument("--no-scale", action="store_true", help="skip the 30 M-point scale case")
     parser.add_argument("--baseline", nargs=2, metavar=("CLOUD", "NPZ"), help=argparse.SUPPRESS)
     parser.add_argument("--codec", nargs=2, metavar=("CLOUD", "LAZ"), help=argparse.SUPPRESS)
@@ -361,37 +382,56 @@ def main() -> None:
         codec = [run_measured(codec_command) for _ in range(runs)]
         codec_seconds, codec_peak = statistics.median(c[0] for c in codec), max(c[1] for c in codec)
 
-    print(f"median of {runs} run(s) per timing; {RESOLUTION_M:g} m cells; "
-          f"{'first 30 s of each leaf' if args.quick else 'whole leaves'}\n")
+    print(
+        f"median of {runs} run(s) per timing; {RESOLUTION_M:g} m cells; "
+        f"{'first 30 s of each leaf' if args.quick else 'whole leaves'}\n"
+    )
     header = ("sensor", "method", "points", "RMSE m", "open trav.", "obst. blocked", "unknown", "seconds", "peak GB")
     widths = (7, 18, 10, 7, 10, 13, 8, 8, 7)
     print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
     print("-" * (sum(widths) + 2 * len(widths)))
     for sensor, method, points, f, spent, peak in rows:
-        cells = (sensor, method, f"{points:,}", f"{f['rmse']:.3f}", f"{f['open']:.1%}", f"{f['blocked']:.1%}",
-                 f"{f['unknown']:.1%}", f"{spent:.1f}", f"{peak:.2f}")
+        cells = (
+            sensor,
+            method,
+            f"{points:,}",
+            f"{f['rmse']:.3f}",
+            f"{f['open']:.1%}",
+            f"{f['blocked']:.1%}",
+            f"{f['unknown']:.1%}",
+            f"{spent:.1f}",
+            f"{peak:.2f}",
+        )
         print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
     if not args.no_scale:
         print(f"scale   skyfuse            {scale_points:,} points: {scale_seconds:.1f} s, {scale_peak:.2f} GB peak")
-        print(f"scale   LAZ codec alone    {scale_points:,} points: {codec_seconds:.1f} s, {codec_peak:.2f} GB peak "
-              f"(laspy + lazrs: read the cloud, write it back; skyfuse / codec = {scale_seconds / codec_seconds:.2f}×)")
+        print(
+            f"scale   LAZ codec alone    {scale_points:,} points: {codec_seconds:.1f} s, {codec_peak:.2f} GB peak "
+            f"(laspy + lazrs: read the cloud, write it back; skyfuse / codec = {scale_seconds / codec_seconds:.2f}×)"
+        )
     print()
     for sensor in GOALS:
         ours = next((r for r in rows if r[0] == sensor and r[1] == "skyfuse"), None)
         base = next((r for r in rows if r[0] == sensor and r[1] == "baseline"), None)
         if ours and base:
-            print(f"{sensor}: baseline RMSE / skyfuse = {base[3]['rmse'] / max(ours[3]['rmse'], 1e-9):.1f}×, "
-                  f"open ground traversable {ours[3]['open']:.1%} vs {base[3]['open']:.1%}")
+            print(
+                f"{sensor}: baseline RMSE / skyfuse = {base[3]['rmse'] / max(ours[3]['rmse'], 1e-9):.1f}×, "
+                f"open ground traversable {ours[3]['open']:.1%} vs {base[3]['open']:.1%}"
+            )
     verdicts = []
     for sensor, goal in GOALS.items():
         ours = next((r[3] for r in rows if r[0] == sensor and r[1] == "skyfuse"), None)
         if ours:
-            verdicts.append(f"{sensor} RMSE {ours['rmse']:.3f} ≤ {goal} {'met' if ours['rmse'] <= goal else 'NOT met'}"
-                            f"; open ≥ 90 % {'met' if ours['open'] >= 0.9 else 'NOT met'}"
-                            f"; blocked ≥ 95 % {'met' if ours['blocked'] >= 0.95 else 'NOT met'}")
+            verdicts.append(
+                f"{sensor} RMSE {ours['rmse']:.3f} ≤ {goal} {'met' if ours['rmse'] <= goal else 'NOT met'}"
+                f"; open ≥ 90 % {'met' if ours['open'] >= 0.9 else 'NOT met'}"
+                f"; blocked ≥ 95 % {'met' if ours['blocked'] >= 0.95 else 'NOT met'}"
+            )
     if not args.no_scale:
-        verdicts.append(f"scale {scale_points:,} points < 40 s {'met' if scale_seconds < 40 else 'NOT met'}, "
-                        f"< 3 GB {'met' if scale_peak < 3 else 'NOT met'}")
+        verdicts.append(
+            f"scale {scale_points:,} points < 40 s {'met' if scale_seconds < 40 else 'NOT met'}, "
+            f"< 3 GB {'met' if scale_peak < 3 else 'NOT met'}"
+        )
     print("Goals: " + "\n       ".join(verdicts))
     if args.keep:
         (work / "table.json").write_text(json.dumps([(*r[:3], r[3], r[4], r[5]) for r in rows], indent=2))

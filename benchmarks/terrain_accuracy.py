@@ -61,11 +61,25 @@ def ground_rows(runs: int) -> list[tuple]:
     xyz = data[:, :3] - data[:, :3].min(axis=0)
     truth = data[:, 3] == 0
     rows = []
-    for name, method in (("skyfuse SMRF", lambda: smrf_ground(xyz)), ("grid minimum", lambda: grid_minimum_ground(xyz))):
+    for name, method in (
+        ("skyfuse SMRF", lambda: smrf_ground(xyz)),
+        ("grid minimum", lambda: grid_minimum_ground(xyz)),
+    ):
         mask, seconds = timed(method, runs)
         errors = ground_errors(mask, truth)
-        rows.append(("samp12", name, f"{100 * errors.total:.2f}%", f"{100 * errors.type_i:.2f}%",
-                     f"{100 * errors.type_ii:.2f}%", "", "", "", seconds))
+        rows.append(
+            (
+                "samp12",
+                name,
+                f"{100 * errors.total:.2f}%",
+                f"{100 * errors.type_i:.2f}%",
+                f"{100 * errors.type_ii:.2f}%",
+                "",
+                "",
+                "",
+                seconds,
+            )
+        )
     return rows
 
 
@@ -86,10 +100,16 @@ def dem_rows(runs: int) -> list[tuple]:
 
     origin = np.array([500_000.0, 6_480_000.0, 90.0])
     rows = []
-    for label, sigma, ghosts, density, resolution in (("lot lidar", 0.03, 0.0, 20, 0.5), ("lot radar", 0.3, 0.05, 10, 1.0)):
+    for label, sigma, ghosts, density, resolution in (
+        ("lot lidar", 0.03, 0.0, 20, 0.5),
+        ("lot radar", 0.3, 0.05, 10, 1.0),
+    ):
         scan = ParkingLot().simulate(sigma, ghosts, density, seed=3)
-        cloud = PointCloud(scan.xyz_m + origin, pyproj.CRS.from_epsg(32633),
-                           attributes={"variance": np.full(len(scan.xyz_m), sigma**2)})
+        cloud = PointCloud(
+            scan.xyz_m + origin,
+            pyproj.CRS.from_epsg(32633),
+            attributes={"variance": np.full(len(scan.xyz_m), sigma**2)},
+        )
         objects = shapely.union_all(list(scan.footprints.values()))
         config = TerrainConfig(resolution_m=resolution)
         result, seconds = timed(lambda: build_terrain(cloud, config), runs)
@@ -136,8 +156,10 @@ def main() -> None:
             ratio = float(baseline[2].rstrip("%")) / max(float(ours[2].rstrip("%")), 1e-9)
             print(f"{case}: baseline total error / skyfuse = {ratio:.1f}×")
         else:
-            print(f"{case}: baseline RMSE / skyfuse = {float(baseline[5]) / float(ours[5]):.1f}× on ground cells, "
-                  f"{float(baseline[6]) / float(ours[6]):.1f}× under objects")
+            print(
+                f"{case}: baseline RMSE / skyfuse = {float(baseline[5]) / float(ours[5]):.1f}× on ground cells, "
+                f"{float(baseline[6]) / float(ours[6]):.1f}× under objects"
+            )
     print("\nGoals: samp12 total error ≤ 5 %; lot DEM RMSE ≤ 0.15 m (LiDAR), ≤ 0.5 m (radar).")
 
 

@@ -41,6 +41,10 @@ class LocalBroker:
     def delegate(self, request: DelegateRequest) -> DelegateReply:
         module = self._modules.get(request.delegatee)
         if module is None:
-            return DelegateReply(agent=request.delegatee, accepted=False, failed_check="capability",
-                                 reasons=[f"no agent {request.delegatee!r} is reachable"])
+            return DelegateReply(
+                agent=request.delegatee,
+                accepted=False,
+                failed_check="capability",
+                reasons=[f"no agent {request.delegatee!r} is reachable"],
+            )
         return module.accept(request)

@@ -102,15 +102,19 @@ def can_do(
         return CanDo(
             False,
             "window",
-            (f"{agent.id} would end {node.kind} at {end:.0f} s, after the window closes at {hi:.0f} s "
-             f"(start {start:.0f} s + {estimate.duration_s:.0f} s)",),
+            (
+                f"{agent.id} would end {node.kind} at {end:.0f} s, after the window closes at {hi:.0f} s "
+                f"(start {start:.0f} s + {estimate.duration_s:.0f} s)",
+            ),
             **base,
         )
     if estimate.duration_s > ctx.max_duration_s():
         return CanDo(
             False,
             "window",
-            (f"{agent.id} needs {estimate.duration_s:.0f} s for {node.kind}, over the {ctx.max_duration_s():.0f} s allowed",),
+            (
+                f"{agent.id} needs {estimate.duration_s:.0f} s for {node.kind}, over the {ctx.max_duration_s():.0f} s allowed",
+            ),
             **base,
         )
 
@@ -120,8 +124,10 @@ def can_do(
         return CanDo(
             False,
             "endurance",
-            (f"{agent.id} would need {airborne + estimate.return_s:.0f} s of flight with the way home, "
-             f"more than its {usable:.0f} s ({agent.endurance_s:.0f} s less {agent.reserve_fraction:.0%} reserve)",),
+            (
+                f"{agent.id} would need {airborne + estimate.return_s:.0f} s of flight with the way home, "
+                f"more than its {usable:.0f} s ({agent.endurance_s:.0f} s less {agent.reserve_fraction:.0%} reserve)",
+            ),
             **base,
         )
     return CanDo(True, airborne_s=airborne, **base)
@@ -164,7 +170,9 @@ def _estimate(agent, node, ctx, crs, here, first_leaf, exact, coverage) -> LeafE
                 return bad
         xy = np.array([_xy(wp, crs) for wp in points])
         legs = np.linalg.norm(np.diff(np.vstack([here, xy]), axis=0), axis=1).sum()
-        return LeafEstimate(float(legs) / (p.speed_mps or agent.cruise_speed_mps), homing(xy[-1], points[-1].alt), tuple(xy[-1]))
+        return LeafEstimate(
+            float(legs) / (p.speed_mps or agent.cruise_speed_mps), homing(xy[-1], points[-1].alt), tuple(xy[-1])
+        )
     if kind == "scan-map-single":
         return _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverage, (alt_lo, alt_hi))
     return "capability", f"{agent.id} has no estimate for {kind}"
@@ -193,8 +201,14 @@ def _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverag
     if exact:
         try:
             path = plan_coverage(
-                part, survey.swath_m, start_xy=here, home_xy=home, min_turn_radius=turn_radius, no_fly=no_fly,
-                keep_out_m=margin, config=coverage.model_copy(update={"overlap": p.overlap}),
+                part,
+                survey.swath_m,
+                start_xy=here,
+                home_xy=home,
+                min_turn_radius=turn_radius,
+                no_fly=no_fly,
+                keep_out_m=margin,
+                config=coverage.model_copy(update={"overlap": p.overlap}),
             )
         except CoverageError as exc:
             return "capability", f"{agent.id} cannot plan a coverage path: {exc}"
@@ -252,4 +266,3 @@ def _xy(pos, crs) -> tuple[float, float]:
 def lonlat_of(xy, crs) -> LonLat:
     lon, lat = utm2lonlat(xy[0], xy[1], crs)
     return LonLat(lon=float(lon), lat=float(lat))
-

@@ -97,9 +97,11 @@ class CoverageConfig(BaseModel):
 
     overlap: float = Field(0.2, ge=0.0, lt=1.0, description="lane spacing = swath × (1 − overlap)")
     angle_step_deg: float = Field(
-        2.0, gt=0.0, le=180.0, description="grid of candidate sweep directions, besides the polygon's edge directions")
+        2.0, gt=0.0, le=180.0, description="grid of candidate sweep directions, besides the polygon's edge directions"
+    )
     arc_step_deg: float = Field(
-        10.0, gt=0.0, le=90.0, description="turn arcs become waypoints at most this many degrees apart")
+        10.0, gt=0.0, le=90.0, description="turn arcs become waypoints at most this many degrees apart"
+    )
 
 
 @dataclass(frozen=True)
@@ -431,8 +433,9 @@ def _best_sweep_angle(part, region, spacing, step_deg) -> float:
         tied, edge = tied[sample | edge][:48], edge[sample | edge][:48]
     estimate = np.array([_length_estimate(part, region, a, spacing) for a in tied])
     near = estimate <= 1.01 * estimate.min()
-    return float(tied[np.argmin(np.where(near & edge, estimate, np.inf))] if (near & edge).any()
-                 else tied[np.argmin(estimate)])
+    return float(
+        tied[np.argmin(np.where(near & edge, estimate, np.inf))] if (near & edge).any() else tied[np.argmin(estimate)]
+    )
 
 
 def _lane_count(width, spacing):
@@ -547,8 +550,9 @@ def _order_passes(passes: list[_Pass], start) -> list[tuple[_Pass, int]]:
         first = min(lanes, key=lambda i: (passes[i].lane, i))
         entry = 0
     else:
-        first, entry = min(((i, e) for i in lanes for e in _ends(passes[i])),
-                           key=lambda ie: _dist(passes[ie[0]].xy[ie[1]], start))
+        first, entry = min(
+            ((i, e) for i in lanes for e in _ends(passes[i])), key=lambda ie: _dist(passes[ie[0]].xy[ie[1]], start)
+        )
     order = [(passes[first], entry)]
     todo = np.ones(n, dtype=bool)
     todo[first] = False
@@ -709,8 +713,10 @@ def _straight_leg(a, b, site) -> np.ndarray:
         return leg
     route = site.router("hug").shortest(a, b)
     if route is None:
-        raise CoverageError(f"no path from {site.where(a)} to {site.where(b)} around the no-fly zones: "
-                            "is one of them enclosed by the zones?")
+        raise CoverageError(
+            f"no path from {site.where(a)} to {site.where(b)} around the no-fly zones: "
+            "is one of them enclosed by the zones?"
+        )
     return route
 
 
@@ -783,8 +789,10 @@ def _turn_into(pose, p: _Pass, entry: int, site, arc_step_deg):
     start = (pose[0][0], pose[0][1], pose[1])
     goals = [(xy[0][0], xy[0][1], _heading(xy[0], xy[1])) for xy in options]  # along the first chord: no kink
     # best first over every option's words: the first one clear is the shortest clear one
-    words = sorted(((w.length, i, w) for i, g in enumerate(goals) for w in dubins_words(start, g, site.radius)),
-                   key=lambda t: t[:2])
+    words = sorted(
+        ((w.length, i, w) for i, g in enumerate(goals) for w in dubins_words(start, g, site.radius)),
+        key=lambda t: t[:2],
+    )
     for _, i, word in words:
         leg = _sampled(word, goals[i], arc_step_deg)
         if site.clear(leg):
@@ -795,7 +803,8 @@ def _turn_into(pose, p: _Pass, entry: int, site, arc_step_deg):
             return *via, xy
     raise CoverageError(
         f"a fixed-wing with turn radius {site.radius:g} m cannot fly from {site.where(pose[0])} "
-        f"to {site.where(p.xy[entry])} without crossing a no-fly zone")
+        f"to {site.where(p.xy[entry])} without crossing a no-fly zone"
+    )
 
 
 def _via_dubins(a, b, site, arc_step_deg):
@@ -929,8 +938,9 @@ def _with_transits(path: CoveragePath, local, site, start, home, arc_step_deg) -
     if start is not None:
         joining = None if len(local) < 2 else _heading(local[0], local[1])
         xy, words = _routed(site, start, local[0], None, joining, arc_step_deg, ("the start", "the entry"))
-        update.update(transit=xy + site.origin, transit_m=_polyline_length(xy),
-                      transit_legs=_in_world(words, site.origin))
+        update.update(
+            transit=xy + site.origin, transit_m=_polyline_length(xy), transit_legs=_in_world(words, site.origin)
+        )
     if home is not None:
         leaving = None if len(local) < 2 else _heading(local[-2], local[-1])
         xy, words = _routed(site, local[-1], home, leaving, None, arc_step_deg, ("the last waypoint", "home"))
@@ -957,7 +967,8 @@ def _routed(site, a, b, heading_a, heading_b, arc_step_deg, names):
         if mid is None:
             raise CoverageError(
                 f"a fixed-wing with turn radius {site.radius:g} m finds no way from {names[0]} {site.where(a)} "
-                f"to {names[1]} {site.where(b)} around the no-fly zones")
+                f"to {names[1]} {site.where(b)} around the no-fly zones"
+            )
     head = [a[None]] if a_out is not None else []
     tail = [b[None]] if b_out is not None else []
     xy = np.vstack(head + [mid] + tail)
@@ -983,8 +994,15 @@ def _free_dubins(site, a, b, heading_a, heading_b, arc_step_deg):
     free_b = _tangents(b, (a[0], a[1], heading_a), site.radius, math.pi) if heading_a is not None else []
     starts = [(a[0], a[1], h) for h in ([heading_a] if heading_a is not None else [*free_a, *fan])]
     goals = [(b[0], b[1], h) for h in ([heading_b] if heading_b is not None else [*free_b, *fan])]
-    words = sorted(((w.length, i, j, w) for i, s in enumerate(starts) for j, g in enumerate(goals)
-                    for w in dubins_words(s, g, site.radius)), key=lambda t: t[:3])
+    words = sorted(
+        (
+            (w.length, i, j, w)
+            for i, s in enumerate(starts)
+            for j, g in enumerate(goals)
+            for w in dubins_words(s, g, site.radius)
+        ),
+        key=lambda t: t[:3],
+    )
     for _, _, j, word in words:
         leg = _sampled(word, goals[j], arc_step_deg)
         if site.clear(leg):

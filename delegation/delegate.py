@@ -33,8 +33,8 @@ from delegation.keep_out import DEFAULT_KEEP_OUT_M, KeepOutError, clear_of_keep_
 from delegation.messages import Bid, CallForProposals, DelegateRequest
 from delegation.partition import PartitionConfig, PartitionError, PartitionResult, partition_region
 from delegation.schedule import plan_network
-from mapping.timing import Stopwatch
 from mapping.geo import geometry_lonlat2utm, geometry_utm2lonlat, lonlat2utm, utm_crs_for_geometry
+from mapping.timing import Stopwatch
 from tst.constraints import TemporalConstraint
 from tst.geojson import GeoPolygon
 from tst.model import Node, ScanMapNode, ScanMapSingleNode, ScanMapSingleParams
@@ -68,14 +68,22 @@ class Outcome:
 class Delegator:
     """The delegation module that expands tasks and runs auctions (the ground station's, typically)."""
 
-    def __init__(self, broker: Broker, me: str = "gs", partition: PartitionConfig | None = None, stopwatch: Stopwatch | None = None):
+    def __init__(
+        self,
+        broker: Broker,
+        me: str = "gs",
+        partition: PartitionConfig | None = None,
+        stopwatch: Stopwatch | None = None,
+    ):
         self.broker = broker
         self.me = me
         self.partition_config = partition or PartitionConfig()
         self.stopwatch = stopwatch or Stopwatch()
         self.events: list[DelegationEvent] = []
 
-    def delegate(self, a1: str, a2: str, node: Node, context: DelegationContext, invited: list[str] | None = None) -> Outcome:
+    def delegate(
+        self, a1: str, a2: str, node: Node, context: DelegationContext, invited: list[str] | None = None
+    ) -> Outcome:
         """Delegate(A1, A2, node, context)."""
         if a2 != self.me:
             return self._ask(a1, a2, node, context)
@@ -97,12 +105,15 @@ class Delegator:
             return Outcome(False, node, context, reason)
         self._log(a1, a2, node, "accepted", f"{reply.duration_s:.0f} s, done at {reply.end_s:.0f} s")
         before = context.committed(a2)
-        after = Commitment(busy_s=reply.end_s, position=reply.end_position, airborne_s=reply.airborne_s, leaves=before.leaves + 1)
+        after = Commitment(
+            busy_s=reply.end_s, position=reply.end_position, airborne_s=reply.airborne_s, leaves=before.leaves + 1
+        )
         taken = reply.node
         order = list(reply.leaf_durations)  # the agent flies its leaves one after another, in this order
         flown = sorted((n for _, n in taken.walk() if n.id in reply.leaf_durations), key=lambda n: order.index(n.id))
-        return Outcome(True, taken, context.with_commitment(a2, after), durations=dict(reply.leaf_durations),
-                       sequences={a2: flown})
+        return Outcome(
+            True, taken, context.with_commitment(a2, after), durations=dict(reply.leaf_durations), sequences={a2: flown}
+        )
 
     # --- A2 is the delegator: expand, auction, or recurse ---
 
@@ -155,11 +166,18 @@ class Delegator:
         with self.stopwatch.stage("expansion"):
             crs = utm_crs_for_geometry(node.params.region.to_shapely())
             region, no_fly = _areas_utm(node, crs)
-            prototype = ScanMapSingleNode(params=ScanMapSingleParams(
-                region=node.params.region, no_fly=node.params.no_fly, overlap=node.params.overlap,
-                keep_out_m=node.params.keep_out_m))
+            prototype = ScanMapSingleNode(
+                params=ScanMapSingleParams(
+                    region=node.params.region,
+                    no_fly=node.params.no_fly,
+                    overlap=node.params.overlap,
+                    keep_out_m=node.params.keep_out_m,
+                )
+            )
         with self.stopwatch.stage("auction"):
-            bids = self.broker.call_for_proposals(CallForProposals(node=prototype, context=context.below(node), invited=invited))
+            bids = self.broker.call_for_proposals(
+                CallForProposals(node=prototype, context=context.below(node), invited=invited)
+            )
         capable = sorted(
             (b for b in bids if b.ok or b.failed_check in ("window", "endurance")),
             key=lambda b: (-(b.sweep_rate_m2ps or 0.0), b.agent),
@@ -184,7 +202,13 @@ class Delegator:
                 kept_out = margin_shares(partition.parts, lost, margin)
                 order = np.argsort(-partition.areas, kind="stable")  # auction the big parts first
                 expansion = concurrent_scan(node, [parts[i] for i in order], [float(kept_out[i]) for i in order])
-            self._log(self.me, self.me, node, "expanded", f"into C(scan-map-single × {n}) for {', '.join(b.agent for b in team)}")
+            self._log(
+                self.me,
+                self.me,
+                node,
+                "expanded",
+                f"into C(scan-map-single × {n}) for {', '.join(b.agent for b in team)}",
+            )
             out = self._delegate_children(expansion, context, [b.agent for b in team])
             if out.ok:
                 conflict = self._temporal_conflict(out, context)

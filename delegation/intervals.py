@@ -36,7 +36,7 @@ def interval_conflicts(root: Node) -> list[str]:
                 f"and {hi[1]} at most {hi[0]:g} m"
             )
         for i, (a, a_label) in enumerate(sensors):
-            for b, b_label in sensors[i + 1:]:
+            for b, b_label in sensors[i + 1 :]:
                 if not a & b and node.label in (a_label, b_label):
                     conflicts.append(
                         f"sensor constraints cannot both hold: {a_label} requires {' or '.join(sorted(a))} "

@@ -76,7 +76,8 @@ def clear_of_keep_out(region, no_fly, margin_m: float, what: str = "the region",
         sizes = ", ".join(f"{g.area / 1e4:.2f} ha" for g in big)
         raise KeepOutError(
             f"the no-fly zones and their {margin_m:g} m keep-out margin cut {what} into {len(big)} "
-            f"disconnected pieces ({sizes}); give each piece its own goal, or lower keep_out_m")
+            f"disconnected pieces ({sizes}); give each piece its own goal, or lower keep_out_m"
+        )
     return pieces[0], free.difference(pieces[0])
 
 

@@ -15,14 +15,16 @@ from delegation.context import Commitment, DelegationContext
 from delegation.coverage import CoverageConfig
 from delegation.messages import Bid, CallForProposals, DelegateReply, DelegateRequest
 from delegation.profiles import AgentProfile
-from mapping.timing import Stopwatch
 from mapping.geo import geometry_utm2lonlat, utm2lonlat
+from mapping.timing import Stopwatch
 from tst.geojson import GeoPolygon
 from tst.model import Node, Waypoint
 
 
 class DelegationModule:
-    def __init__(self, profile: AgentProfile, coverage: CoverageConfig | None = None, stopwatch: Stopwatch | None = None):
+    def __init__(
+        self, profile: AgentProfile, coverage: CoverageConfig | None = None, stopwatch: Stopwatch | None = None
+    ):
         self.profile = profile
         self.coverage = coverage or CoverageConfig()
         self.stopwatch = stopwatch or Stopwatch()
@@ -55,7 +57,9 @@ class DelegationModule:
         with self.stopwatch.stage("coverage"):
             result, node, durations = self._check_subtree(request.node, request.context, exact=True)
         if not result.ok:
-            return DelegateReply(agent=self.id, accepted=False, failed_check=result.failed_check, reasons=list(result.reasons))
+            return DelegateReply(
+                agent=self.id, accepted=False, failed_check=result.failed_check, reasons=list(result.reasons)
+            )
         end_position = lonlat_of(result.estimate.end_xy, result.crs) if result.estimate else None
         return DelegateReply(
             agent=self.id,
@@ -70,7 +74,9 @@ class DelegationModule:
 
     # --- one leaf, or a subtree of leaves flown one after the other ---
 
-    def _check_subtree(self, node: Node, context: DelegationContext, exact: bool) -> tuple[CanDo, Node, dict[UUID, float]]:
+    def _check_subtree(
+        self, node: Node, context: DelegationContext, exact: bool
+    ) -> tuple[CanDo, Node, dict[UUID, float]]:
         """Can-do over a leaf, or over a subtree's leaves flown in order; with each leaf's duration."""
         if node.is_elementary:
             result = can_do(self.profile, node, context, exact=exact, coverage=self.coverage)
@@ -93,14 +99,22 @@ class DelegationModule:
             children.append(filled)
             durations.update(child_durations)
             ctx = ctx.with_commitment(self.id, self._commitment_after(ctx, result))
-        span = CanDo(True, start_s=first.start_s, end_s=last.end_s, airborne_s=last.airborne_s,
-                     estimate=last.estimate, crs=last.crs)
+        span = CanDo(
+            True,
+            start_s=first.start_s,
+            end_s=last.end_s,
+            airborne_s=last.airborne_s,
+            estimate=last.estimate,
+            crs=last.crs,
+        )
         return span, node.model_copy(update={"agent": self.id, "children": children}), durations
 
     def _commitment_after(self, ctx: DelegationContext, result: CanDo) -> Commitment:
         before = ctx.committed(self.id)
         position = lonlat_of(result.estimate.end_xy, result.crs) if result.estimate else before.position
-        return Commitment(busy_s=result.end_s, position=position, airborne_s=result.airborne_s, leaves=before.leaves + 1)
+        return Commitment(
+            busy_s=result.end_s, position=position, airborne_s=result.airborne_s, leaves=before.leaves + 1
+        )
 
     def _fill(self, node: Node, result: CanDo) -> Node:
         """The node as this agent will fly it: its id, and for scans the sensor, altitude, path and way home."""

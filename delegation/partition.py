@@ -67,8 +67,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -110,13 +110,15 @@ class PartitionConfig(BaseModel):
     min_cells: int = Field(4_000, ge=1, description="lower bound on grid cells")
     cells_smallest_part: int = Field(300, ge=1, description="grid resolution target for the smallest part")
     anchor_share: float = Field(0.25, ge=0, description="parts below this × 1/n grow from the cell nearest their start")
-    anchor_max_error: float = Field(0.01, gt=0, description="anchored partitions less balanced than this are redone unanchored")
+    anchor_max_error: float = Field(
+        0.01, gt=0, description="anchored partitions less balanced than this are redone unanchored"
+    )
     balance_tolerance: float = Field(0.002, gt=0, description="relative area error that stops balancing")
     max_balance_iterations: int = Field(400, ge=1, description="assignments per balancing run")
     lloyd_iterations: int = Field(4, ge=0, description="site re-centring rounds")
 
     @model_validator(mode="after")
-    def _cell_bounds_ordered(self) -> "PartitionConfig":
+    def _cell_bounds_ordered(self) -> PartitionConfig:
         if self.min_cells > self.max_cells:
             raise ValueError(f"min_cells ({self.min_cells}) exceeds max_cells ({self.max_cells})")
         return self
@@ -166,9 +168,7 @@ def partition_region(
 
     grid = _build_grid(polygon, n, float(agent_weights.min() / agent_weights.sum()), cfg)
     if n > grid.size:
-        raise PartitionError(
-            f"more parts ({n}) than grid cells ({grid.size}); request fewer parts or raise max_cells"
-        )
+        raise PartitionError(f"more parts ({n}) than grid cells ({grid.size}); request fewer parts or raise max_cells")
     graph = _build_graph(grid, polygon)
     fractions = agent_weights / agent_weights.sum()
     # A small share fits beside its agent's start without crowding anyone, so it grows
@@ -710,8 +710,13 @@ def _balance(voronoi: _Voronoi, w0: np.ndarray, tol: float, budget: int) -> tupl
 
 
 def _balanced_partition(
-    grid: _Grid, graph: _Graph, sites: np.ndarray, targets: np.ndarray, starts: np.ndarray,
-    anchored: np.ndarray, cfg: PartitionConfig,
+    grid: _Grid,
+    graph: _Graph,
+    sites: np.ndarray,
+    targets: np.ndarray,
+    starts: np.ndarray,
+    anchored: np.ndarray,
+    cfg: PartitionConfig,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Lloyd rounds of balanced Voronoi partitions, then the exchange; returns labels, sites, iterations."""
     w = np.zeros(len(sites))

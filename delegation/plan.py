@@ -10,7 +10,7 @@ keep-out margin each agent kept from the no-fly zones with the ground it took.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import pyproj
 import shapely
@@ -26,8 +26,8 @@ from delegation.partition import PartitionConfig, PartitionResult
 from delegation.profiles import Fleet
 from delegation.schedule import plan_network, with_windows
 from delegation.stn import STNResult
-from mapping.timing import Stopwatch
 from mapping.geo import geometry_lonlat2utm, lonlat2utm, utm_crs_for_bounds
+from mapping.timing import Stopwatch
 from tst.constraints import TimeWindowConstraint
 from tst.model import Node
 
@@ -81,7 +81,9 @@ class PlanResult:
         return sum(a.kept_out_m2 for a in self.agents)
 
 
-def plan_mission(goal: Node, fleet: Fleet, mission_start: datetime | None = None, config: PlanConfig | None = None) -> PlanResult:
+def plan_mission(
+    goal: Node, fleet: Fleet, mission_start: datetime | None = None, config: PlanConfig | None = None
+) -> PlanResult:
     """Check the goal's altitude and sensor constraints, Delegate(operator, delegator, goal, context),
     then check the resulting plan's temporal network."""
     config = config or PlanConfig()
@@ -93,7 +95,9 @@ def plan_mission(goal: Node, fleet: Fleet, mission_start: datetime | None = None
     delegator = Delegator(LocalBroker(modules), config.delegator, config.partition, stopwatch)
 
     outcome = delegator.delegate(config.operator, config.delegator, goal, DelegationContext(mission_start=start))
-    result = PlanResult(outcome.ok, outcome.node, start, outcome.reason, events=delegator.events, partitions=outcome.partitions)
+    result = PlanResult(
+        outcome.ok, outcome.node, start, outcome.reason, events=delegator.events, partitions=outcome.partitions
+    )
     if outcome.ok:
         with stopwatch.stage("schedule"):
             stn = plan_network(outcome.node, start, outcome.durations, outcome.sequences.items()).check()
@@ -110,12 +114,14 @@ def plan_mission(goal: Node, fleet: Fleet, mission_start: datetime | None = None
 def default_mission_start(goal: Node) -> datetime:
     """The goal's earliest `not_before`, else now (UTC)."""
     starts = [c.not_before for c in goal.constraints if isinstance(c, TimeWindowConstraint) and c.not_before]
-    return min(starts) if starts else datetime.now(timezone.utc).replace(microsecond=0)
+    return min(starts) if starts else datetime.now(UTC).replace(microsecond=0)
 
 
 def _agent_rows(plan: Node, fleet: Fleet, outcome) -> tuple[pyproj.CRS, list[AgentRow]]:
     leaves = [n for _, n in plan.walk() if n.kind == "scan-map-single" and n.agent]
-    regions = [leaf.params.region.to_shapely() for leaf in leaves] or [shapely.Point(a.start.lon, a.start.lat) for a in fleet.agents]
+    regions = [leaf.params.region.to_shapely() for leaf in leaves] or [
+        shapely.Point(a.start.lon, a.start.lat) for a in fleet.agents
+    ]
     crs = utm_crs_for_bounds(*shapely.union_all(regions).bounds)
     rows = []
     for agent in fleet.agents:
@@ -128,20 +134,22 @@ def _agent_rows(plan: Node, fleet: Fleet, outcome) -> tuple[pyproj.CRS, list[Age
             area += part.area
             covered += _covered_area(leaf, part, crs)
         committed = outcome.context.committed(agent.id)
-        rows.append(AgentRow(
-            agent=agent.id,
-            platform=agent.platform,
-            leaves=len(mine),
-            sensor=mine[0].params.sensor or "",
-            altitude_m=mine[0].params.altitude_m or 0.0,
-            area_m2=area,
-            path_length_m=sum(leaf.params.path_length_m or 0.0 for leaf in mine),
-            duration_s=sum(outcome.durations.get(leaf.id, 0.0) for leaf in mine),
-            cost_s=committed.busy_s,
-            coverage_fraction=covered / area if area else 0.0,
-            keep_out_m=max(leaf.params.keep_out_m or 0.0 for leaf in mine),
-            kept_out_m2=sum(leaf.params.kept_out_m2 or 0.0 for leaf in mine),
-        ))
+        rows.append(
+            AgentRow(
+                agent=agent.id,
+                platform=agent.platform,
+                leaves=len(mine),
+                sensor=mine[0].params.sensor or "",
+                altitude_m=mine[0].params.altitude_m or 0.0,
+                area_m2=area,
+                path_length_m=sum(leaf.params.path_length_m or 0.0 for leaf in mine),
+                duration_s=sum(outcome.durations.get(leaf.id, 0.0) for leaf in mine),
+                cost_s=committed.busy_s,
+                coverage_fraction=covered / area if area else 0.0,
+                keep_out_m=max(leaf.params.keep_out_m or 0.0 for leaf in mine),
+                kept_out_m2=sum(leaf.params.kept_out_m2 or 0.0 for leaf in mine),
+            )
+        )
     return crs, rows
 
 

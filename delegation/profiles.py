@@ -99,7 +99,10 @@ class AgentProfile(BaseModel):
     def _consistent(self) -> AgentProfile:
         if self.min_altitude_m > self.max_altitude_m:
             raise ValueError(f"min_altitude_m {self.min_altitude_m} is above max_altitude_m {self.max_altitude_m}")
-        if self.survey_altitude_m is not None and not self.min_altitude_m <= self.survey_altitude_m <= self.max_altitude_m:
+        if (
+            self.survey_altitude_m is not None
+            and not self.min_altitude_m <= self.survey_altitude_m <= self.max_altitude_m
+        ):
             raise ValueError(
                 f"survey_altitude_m {self.survey_altitude_m} is outside [{self.min_altitude_m}, {self.max_altitude_m}]"
             )
@@ -107,7 +110,9 @@ class AgentProfile(BaseModel):
             raise ValueError("a fixed-wing needs min_turn_radius_m > 0")
         for kind in self.capabilities or []:
             if kind not in ELEMENTARY_KINDS:
-                raise ValueError(f"capability {kind!r} is not an elementary kind ({', '.join(sorted(ELEMENTARY_KINDS))})")
+                raise ValueError(
+                    f"capability {kind!r} is not an elementary kind ({', '.join(sorted(ELEMENTARY_KINDS))})"
+                )
         if self.platform == "fixed-wing" and "hover" in (self.capabilities or []):
             raise ValueError("a fixed-wing cannot hover")
         return self

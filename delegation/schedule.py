@@ -33,7 +33,9 @@ def plan_network(
     for _, node in root.walk():
         if d := (durations or {}).get(node.id):
             who = f" for {node.agent}" if node.agent else ""
-            stn.add(ts(node), te(node), lo=d, reason=f"{node.label}{who} needs at least {d:.0f} s (estimated flight time)")
+            stn.add(
+                ts(node), te(node), lo=d, reason=f"{node.label}{who} needs at least {d:.0f} s (estimated flight time)"
+            )
         for c in node.constraints:
             _add_constraint(stn, root, node, c, mission_start)
     for agent, leaves in agent_sequences:
@@ -46,14 +48,26 @@ def _add_constraint(stn, root, node, c, mission_start) -> None:
     if isinstance(c, TimeWindowConstraint):
         if c.not_before is not None:
             s = (c.not_before - mission_start).total_seconds()
-            stn.add(stn.ORIGIN, ts(node), lo=s, reason=f"{node.label} must not start before {c.not_before:%H:%M:%S} ({s:.0f} s after mission start)")
+            stn.add(
+                stn.ORIGIN,
+                ts(node),
+                lo=s,
+                reason=f"{node.label} must not start before {c.not_before:%H:%M:%S} ({s:.0f} s after mission start)",
+            )
         if c.not_after is not None:
             s = (c.not_after - mission_start).total_seconds()
-            stn.add(stn.ORIGIN, te(node), hi=s, reason=f"{node.label} must end by {c.not_after:%H:%M:%S} ({s:.0f} s after mission start)")
+            stn.add(
+                stn.ORIGIN,
+                te(node),
+                hi=s,
+                reason=f"{node.label} must end by {c.not_after:%H:%M:%S} ({s:.0f} s after mission start)",
+            )
     elif isinstance(c, DurationConstraint):
         lo = c.min_s if c.min_s is not None else float("-inf")
         hi = c.max_s if c.max_s is not None else float("inf")
-        stn.add(ts(node), te(node), lo=lo, hi=hi, reason=f"{node.label} must last {c.describe().removeprefix('lasting ')}")
+        stn.add(
+            ts(node), te(node), lo=lo, hi=hi, reason=f"{node.label} must last {c.describe().removeprefix('lasting ')}"
+        )
     elif isinstance(c, TemporalConstraint):
         a, b = find(root, c.from_.node), find(root, c.to.node)
         if a is None or b is None:  # refers outside this subtree: checked with the whole plan

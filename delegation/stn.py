@@ -225,11 +225,17 @@ class _DistanceGraph:
         src, dst, weight, which, is_lower = [], [], [], [], []
         for k, c in enumerate(constraints):
             if c.hi < inf:  # t_b - t_a <= hi
-                src.append(index[c.a]); dst.append(index[c.b]); weight.append(c.hi)
-                which.append(k); is_lower.append(False)
+                src.append(index[c.a])
+                dst.append(index[c.b])
+                weight.append(c.hi)
+                which.append(k)
+                is_lower.append(False)
             if c.lo > -inf:  # t_a - t_b <= -lo
-                src.append(index[c.b]); dst.append(index[c.a]); weight.append(-c.lo)
-                which.append(k); is_lower.append(True)
+                src.append(index[c.b])
+                dst.append(index[c.a])
+                weight.append(-c.lo)
+                which.append(k)
+                is_lower.append(True)
         return cls._sorted(
             len(index),
             np.array(src, dtype=np.intp),

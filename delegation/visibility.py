@@ -14,7 +14,6 @@ import shapely
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra, shortest_path
 
-
 _MAX_HOPS = 4096  # points whose hops `length` remembers
 
 

@@ -145,9 +145,7 @@ def dbscan_labels(xyz: np.ndarray, eps: float = 0.5, min_points: int = 5) -> np.
     """
     points = checked_metric_xyz(xyz)
     _require(eps > 0, f"eps must be positive, got {eps}")
-    _require(
-        int(min_points) == min_points and min_points >= 1, f"min_points must be an integer ≥ 1, got {min_points}"
-    )
+    _require(int(min_points) == min_points and min_points >= 1, f"min_points must be an integer ≥ 1, got {min_points}")
     if len(points) == 0:
         return np.empty(0, dtype=np.int64)
     import open3d as o3d  # heavy; only DBSCAN needs it

@@ -315,8 +315,9 @@ def _las_grid(lo: np.ndarray, hi: np.ndarray, crs: pyproj.CRS | None) -> tuple[n
     """Offsets and scales: a millimetre grid about whole units near the centre, coarser only where int32
     cannot reach the cloud's extent (`lo`, `hi`: its bounding box)."""
     horizontal_m, vertical_m = _metres_per_unit(crs)
-    scales = np.array([10.0 ** math.floor(math.log10(_LAS_PRECISION_M / m) + 1e-9) for m in
-                       (horizontal_m, horizontal_m, vertical_m)])
+    scales = np.array(
+        [10.0 ** math.floor(math.log10(_LAS_PRECISION_M / m) + 1e-9) for m in (horizontal_m, horizontal_m, vertical_m)]
+    )
     offsets = np.floor(0.5 * (lo + hi))
     reach = np.maximum(hi - offsets, offsets - lo)
     while (reach / scales > _INT32_REACH).any():
@@ -334,7 +335,7 @@ def _write_las(cloud: PointCloud, tmp: Path, compress: bool, keep: np.ndarray | 
     if keep is None:
         chunks = [slice(start, start + _LAS_CHUNK_POINTS) for start in starts]
     else:
-        chunks = [start + np.flatnonzero(keep[start:start + _LAS_CHUNK_POINTS]) for start in starts]
+        chunks = [start + np.flatnonzero(keep[start : start + _LAS_CHUNK_POINTS]) for start in starts]
         chunks = [index for index in chunks if len(index)]
     intensity = attributes.get("intensity")
     lossless = intensity is None or all(_whole_uint16(intensity[index]) for index in chunks)
@@ -350,10 +351,20 @@ def _write_las(cloud: PointCloud, tmp: Path, compress: bool, keep: np.ndarray | 
     if cloud.crs is not None:
         header.add_crs(cloud.crs)
     # In chunks of _LAS_CHUNK_POINTS: never a whole-file laspy record (or selected copy) beside the cloud.
-    records = (_las_points(header, world[index], {name: v[index] for name, v in attributes.items()},
-                           intensity if intensity is None else intensity[index], lossless) for index in chunks)
-    with laspy.open(str(tmp), mode="w", header=header, do_compress=compress) as writer, \
-            _prefetched(records) as prepared:
+    records = (
+        _las_points(
+            header,
+            world[index],
+            {name: v[index] for name, v in attributes.items()},
+            intensity if intensity is None else intensity[index],
+            lossless,
+        )
+        for index in chunks
+    )
+    with (
+        laspy.open(str(tmp), mode="w", header=header, do_compress=compress) as writer,
+        _prefetched(records) as prepared,
+    ):
         for points in prepared:
             writer.write_points(points)
 
@@ -394,8 +405,24 @@ def _las_points(header, world: np.ndarray, attributes: dict[str, np.ndarray], in
 # --- PLY and PCD (Open3D's tensor API, which keeps named attributes) -----------------------------
 
 
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_PLY_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 
 
 def _ply_point_count(path: Path) -> int:
@@ -410,8 +437,9 @@ def _ply_point_count(path: Path) -> int:
     if end < 0:
         raise CloudFileError(path, "its PLY header has no end_header line")
     body = end + len(b"end_header") + (2 if head[end + 10 : end + 12] == b"\r\n" else 1)
-    binary = any(line.split()[:2] in (["format", "binary_little_endian"], ["format", "binary_big_endian"])
-                 for line in lines)
+    binary = any(
+        line.split()[:2] in (["format", "binary_little_endian"], ["format", "binary_big_endian"]) for line in lines
+    )
     elements: list[list] = []  # [name, count, bytes per row or None when a row holds lists]
     for line in lines:
         words = line.split()
@@ -581,7 +609,7 @@ def _write_text(cloud: PointCloud, tmp: Path) -> None:
     decimals = [max(0, math.ceil(-math.log10(_TEXT_PRECISION_M / m) - 1e-9)) for m in (horizontal_m, vertical_m)]
     formats = [f"%.{decimals[0]}f", f"%.{decimals[0]}f", f"%.{decimals[1]}f"]
     columns = [cloud.world_xyz]
-    for name, values in cloud.attributes.items():
+    for values in cloud.attributes.values():
         kind = values.dtype
         formats.append("%d" if kind.kind in "ui" else "%.17g" if kind == np.float64 else "%.9g")
         columns.append(values.reshape(-1, 1).astype(np.float64))

@@ -235,7 +235,11 @@ def _run_icp_family(
     def iterate(start: np.ndarray, iterations: int) -> _reg.RegistrationResult:
         """One Open3D call from `start`, capped at `iterations`."""
         return register(
-            clouds.source, clouds.target, config.max_correspondence_distance, start, estimation,
+            clouds.source,
+            clouds.target,
+            config.max_correspondence_distance,
+            start,
+            estimation,
             _criteria(config, iterations),
         )
 

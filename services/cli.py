@@ -8,7 +8,6 @@ from __future__ import annotations
 import sys
 from datetime import datetime
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -22,10 +21,13 @@ app = typer.Typer(
 tst_app = typer.Typer(help="Task Specification Trees: schema, validation and drawing.", no_args_is_help=True)
 app.add_typer(tst_app, name="tst")
 from services.radar_cli import radar_app  # noqa: E402  (typer only; its commands import the radar modules)
+
 app.add_typer(radar_app, name="radar")
 from services.fly_cli import fly_command  # noqa: E402  (typer only; the command imports the agent)
+
 app.command("fly")(fly_command)
 from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the command imports agents.sitl)
+
 app.command("sitl")(sitl_command)
 
 
@@ -51,11 +53,13 @@ def _read_tst(path: Path):
 def plan(
     goal: Path = typer.Argument(..., help="Goal TST (.json or .yaml)."),
     fleet: Path = typer.Option(..., "--fleet", "-f", help="Fleet file listing agent profiles (.yaml or .json)."),
-    out: Path = typer.Option(Path("out/plan"), "--out", "-o", help="Directory for plan.json, plan.geojson and plan.png."),
-    start: Optional[str] = typer.Option(
+    out: Path = typer.Option(
+        Path("out/plan"), "--out", "-o", help="Directory for plan.json, plan.geojson and plan.png."
+    ),
+    start: str | None = typer.Option(
         None, "--start", help="Mission start, ISO 8601 with timezone. Default: the goal's not_before, else now."
     ),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Planner config (.yaml/.json), see PlanConfig."),
+    config: Path | None = typer.Option(None, "--config", "-c", help="Planner config (.yaml/.json), see PlanConfig."),
 ) -> None:
     """Expand, auction and allocate a goal TST over a fleet; write the plan TST, GeoJSON and a picture.
 
@@ -94,16 +98,37 @@ def plan(
         _fail(f"the goal cannot be satisfied: {result.reason}", code=2)
 
     console.print(render_tree(result.plan), highlight=False, markup=False)
-    table = Table(title=f"plan for {goal_tst.label}, mission start {result.mission_start.isoformat()}", box=box.SIMPLE_HEAD)
-    columns = ("agent", "platform", "sensor", "alt m", "area ha", "path km", "flight min", "done at min", "coverage",
-               "margin m", "lost ha")
+    table = Table(
+        title=f"plan for {goal_tst.label}, mission start {result.mission_start.isoformat()}", box=box.SIMPLE_HEAD
+    )
+    columns = (
+        "agent",
+        "platform",
+        "sensor",
+        "alt m",
+        "area ha",
+        "path km",
+        "flight min",
+        "done at min",
+        "coverage",
+        "margin m",
+        "lost ha",
+    )
     for column in columns:
         table.add_column(column, justify="left" if column in ("agent", "platform", "sensor") else "right")
     for row in result.agents:
         table.add_row(
-            row.agent, row.platform, row.sensor, f"{row.altitude_m:g}", f"{row.area_m2 / 1e4:.2f}",
-            f"{row.path_length_m / 1000:.2f}", f"{row.duration_s / 60:.1f}", f"{row.cost_s / 60:.1f}",
-            f"{row.coverage_fraction:.1%}", f"{row.keep_out_m:g}", f"{row.kept_out_m2 / 1e4:.2f}",
+            row.agent,
+            row.platform,
+            row.sensor,
+            f"{row.altitude_m:g}",
+            f"{row.area_m2 / 1e4:.2f}",
+            f"{row.path_length_m / 1000:.2f}",
+            f"{row.duration_s / 60:.1f}",
+            f"{row.cost_s / 60:.1f}",
+            f"{row.coverage_fraction:.1%}",
+            f"{row.keep_out_m:g}",
+            f"{row.kept_out_m2 / 1e4:.2f}",
         )
     console.print(table)
     for partition in result.partitions:
@@ -113,8 +138,10 @@ def plan(
         )
     if result.kept_out_m2 > 0.0:
         outside = result.kept_out_m2 + sum(row.area_m2 for row in result.agents)
-        console.print(f"keep-out: {result.kept_out_m2 / 1e4:.2f} ha beside the no-fly zones lost to the margin "
-                      f"({result.kept_out_m2 / outside:.1%} of the ground outside them)")
+        console.print(
+            f"keep-out: {result.kept_out_m2 / 1e4:.2f} ha beside the no-fly zones lost to the margin "
+            f"({result.kept_out_m2 / outside:.1%} of the ground outside them)"
+        )
     try:
         written = write_plan(goal_tst, result, fleet_model, out)
     except OSError as exc:  # disk full, permissions: nothing was written
@@ -125,11 +152,18 @@ def plan(
 @app.command()
 def terrain(
     cloud_file: Path = typer.Argument(..., metavar="CLOUD", help="Point cloud: .las, .laz, .ply, .pcd or .xyz."),
-    out: Path = typer.Option(Path("out/terrain"), "--out", "-o", help="Directory for dem.tif, mesh.ply, ground.laz, terrain.png."),
-    resolution: Optional[float] = typer.Option(None, "--resolution", "-r", help="DEM cell size in metres (default 0.5)."),
-    ground: Optional[str] = typer.Option(None, "--ground", "-g", help="Ground segmentation: smrf (aerial LiDAR, the default) or dbscan (the radar paper's)."),
-    crs: Optional[str] = typer.Option(None, "--crs", help="CRS for a file that carries none, e.g. EPSG:32633."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Terrain config (.yaml/.json), see TerrainConfig."),
+    out: Path = typer.Option(
+        Path("out/terrain"), "--out", "-o", help="Directory for dem.tif, mesh.ply, ground.laz, terrain.png."
+    ),
+    resolution: float | None = typer.Option(None, "--resolution", "-r", help="DEM cell size in metres (default 0.5)."),
+    ground: str | None = typer.Option(
+        None,
+        "--ground",
+        "-g",
+        help="Ground segmentation: smrf (aerial LiDAR, the default) or dbscan (the radar paper's).",
+    ),
+    crs: str | None = typer.Option(None, "--crs", help="CRS for a file that carries none, e.g. EPSG:32633."),
+    config: Path | None = typer.Option(None, "--config", "-c", help="Terrain config (.yaml/.json), see TerrainConfig."),
 ) -> None:
     """Build terrain layers from a cloud: ground points, a DEM GeoTIFF, a surface mesh and a picture.
 
@@ -165,7 +199,9 @@ def terrain(
         with status:
             cloud = read_cloud(cloud_file, crs=crs_override)
             if cloud.crs is None:
-                _fail(f"{cloud_file}: the file carries no CRS, and a georeferenced DEM needs one; pass --crs, e.g. --crs EPSG:32633")
+                _fail(
+                    f"{cloud_file}: the file carries no CRS, and a georeferenced DEM needs one; pass --crs, e.g. --crs EPSG:32633"
+                )
             result = build_terrain(cloud, terrain_config, progress=lambda step: status.update(f"{step}…"))
             status.update("writing files…")
             written = write_terrain(result, out)
@@ -185,8 +221,11 @@ def terrain(
     console.print("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in result.seconds.items()))
     ground_share = result.ground.sum() / len(result.ground)
     if ground_share < 0.1:
-        hint = ("give the drone's sensed ground level as dbscan.sensed_ground_z_m in --config, or use --ground smrf"
-                if terrain_config.ground == "dbscan" else "check the cloud's CRS units and the SMRF settings")
+        hint = (
+            "give the drone's sensed ground level as dbscan.sensed_ground_z_m in --config, or use --ground smrf"
+            if terrain_config.ground == "dbscan"
+            else "check the cloud's CRS units and the SMRF settings"
+        )
         Console(stderr=True).print(f"[yellow]warning:[/] only {ground_share:.1%} of the points are ground; {hint}")
     console.print("wrote " + ", ".join(str(p) for p in written))
 
@@ -197,13 +236,15 @@ def register(
     target: Path = typer.Argument(..., help="Cloud to align to, in the same CRS."),
     method: str = typer.Option("ipda", "--method", "-m", help="ipda, icp, icp-plane, gicp or ndt."),
     out: Path = typer.Option(..., "--out", "-o", help="The aligned source cloud (.laz, .las, .ply, .pcd, .xyz)."),
-    init: Optional[Path] = typer.Option(None, "--init", help="Initial target-from-source 4×4 transform (text)."),
-    truth: Optional[Path] = typer.Option(None, "--truth", help="Reference 4×4 transform: print e_trans and e_rot."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Convergence plot (.png): errors with --truth, else cost."),
-    save_transform: Optional[Path] = typer.Option(None, "--save-transform", help="Write the estimated 4×4 here."),
-    param: list[str] = typer.Option([], "--param", "-p", help="Method parameter KEY=VALUE, repeatable, e.g. -p r_kd=5."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Method config (.yaml/.json); -p overrides it."),
-    crs: Optional[str] = typer.Option(None, "--crs", help="CRS for clouds that carry none (both), e.g. EPSG:32633."),
+    init: Path | None = typer.Option(None, "--init", help="Initial target-from-source 4×4 transform (text)."),
+    truth: Path | None = typer.Option(None, "--truth", help="Reference 4×4 transform: print e_trans and e_rot."),
+    plot: Path | None = typer.Option(None, "--plot", help="Convergence plot (.png): errors with --truth, else cost."),
+    save_transform: Path | None = typer.Option(None, "--save-transform", help="Write the estimated 4×4 here."),
+    param: list[str] = typer.Option(
+        [], "--param", "-p", help="Method parameter KEY=VALUE, repeatable, e.g. -p r_kd=5."
+    ),
+    config: Path | None = typer.Option(None, "--config", "-c", help="Method config (.yaml/.json); -p overrides it."),
+    crs: str | None = typer.Option(None, "--crs", help="CRS for clouds that carry none (both), e.g. EPSG:32633."),
 ) -> None:
     """Align SOURCE to TARGET and write the aligned source; with --truth, print e_trans and e_rot.
 
@@ -215,7 +256,8 @@ def register(
     from mapping.atomic import check_outputs
     from mapping.cloud import CloudError
     from mapping.io import CloudFileError, read_cloud
-    from registration.api import METHODS, RegistrationError, config_model, register as align, transform_cloud
+    from registration.api import METHODS, RegistrationError, config_model, transform_cloud
+    from registration.api import register as align
     from registration.metrics import transform_errors
     from registration.transform_file import TransformFileError, read_transform
     from services.inputs import InputError, read_model
@@ -250,16 +292,25 @@ def register(
             status.update(f"registering {len(source_cloud):,} onto {len(target_cloud):,} points with {method}…")
             result = align(source_cloud, target_cloud, method, method_config, init_matrix)
             status.update(f"writing {out}…")
-            write_registration(transform_cloud(source_cloud, result.transformation), out, result,
-                               transform_path=save_transform, plot_path=plot, truth=truth_matrix, initial=init_matrix)
+            write_registration(
+                transform_cloud(source_cloud, result.transformation),
+                out,
+                result,
+                transform_path=save_transform,
+                plot_path=plot,
+                truth=truth_matrix,
+                initial=init_matrix,
+            )
     except (CloudFileError, CloudError, TransformFileError, RegistrationError) as exc:
         _fail(str(exc))
     except OSError as exc:  # disk full, permissions: nothing was written
         _fail(f"cannot write the outputs: {exc}")
 
     with np.printoptions(precision=6, suppress=True):
-        typer.echo(f"{result.method}: {result.iterations} iterations, converged {result.converged}, "
-                   f"fitness {result.fitness:.4f}, inlier RMSE {result.inlier_rmse:.4f}, {result.seconds:.2f} s")
+        typer.echo(
+            f"{result.method}: {result.iterations} iterations, converged {result.converged}, "
+            f"fitness {result.fitness:.4f}, inlier RMSE {result.inlier_rmse:.4f}, {result.seconds:.2f} s"
+        )
         typer.echo(f"target-from-source:\n{result.transformation}")
     if truth_matrix is not None:
         e_trans, e_rot = transform_errors(result.transformation, truth_matrix)

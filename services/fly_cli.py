@@ -35,22 +35,14 @@ def _fail(message: str, code: int = 1) -> None:
     from rich.console import Console
     from rich.markup import escape
 
-    Console(stderr=True, highlight=False).print(
-        f"[bold red]error:[/] {escape(message)}", soft_wrap=True
-    )
+    Console(stderr=True, highlight=False).print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)
     raise typer.Exit(code)
 
 
 def fly_command(
-    leaf_file: Path = typer.Argument(
-        ..., metavar="LEAF", help="A scan-map-single node (.json), or a plan.json tree."
-    ),
-    mavlink: str = typer.Option(
-        "udpin:127.0.0.1:14550", "--mavlink", "-m", help="MAVLink connection string."
-    ),
-    sensor: str = typer.Option(
-        "lidar", "--sensor", "-s", help="Simulated sensor: lidar, camera or radar."
-    ),
+    leaf_file: Path = typer.Argument(..., metavar="LEAF", help="A scan-map-single node (.json), or a plan.json tree."),
+    mavlink: str = typer.Option("udpin:127.0.0.1:14550", "--mavlink", "-m", help="MAVLink connection string."),
+    sensor: str = typer.Option("lidar", "--sensor", "-s", help="Simulated sensor: lidar, camera or radar."),
     out: Path = typer.Option(
         Path("out/fly"),
         "--out",
@@ -67,20 +59,14 @@ def fly_command(
         "--merge",
         help="Write one merged cloud.laz instead of one LAZ per chunk.",
     ),
-    chunk_s: float = typer.Option(
-        2.0, "--chunk", help="Vehicle seconds of capture per chunk."
-    ),
+    chunk_s: float = typer.Option(2.0, "--chunk", help="Vehicle seconds of capture per chunk."),
     timeout: float = typer.Option(
         600.0,
         "--timeout",
         help="Wall seconds the flight may take before it is aborted (RTL).",
     ),
-    heartbeat_timeout: float = typer.Option(
-        10.0, "--heartbeat-timeout", help="Wall seconds to wait for the vehicle."
-    ),
-    seed: int = typer.Option(
-        0, "--seed", help="Seed of the simulated world and sensor noise."
-    ),
+    heartbeat_timeout: float = typer.Option(10.0, "--heartbeat-timeout", help="Wall seconds to wait for the vehicle."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulated world and sensor noise."),
     pose_source: str = typer.Option(
         "autopilot",
         "--pose-source",
@@ -124,8 +110,17 @@ def fly_command(
         _fail(f"--out {out} exists and is not a directory")
     try:
         summary = _fly(
-            leaf, mavlink, sensor, out, merge, chunk_s, timeout, heartbeat_timeout, seed,
-            pose_source, on_complete.value,
+            leaf,
+            mavlink,
+            sensor,
+            out,
+            merge,
+            chunk_s,
+            timeout,
+            heartbeat_timeout,
+            seed,
+            pose_source,
+            on_complete.value,
         )
     except (AgentError, LinkError) as exc:
         _fail(str(exc))
@@ -149,8 +144,17 @@ def fly_command(
 
 
 def _fly(
-    leaf, mavlink, sensor, out, merge, chunk_s, timeout, heartbeat_timeout, seed,
-    pose_source="autopilot", on_complete="rtl",
+    leaf,
+    mavlink,
+    sensor,
+    out,
+    merge,
+    chunk_s,
+    timeout,
+    heartbeat_timeout,
+    seed,
+    pose_source="autopilot",
+    on_complete="rtl",
 ) -> dict:
     import json
     import shutil
@@ -180,7 +184,10 @@ def _fly(
         start={"lon": first.lon, "lat": first.lat},
     )
     config = AgentConfig(
-        sensor=sensor, chunk_s=chunk_s, seed=seed, flight_timeout_s=timeout,
+        sensor=sensor,
+        chunk_s=chunk_s,
+        seed=seed,
+        flight_timeout_s=timeout,
         pose_source=pose_source,
     )
     with MavlinkBridge(mavlink, config=BridgeConfig(after_mission=on_complete)) as bridge:
@@ -188,19 +195,11 @@ def _fly(
             info = bridge.wait_heartbeat(heartbeat_timeout)
             home = bridge.wait_position()
         except BridgeError as exc:
-            raise AgentError(
-                f"{exc} (is `skyfuse sitl --connect ...` running and sending to {mavlink}?)"
-            ) from None
-        world = world_for_leaf(
-            leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=seed
-        )
+            raise AgentError(f"{exc} (is `skyfuse sitl --connect ...` running and sending to {mavlink}?)") from None
+        world = world_for_leaf(leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=seed)
         agent = Agent(profile, config=config, world=world)
         parent = out.resolve().parent
-        stage = Path(
-            tempfile.mkdtemp(
-                prefix=f".{out.name or 'fly'}.", dir=parent if parent.is_dir() else None
-            )
-        )
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name or 'fly'}.", dir=parent if parent.is_dir() else None))
         try:
             chunks, poses = [], []
             console = Console(stderr=True)
@@ -208,9 +207,7 @@ def _fly(
                 TextColumn(f"[bold]sysid {info.system_id}[/] {{task.description}}"),
                 BarColumn(),
                 MofNCompleteColumn(),
-                TextColumn(
-                    "items · {task.fields[points]} points in {task.fields[chunks]} chunks"
-                ),
+                TextColumn("items · {task.fields[points]} points in {task.fields[chunks]} chunks"),
                 TimeElapsedColumn(),
                 console=console,
                 transient=False,
@@ -235,18 +232,14 @@ def _fly(
                         if merge:
                             chunks.append(chunk.cloud)
                         elif len(chunk.cloud):
-                            write_cloud(
-                                chunk.cloud, stage / f"chunk_{chunk.seq:04d}.laz"
-                            )
+                            write_cloud(chunk.cloud, stage / f"chunk_{chunk.seq:04d}.laz")
                         poses.append(chunk)
                 except CloudFileError as exc:
                     raise AgentError(str(exc)) from None
             report = flight.report
             if report is None or not report.completed:
                 why = report.abort_reason if report is not None else "no report"
-                raise AgentError(
-                    f"the flight did not complete ({why}); nothing was written"
-                )
+                raise AgentError(f"the flight did not complete ({why}); nothing was written")
             if not poses:
                 raise AgentError(
                     f"the flight completed but the {sensor} returned nothing: is the leaf's altitude "

@@ -52,14 +52,18 @@ def reach_problem(goal: Node, fleet: Fleet, max_reach_m: float = MAX_REACH_M) ->
         distance, agent = nearest_agent(region, fleet)
         if distance <= max_reach_m:
             continue
-        message = (f"the region of {node.label!r} lies {distance / 1000:,.0f} km from the nearest agent, {agent}; "
-                   f"agents take jobs within {max_reach_m / 1000:,.0f} km of their start")
+        message = (
+            f"the region of {node.label!r} lies {distance / 1000:,.0f} km from the nearest agent, {agent}; "
+            f"agents take jobs within {max_reach_m / 1000:,.0f} km of their start"
+        )
         swapped = swapped_lonlat(region)
         if swapped is not None:
             swapped_distance, swapped_agent = nearest_agent(swapped, fleet)
             if swapped_distance <= max_reach_m:
-                message += (f". Are longitude and latitude swapped? With each position's two numbers exchanged, the "
-                            f"region lies {swapped_distance / 1000:,.1f} km from {swapped_agent} "
-                            "(GeoJSON positions are [lon, lat])")
+                message += (
+                    f". Are longitude and latitude swapped? With each position's two numbers exchanged, the "
+                    f"region lies {swapped_distance / 1000:,.1f} km from {swapped_agent} "
+                    "(GeoJSON positions are [lon, lat])"
+                )
         return message
     return None

@@ -50,7 +50,10 @@ def read_model(path: Path, model: type[M]) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        lines = [f"  - {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {_clean(e['msg'])}" for e in exc.errors(include_url=False)]
+        lines = [
+            f"  - {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {_clean(e['msg'])}"
+            for e in exc.errors(include_url=False)
+        ]
         raise InputError(f"{path}: invalid {model.__name__.lower()}:\n" + "\n".join(lines)) from None
 
 

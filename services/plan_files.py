@@ -74,21 +74,44 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
         if leaf.kind != "scan-map-single" or not leaf.agent:
             continue
         p = leaf.params
-        add(leaf.params.region.to_shapely(), role="part", agent=leaf.agent, node=str(leaf.id), name=leaf.label,
-            sensor=p.sensor, altitude_above_takeoff_m=p.altitude_m,
+        add(
+            leaf.params.region.to_shapely(),
+            role="part",
+            agent=leaf.agent,
+            node=str(leaf.id),
+            name=leaf.label,
+            sensor=p.sensor,
+            altitude_above_takeoff_m=p.altitude_m,
             area_m2=round(geometry_lonlat2utm(p.region.to_shapely(), result.crs).area, 1),
-            keep_out_m=p.keep_out_m, kept_out_m2=round(p.kept_out_m2 or 0.0, 1))
+            keep_out_m=p.keep_out_m,
+            kept_out_m2=round(p.kept_out_m2 or 0.0, 1),
+        )
         if len(p.path) >= 2:
             row = rows.get(leaf.agent)
-            add(shapely.LineString([(w.lon, w.lat) for w in p.path]), role="path", agent=leaf.agent,
-                node=str(leaf.id), length_m=round(p.path_length_m or 0.0, 1), speed_mps=p.speed_mps,
-                swath_m=p.swath_m, cost_s=round(row.cost_s, 1) if row else None, keep_out_m=p.keep_out_m,
-                altitude_above_takeoff_m=p.altitude_m)  # the survey altitude every waypoint is flown at
+            add(
+                shapely.LineString([(w.lon, w.lat) for w in p.path]),
+                role="path",
+                agent=leaf.agent,
+                node=str(leaf.id),
+                length_m=round(p.path_length_m or 0.0, 1),
+                speed_mps=p.speed_mps,
+                swath_m=p.swath_m,
+                cost_s=round(row.cost_s, 1) if row else None,
+                keep_out_m=p.keep_out_m,
+                altitude_above_takeoff_m=p.altitude_m,
+            )  # the survey altitude every waypoint is flown at
         if p.path and (home := _home(fleet, leaf.agent)) is not None:
             way = shapely.LineString([(w.lon, w.lat) for w in [p.path[-1], *p.homing]] + [home])
-            add(way, role="homing", agent=leaf.agent, node=str(leaf.id), bends=len(p.homing),
-                length_m=round(geometry_lonlat2utm(way, result.crs).length, 1), keep_out_m=p.keep_out_m,
-                altitude_above_takeoff_m=p.altitude_m)
+            add(
+                way,
+                role="homing",
+                agent=leaf.agent,
+                node=str(leaf.id),
+                bends=len(p.homing),
+                length_m=round(geometry_lonlat2utm(way, result.crs).length, 1),
+                keep_out_m=p.keep_out_m,
+                altitude_above_takeoff_m=p.altitude_m,
+            )
     for agent in fleet.agents:
         add(shapely.Point(agent.start.lon, agent.start.lat), role="start", agent=agent.id, platform=agent.platform)
     return {"type": "FeatureCollection", "features": features}
@@ -139,13 +162,23 @@ def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
             lat = [w.lat for w in leaf.params.path]
             path = geometry_lonlat2utm(shapely.LineString(list(zip(lon, lat))), crs)
             xy = np.asarray(path.coords) - (x0, y0)
-            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.8, label=f"{leaf.agent} ({leaf.params.sensor}, {leaf.params.altitude_m:g} m)")
+            ax.plot(
+                xy[:, 0],
+                xy[:, 1],
+                color=colour,
+                lw=0.8,
+                label=f"{leaf.agent} ({leaf.params.sensor}, {leaf.params.altitude_m:g} m)",
+            )
             if (home := _home(fleet, leaf.agent)) is not None:  # the way home, dashed
                 way = [(w.lon, w.lat) for w in [leaf.params.path[-1], *leaf.params.homing]] + [home]
                 xy = np.asarray(geometry_lonlat2utm(shapely.LineString(way), crs).coords) - (x0, y0)
                 ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.8, ls=":")
     for zone in no_fly:
-        ax.add_patch(patch(geometry_lonlat2utm(zone, crs), facecolor="red", alpha=0.35, edgecolor="red", hatch="//", label="no-fly"))
+        ax.add_patch(
+            patch(
+                geometry_lonlat2utm(zone, crs), facecolor="red", alpha=0.35, edgecolor="red", hatch="//", label="no-fly"
+            )
+        )
     margin = max((row.keep_out_m for row in result.agents), default=0.0)
     if no_fly and margin > 0.0:  # the widest margin kept: parts and paths stay outside this line
         zones = keep_out_zone(shapely.union_all([geometry_lonlat2utm(z, crs) for z in no_fly]), margin)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -51,7 +50,9 @@ def _check_cloud_out(out: Path) -> None:
     from mapping.io import supported_suffixes
 
     if out.suffix.lower() not in supported_suffixes():
-        _fail(f"--out {out}: unknown cloud format {out.suffix or '(no suffix)'!r}; use one of {', '.join(supported_suffixes())}")
+        _fail(
+            f"--out {out}: unknown cloud format {out.suffix or '(no suffix)'!r}; use one of {', '.join(supported_suffixes())}"
+        )
     if not out.parent.is_dir():
         _fail(f"--out {out}: the folder {out.parent} does not exist")
 
@@ -86,7 +87,9 @@ def _points_summary(counts) -> str:
 def uart(
     recording: Path = typer.Argument(..., metavar="FILE.dat", help="UART capture of the demo's data port (.dat)."),
     out: Path = typer.Option(..., "--out", "-o", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."),
-    cfg: Optional[Path] = typer.Option(None, "--cfg", help="The demo .cfg the radar ran: gives SDK 1.x/2.x points their velocity."),
+    cfg: Path | None = typer.Option(
+        None, "--cfg", help="The demo .cfg the radar ran: gives SDK 1.x/2.x points their velocity."
+    ),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="List every frame, not only the first ones."),
     first: int = typer.Option(5, "--first", min=0, help="Frames listed without --verbose."),
 ) -> None:
@@ -108,8 +111,10 @@ def uart(
     summary = recording_data.summary
     frames = recording_data.frames
     if not frames:
-        _fail(f"{recording}: no TI UART packet found ({summary.skipped_bytes + summary.leading_bytes} bytes, "
-              f"no magic word 02 01 04 03 06 05 08 07 followed by a valid packet)")
+        _fail(
+            f"{recording}: no TI UART packet found ({summary.skipped_bytes + summary.leading_bytes} bytes, "
+            f"no magic word 02 01 04 03 06 05 08 07 followed by a valid packet)"
+        )
 
     from rich import box
     from rich.table import Table
@@ -128,8 +133,10 @@ def uart(
         if len(shown) < len(frames):
             console.print(f"… {len(frames) - len(shown)} more frames (--verbose lists them all)")
     console.print(f"{recording.name}: {summary.frames} frames, {summary.points} points; {_points_summary(counts)}")
-    console.print(f"skipped bytes {summary.skipped_bytes} (dropped packets {summary.dropped_packets}); "
-                  f"{summary.leading_bytes} bytes before the first magic word")
+    console.print(
+        f"skipped bytes {summary.skipped_bytes} (dropped packets {summary.dropped_packets}); "
+        f"{summary.leading_bytes} bytes before the first magic word"
+    )
     _write_cloud(recording_data.detections, out)
     console.print(f"wrote {out}")
 
@@ -137,16 +144,23 @@ def uart(
 @radar_app.command("raw")
 def raw(
     capture: Path = typer.Argument(..., metavar="FILE.bin", help="DCA1000 raw ADC capture (.bin)."),
-    cfg: Path = typer.Option(..., "--cfg", help="The demo .cfg the radar ran: chirps, frame, CFAR, peak grouping, MOBF."),
+    cfg: Path = typer.Option(
+        ..., "--cfg", help="The demo .cfg the radar ran: chirps, frame, CFAR, peak grouping, MOBF."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."),
-    cfar: Optional[str] = typer.Option(None, "--cfar", help="CFAR: ca, caso, cago or os (default: the cfg's cfarCfg)."),
-    mobf: Optional[bool] = typer.Option(None, "--mobf/--no-mobf", help="Multi-object beamforming (default: the cfg's)."),
-    azel: bool = typer.Option(False, "--azel", help="2-D azimuth-elevation FFT map with CFAR: several points per cell."),
+    cfar: str | None = typer.Option(None, "--cfar", help="CFAR: ca, caso, cago or os (default: the cfg's cfarCfg)."),
+    mobf: bool | None = typer.Option(None, "--mobf/--no-mobf", help="Multi-object beamforming (default: the cfg's)."),
+    azel: bool = typer.Option(
+        False, "--azel", help="2-D azimuth-elevation FFT map with CFAR: several points per cell."
+    ),
     doppler_window: str = typer.Option(
-        "hann", "--doppler-window",
+        "hann",
+        "--doppler-window",
         help="Doppler FFT window: hann, hamming, blackman or rect (rect's sidelobes pass a range-only CFAR as ghosts).",
     ),
-    layout: str = typer.Option("four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."),
+    layout: str = typer.Option(
+        "four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."
+    ),
     iq_order: str = typer.Option("iq", "--iq-order", help="iq, or qi for a capture with I and Q swapped."),
 ) -> None:
     """Run the host-side chain (range and Doppler FFTs, CFAR, peak grouping, angles) on a DCA1000 capture.
@@ -185,12 +199,15 @@ def raw(
     detections = RadarDetections.concatenate(parts)
 
     console = _console()
-    console.print(f"{capture.name}: {len(frames)} frames, {len(detections)} points; "
-                  f"{_points_summary([len(p) for p in parts])}")
-    console.print(f"chain: {chain.cfar_kind} CFAR ({chain.cfar_dimensions}) at {chain.offset_db:g} dB, "
-                  f"Doppler window {chain.doppler_window}, peak grouping {'on' if chain.peak_grouping else 'off'}, "
-                  f"MOBF {'on' if chain.mobf else 'off'}, "
-                  f"angles {'az-el map' if chain.azel else 'azimuth FFT + elevation phase'}")
+    console.print(
+        f"{capture.name}: {len(frames)} frames, {len(detections)} points; {_points_summary([len(p) for p in parts])}"
+    )
+    console.print(
+        f"chain: {chain.cfar_kind} CFAR ({chain.cfar_dimensions}) at {chain.offset_db:g} dB, "
+        f"Doppler window {chain.doppler_window}, peak grouping {'on' if chain.peak_grouping else 'off'}, "
+        f"MOBF {'on' if chain.mobf else 'off'}, "
+        f"angles {'az-el map' if chain.azel else 'azimuth FFT + elevation phase'}"
+    )
     _write_cloud(detections, out)
     console.print(f"wrote {out}")
 
@@ -204,14 +221,20 @@ def _stderr_console():
 
 @radar_app.command("simulate")
 def simulate(
-    targets: Path = typer.Option(..., "--targets", "-t", help='Targets JSON: [{"range_m": 2.0, "azimuth_rad": 0.1, ...}].'),
+    targets: Path = typer.Option(
+        ..., "--targets", "-t", help='Targets JSON: [{"range_m": 2.0, "azimuth_rad": 0.1, ...}].'
+    ),
     cfg: Path = typer.Option(..., "--cfg", help="TI demo .cfg giving the chirps, frame and virtual array."),
     out: Path = typer.Option(..., "--out", "-o", help="DCA1000 capture to write (.bin)."),
     frames: int = typer.Option(1, "--frames", "-n", min=1, help="Frames, each with its own noise."),
     snr_db: float = typer.Option(15.0, "--snr-db", help="Per-sample SNR of an rcs-1 target, dB."),
     seed: int = typer.Option(0, "--seed", help="Noise seed: the same seed gives the same file."),
-    adc_scale: float = typer.Option(1000.0, "--adc-scale", min=1e-9, help="ADC counts per unit amplitude (int16 capture)."),
-    layout: str = typer.Option("four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."),
+    adc_scale: float = typer.Option(
+        1000.0, "--adc-scale", min=1e-9, help="ADC counts per unit amplitude (int16 capture)."
+    ),
+    layout: str = typer.Option(
+        "four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."
+    ),
     iq_order: str = typer.Option("iq", "--iq-order", help="iq, or qi for a swapped capture."),
 ) -> None:
     """Synthesise the raw ADC frames a config produces for point targets and write them as a DCA1000 .bin.
@@ -243,9 +266,13 @@ def simulate(
         _fail(f"{out}: {exc}")
 
     console = _console()
-    console.print(f"{len(scene)} targets, {frames} frames of {config.num_chirps_per_frame} chirps × {config.num_rx} rx × "
-                  f"{config.num_samples} samples, SNR {snr_db:g} dB per sample, seed {seed}")
+    console.print(
+        f"{len(scene)} targets, {frames} frames of {config.num_chirps_per_frame} chirps × {config.num_rx} rx × "
+        f"{config.num_samples} samples, SNR {snr_db:g} dB per sample, seed {seed}"
+    )
     if beyond:
-        console.print(f"[yellow]warning:[/] targets {', '.join(map(str, beyond))} lie beyond the maximum range "
-                      f"{config.max_range_m:.2f} m and alias")
+        console.print(
+            f"[yellow]warning:[/] targets {', '.join(map(str, beyond))} lie beyond the maximum range "
+            f"{config.max_range_m:.2f} m and alias"
+        )
     console.print(f"wrote {out} ({written:,} bytes, {layout}, {iq_order})")

@@ -16,9 +16,16 @@ from mapping.cloud import PointCloud
 from registration.result import RegistrationResult
 
 
-def write_registration(aligned: PointCloud, out: Path, result: RegistrationResult, *,
-                       transform_path: Path | None = None, plot_path: Path | None = None,
-                       truth: np.ndarray | None = None, initial: np.ndarray | None = None) -> list[Path]:
+def write_registration(
+    aligned: PointCloud,
+    out: Path,
+    result: RegistrationResult,
+    *,
+    transform_path: Path | None = None,
+    plot_path: Path | None = None,
+    truth: np.ndarray | None = None,
+    initial: np.ndarray | None = None,
+) -> list[Path]:
     """Write the aligned cloud, and the transform and plot where asked; returns the paths written."""
     from mapping.atomic import replaced_together
     from mapping.io import CloudFileError, write_cloud
@@ -43,8 +50,9 @@ def write_registration(aligned: PointCloud, out: Path, result: RegistrationResul
     return targets
 
 
-def convergence_curves(result: RegistrationResult, truth: np.ndarray | None,
-                       initial: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def convergence_curves(
+    result: RegistrationResult, truth: np.ndarray | None, initial: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(iterations, K×2 (e_trans, e_rot)) from iteration 0, the initial guess, with a truth; else (1.., cost).
 
     The cost of the initial guess is the method's own and not recorded, so a

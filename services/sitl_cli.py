@@ -39,21 +39,33 @@ def _floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ..
 
 
 def sitl_command(
-    platform: str = typer.Option("rmax", "--platform", help="Airframe: rmax (helicopter), techpod (fixed-wing) or quad."),
+    platform: str = typer.Option(
+        "rmax", "--platform", help="Airframe: rmax (helicopter), techpod (fixed-wing) or quad."
+    ),
     sysid: int = typer.Option(1, "--sysid", help="MAVLink system id (1-255)."),
     connect: str = typer.Option(
-        "udpout:127.0.0.1:14550", "--connect", help="Where to talk: udpout|udpin|tcp|tcpin:HOST:PORT (pymavlink syntax)."
+        "udpout:127.0.0.1:14550",
+        "--connect",
+        help="Where to talk: udpout|udpin|tcp|tcpin:HOST:PORT (pymavlink syntax).",
     ),
-    speedup: float = typer.Option(1.0, "--speedup", help="Simulated seconds per wall second (time_boot_ms is simulated)."),
+    speedup: float = typer.Option(
+        1.0, "--speedup", help="Simulated seconds per wall second (time_boot_ms is simulated)."
+    ),
     autopilot: str = typer.Option("px4", "--autopilot", help="Mode numbering and parameter names: px4 or ardupilot."),
     home: str | None = typer.Option(None, "--home", help="Home as LAT,LON,ALT (degrees, degrees, metres AMSL)."),
     gnss_bias: str | None = typer.Option(
         None, "--gnss-bias", help="GNSS/estimate bias N,E,D in metres (default: drawn per vehicle from the sysid)."
     ),
     perfect: bool = typer.Option(False, "--perfect", help="No navigation error at all: the estimate is the truth."),
-    telemetry_rate: float = typer.Option(10.0, "--telemetry-rate", help="Hz (simulated) of position, attitude and SIM_STATE."),
-    raw_sensors: bool = typer.Option(True, "--raw-sensors/--no-raw-sensors", help="Send HIGHRES_IMU (50 Hz) and GPS_RAW_INT (20 Hz)."),
-    signing_key: str | None = typer.Option(None, "--signing-key", help="64 hex digits: sign messages, reject unsigned ones."),
+    telemetry_rate: float = typer.Option(
+        10.0, "--telemetry-rate", help="Hz (simulated) of position, attitude and SIM_STATE."
+    ),
+    raw_sensors: bool = typer.Option(
+        True, "--raw-sensors/--no-raw-sensors", help="Send HIGHRES_IMU (50 Hz) and GPS_RAW_INT (20 Hz)."
+    ),
+    signing_key: str | None = typer.Option(
+        None, "--signing-key", help="64 hex digits: sign messages, reject unsigned ones."
+    ),
 ) -> None:
     """Run a simulated MAVLink 2 vehicle (PX4- or ArduPilot-style) until Ctrl-C or SIGTERM.
 

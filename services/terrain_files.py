@@ -103,7 +103,9 @@ def terrain_png(result: TerrainResult) -> bytes:
     unknown = float(np.isnan(score).mean())
     right.legend(
         handles=[Patch(color=UNKNOWN_COLOUR, label=f"unknown: not observed ({unknown:.0%} of cells)")],
-        loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.16),
+        frameon=False,
     )
     right.set_title("traversability (0 blocked, 1 free; objects in red)")
     for ax in (left, right):
@@ -111,7 +113,9 @@ def terrain_png(result: TerrainResult) -> bytes:
         ax.set_ylabel("north of the origin (m)")
         ax.set_aspect("equal")
     crs = result.cloud.crs
-    fig.suptitle(f"terrain: {len(result.cloud):,} points, {int(result.ground.sum()):,} ground; CRS {crs.name if crs else 'none'}")
+    fig.suptitle(
+        f"terrain: {len(result.cloud):,} points, {int(result.ground.sum()):,} ground; CRS {crs.name if crs else 'none'}"
+    )
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)

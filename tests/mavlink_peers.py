@@ -74,13 +74,20 @@ def stop_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
 
 
 @contextlib.contextmanager
-def peer_process(args: list[str], log_path: Path, *, cwd: Path | None = None, env: dict | None = None) -> Iterator[subprocess.Popen]:
+def peer_process(
+    args: list[str], log_path: Path, *, cwd: Path | None = None, env: dict | None = None
+) -> Iterator[subprocess.Popen]:
     """Run `args` in its own process group, output to `log_path`; always stopped on exit."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=cwd,
-            env={**os.environ, **(env or {})}, start_new_session=True,
+            args,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            cwd=cwd,
+            env={**os.environ, **(env or {})},
+            start_new_session=True,
         )
         try:
             yield proc

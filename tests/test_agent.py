@@ -37,9 +37,7 @@ from mapping.pose import (
 from mapping.sim.site import BARN, House
 
 HEIGHT = 40.0
-LIDAR = LidarConfig(
-    scan_rate_hz=25.0, angular_resolution_deg=1.0
-)  # LMS511-like: σ 2.5 cm, 190°, 80 m
+LIDAR = LidarConfig(scan_rate_hz=25.0, angular_resolution_deg=1.0)  # LMS511-like: σ 2.5 cm, 190°, 80 m
 
 
 @pytest.fixture(scope="module")
@@ -59,16 +57,12 @@ def two_passes(rate_hz=10.0, speed=6.0) -> Trajectory:
     east = t <= leg
     x = np.where(east, 10.0 + speed * t, 90.0 - speed * (t - leg))
     y = np.where(east, 35.0, 55.0)
-    q = np.where(
-        east[:, None], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]
-    )  # yaw 0 (east) or 180°
+    q = np.where(east[:, None], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])  # yaw 0 (east) or 180°
     return Trajectory(t, q, np.column_stack([x, y, np.full_like(t, HEIGHT)]))
 
 
 def capture(world, truth, seed=0):
-    returns = LineScanLidar(LIDAR).capture(
-        world, truth, truth.start, truth.end, np.random.default_rng(seed)
-    )
+    returns = LineScanLidar(LIDAR).capture(world, truth, truth.start, truth.end, np.random.default_rng(seed))
     attrs = {k: v for k, v in returns.to_point_cloud().attributes.items()}
     return returns, attrs
 
@@ -96,16 +90,12 @@ def test_with_a_perfect_pose_lidar_points_lie_within_3_sigma_of_the_true_surface
     truth = two_passes()
     returns, attrs = capture(field_world, truth)
     cloud = in_world(field_world, returns.points_body, returns.times, truth, attrs)
-    assert (
-        cloud.crs.equals(field_world.crs) and cloud.crs.to_epsg() == 32633
-    )  # the mission's UTM zone
+    assert cloud.crs.equals(field_world.crs) and cloud.crs.to_epsg() == 32633  # the mission's UTM zone
     assert {"time", "sensor", "intensity"} <= set(cloud.attributes)
     distance = field_world.distance_to_surface(cloud.world_xyz - field_world.origin_utm)
     within = np.mean(distance <= 3 * LIDAR.range_sigma_m)
     assert len(cloud) > 10_000
-    assert within >= 0.99, (
-        f"only {within:.4f} of {len(cloud)} points lie within 3σ = {3 * LIDAR.range_sigma_m} m"
-    )
+    assert within >= 0.99, f"only {within:.4f} of {len(cloud)} points lie within 3σ = {3 * LIDAR.range_sigma_m} m"
     assert np.median(distance) < LIDAR.range_sigma_m
 
 
@@ -121,26 +111,20 @@ def icp_offset(cloud, reference) -> np.ndarray:
     )
     p = cloud.world_xyz
     moved = p @ result.transformation[:3, :3].T + result.transformation[:3, 3]
-    return (p - moved).mean(
-        axis=0
-    )  # how far the cloud sits from where ICP puts it on the reference
+    return (p - moved).mean(axis=0)  # how far the cloud sits from where ICP puts it on the reference
 
 
 def test_a_position_bias_offsets_the_cloud_by_exactly_that_bias(field_world):
     truth = two_passes()
     returns, attrs = capture(field_world, truth, seed=1)
     reference = in_world(field_world, returns.points_body, returns.times, truth, attrs)
-    model = ErrorModel.perfect().model_copy(
-        update={"gnss_bias_m": ErrorModel.per_vehicle(3).gnss_bias_m}
-    )
+    model = ErrorModel.perfect().model_copy(update={"gnss_bias_m": ErrorModel.per_vehicle(3).gnss_bias_m})
     estimate = biased(truth, model)
     cloud = in_world(field_world, returns.points_body, returns.times, estimate, attrs)
     bias_enu = ned2enu(np.array(model.gnss_bias_m))
     offset = icp_offset(cloud, reference)
     # A pure translation moves every point alike; GICP on ground, roofs and walls recovers it to a few cm.
-    assert np.all(np.abs(offset - bias_enu) < 0.05), (
-        f"cloud offset {offset} m, bias (ENU) {bias_enu} m"
-    )
+    assert np.all(np.abs(offset - bias_enu) < 0.05), f"cloud offset {offset} m, bias (ENU) {bias_enu} m"
 
 
 def test_the_vehicles_bias_offsets_the_cloud_by_the_bias_within_what_its_attitude_error_adds(
@@ -149,9 +133,7 @@ def test_the_vehicles_bias_offsets_the_cloud_by_the_bias_within_what_its_attitud
     truth = two_passes()
     returns, attrs = capture(field_world, truth, seed=2)
     reference = in_world(field_world, returns.points_body, returns.times, truth, attrs)
-    model = ErrorModel.per_vehicle(5).model_copy(
-        update={"gnss_walk_m": 0.0}
-    )  # a bias, 0.01 rad of attitude, noise
+    model = ErrorModel.per_vehicle(5).model_copy(update={"gnss_walk_m": 0.0})  # a bias, 0.01 rad of attitude, noise
     cloud = in_world(field_world, returns.points_body, returns.times, biased(truth, model), attrs)
     bias_enu = ned2enu(np.array(model.gnss_bias_m))
     offset = icp_offset(cloud, reference)
@@ -160,9 +142,7 @@ def test_the_vehicles_bias_offsets_the_cloud_by_the_bias_within_what_its_attitud
     ranges = np.linalg.norm(returns.points_body, axis=1)
     tolerance = 0.05 + np.median(ranges) * np.linalg.norm(model.attitude_bias_rad)
     miss = float(np.linalg.norm(offset - bias_enu))
-    assert miss < tolerance, (
-        f"cloud offset {offset} m vs bias {bias_enu} m: {miss:.3f} m > {tolerance:.3f} m"
-    )
+    assert miss < tolerance, f"cloud offset {offset} m vs bias {bias_enu} m: {miss:.3f} m > {tolerance:.3f} m"
     assert miss < 0.5 * np.linalg.norm(offset), "the offset is not the bias's"
 
 
@@ -308,9 +288,7 @@ def test_the_agent_flies_a_leaf_against_skyfuse_sitl_and_yields_georeferenced_ch
     agent = Agent(
         profile,
         world=world,
-        config=AgentConfig(
-            chunk_s=2.0, flight_timeout_s=60.0, sensor_config={"scan_rate_hz": 25.0}
-        ),
+        config=AgentConfig(chunk_s=2.0, flight_timeout_s=60.0, sensor_config={"scan_rate_hz": 25.0}),
     )
     progress = []
     with MavlinkBridge(f"udpin:127.0.0.1:{port}") as bridge:
@@ -324,25 +302,16 @@ def test_the_agent_flies_a_leaf_against_skyfuse_sitl_and_yields_georeferenced_ch
         assert chunk.leaf_id == str(leaf.id) and chunk.sensor == "lidar"
         assert chunk.cloud.crs.equals(world.crs) and chunk.crs.to_epsg() == 32633
         t = chunk.cloud.attributes["time"]
-        assert (
-            len(chunk) > 0 and chunk.t0 <= t.min() and t.max() <= chunk.t1
-        )  # vehicle seconds
-        assert (
-            chunk.poses.start <= t.min() and t.max() <= chunk.poses.end
-        )  # every return had a pose to use
-    assert (
-        progress[-1].state == "done"
-        and progress[-1].items_reached == progress[-1].items_total
-    )
+        assert len(chunk) > 0 and chunk.t0 <= t.min() and t.max() <= chunk.t1  # vehicle seconds
+        assert chunk.poses.start <= t.min() and t.max() <= chunk.poses.end  # every return had a pose to use
+    assert progress[-1].state == "done" and progress[-1].items_reached == progress[-1].items_total
     assert progress[-1].points == sum(len(c) for c in chunks)
 
     # The cloud sits where the vehicle's estimate puts it: off the true surface by its bias (NED down → up).
     # On ground and roofs the vertical offset shows directly; the tolerance is the attitude bias over the
     # median range (under 30 m from 25 m up: 30 m · 0.022 rad) plus 5 cm for the LiDAR's σ; the horizontal
     # part of the bias slides along flat ground and shows only on roofs and walls.
-    model = ErrorModel.per_vehicle(SYSID).model_copy(
-        update={"gnss_bias_m": GNSS_BIAS_NED}
-    )  # what the SITL flies
+    model = ErrorModel.per_vehicle(SYSID).model_copy(update={"gnss_bias_m": GNSS_BIAS_NED})  # what the SITL flies
     cloud = np.concatenate([c.cloud.world_xyz for c in chunks]) - world.origin_utm
     dz = cloud[:, 2] - world.surface_height(cloud[:, 0], cloud[:, 1])
     expected_up = -model.gnss_bias_m[2]
@@ -396,7 +365,9 @@ def test_with_pose_source_ins_the_agent_georeferences_with_its_own_filter_offset
     assert len(chunks) >= 3 and all(c.pose_source == "ins" and len(c) > 0 for c in chunks)
     stream = flight.ins.stream
     # The filter ran at the IMU's 50 Hz on every HIGHRES_IMU of the flight and took the 20 Hz fixes.
-    assert stream.filter.accepted > 0.9 * stream.fixes_received and stream.filter.rejected <= 0.01 * stream.fixes_received
+    assert (
+        stream.filter.accepted > 0.9 * stream.fixes_received and stream.filter.rejected <= 0.01 * stream.fixes_received
+    )
     # HIGHRES_IMU's magnetometer (fields_updated bits 6–8 set by the SITL) was fused as heading at mag_rate_hz.
     expected_mag = stream.filter.config.mag_rate_hz * (stream.latest_time - stream.first_time)
     assert stream.filter.mag_accepted > 0.9 * expected_mag and stream.filter.mag_rejected <= 0.01 * expected_mag, (
@@ -418,7 +389,9 @@ def test_with_pose_source_ins_the_agent_georeferences_with_its_own_filter_offset
         errors.append(chunk.poses.at(inner)[1] - chunk.truth.at(inner)[1])
     nav_error = np.concatenate(errors).mean(axis=0)
     bias_enu = ned2enu(np.array(INS_BIAS_NED))
-    assert np.all(np.abs(nav_error - bias_enu) < 0.9 + 0.3), f"filter offset {nav_error} m, GNSS bias (ENU) {bias_enu} m"
+    assert np.all(np.abs(nav_error - bias_enu) < 0.9 + 0.3), (
+        f"filter offset {nav_error} m, GNSS bias (ENU) {bias_enu} m"
+    )
 
     # 2. The cloud sits on the true surface moved by that offset: on ground and roofs the vertical shows
     #    directly. Tolerance: the filter's attitude error (a few mrad: tilt from the IMU, heading from the

@@ -8,8 +8,7 @@ from test_benchmarks import run_benchmark
 
 def test_radar_pipeline_quick_times_skyfuse_and_openradar_and_scores_both_against_truth():
     lines = run_benchmark("radar_pipeline.py", "--quick")
-    rows = {line[:24].strip(): line[24:].split() for line in lines
-            if line.startswith(("skyfuse ", "OpenRadar "))}
+    rows = {line[:24].strip(): line[24:].split() for line in lines if line.startswith(("skyfuse ", "OpenRadar "))}
     assert "skyfuse same steps" in rows and "skyfuse full chain" in rows and "skyfuse full, one core" in rows
     # the simulated targets are strong: skyfuse's chain finds every one, and its ms/frame is a number
     assert rows["skyfuse full chain"][1] == "100%"

@@ -9,8 +9,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def run_benchmark(script: str, *args: str) -> list[str]:
     """Run benchmarks/`script` with `args`; its stdout lines (it must exit 0)."""
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr
     return proc.stdout.splitlines()
 
@@ -25,16 +26,24 @@ def test_plan_scale_quick_prints_its_table_with_the_baseline_ratio():
 
 def test_mapping_throughput_quick_prints_both_sections_with_their_baselines():
     lines = run_benchmark("mapping_throughput.py", "--quick")
-    for section, method in [("pose", "skyfuse integrate_points"), ("pose", "per-point Python loop"),
-                            ("dem", "skyfuse build_dem"), ("dem", "scipy griddata")]:
+    for section, method in [
+        ("pose", "skyfuse integrate_points"),
+        ("pose", "per-point Python loop"),
+        ("dem", "skyfuse build_dem"),
+        ("dem", "scipy griddata"),
+    ]:
         assert any(line.startswith(section) and method in line for line in lines), (section, method)
     assert sum("×" in line for line in lines) >= 3  # a ratio per baseline
 
 
 def test_terrain_accuracy_quick_scores_skyfuse_and_its_baselines_against_truth():
     lines = run_benchmark("terrain_accuracy.py", "--quick")
-    for case, method in [("lot lidar", "skyfuse pipeline"), ("lot lidar", "grid average"),
-                         ("lot radar", "skyfuse pipeline"), ("lot radar", "grid average")]:
+    for case, method in [
+        ("lot lidar", "skyfuse pipeline"),
+        ("lot lidar", "grid average"),
+        ("lot radar", "skyfuse pipeline"),
+        ("lot radar", "grid average"),
+    ]:
         assert any(line.startswith(case) and method in line for line in lines), (case, method)
     assert any(line.startswith("lot radar: baseline RMSE / skyfuse") for line in lines)
 

@@ -16,7 +16,9 @@ EXAMPLE = ROOT / "examples" / "motala"
 
 
 def skyfuse(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.fixture(scope="module")
@@ -83,11 +85,18 @@ def test_plan_geojson_positions_carry_no_height_and_name_the_altitude_above_take
 def test_plan_files_honour_the_umask(tmp_path):
     out = tmp_path / "plan"
     args = ["plan", str(EXAMPLE / "goal.json"), "--fleet", str(EXAMPLE / "fleet.yaml"), "--out", str(out)]
-    proc = subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300, umask=0o027)
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        umask=0o027,
+    )
     assert proc.returncode == 0, proc.stderr
     assert {p.name: p.stat().st_mode & 0o777 for p in out.iterdir()} == dict.fromkeys(
-        ["plan.geojson", "plan.json", "plan.png"], 0o640)
+        ["plan.geojson", "plan.json", "plan.png"], 0o640
+    )
 
 
 def test_plan_out_naming_an_existing_file_is_refused_before_planning(tmp_path):
@@ -137,7 +146,9 @@ def test_a_far_region_that_swapping_would_not_bring_near_names_only_the_distance
 
 def test_an_unsatisfiable_goal_exits_non_zero_with_the_reason_and_writes_nothing(tmp_path):
     out = tmp_path / "plan"
-    proc = skyfuse("plan", str(EXAMPLE / "goal-impossible.json"), "--fleet", str(EXAMPLE / "fleet.yaml"), "--out", str(out))
+    proc = skyfuse(
+        "plan", str(EXAMPLE / "goal-impossible.json"), "--fleet", str(EXAMPLE / "fleet.yaml"), "--out", str(out)
+    )
     assert proc.returncode == 2
     assert "cannot be satisfied" in proc.stderr and "window closes at 300 s" in proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
@@ -149,14 +160,19 @@ def test_an_unsatisfiable_goal_exits_non_zero_with_the_reason_and_writes_nothing
     [
         ("{", "not valid JSON"),
         ('{"kind": "goal", "params": {"goal": "map-region"}}', "/ (goal): params.region: Field required"),
-        ('{"kind": "seq", "children": [{"kind": "hover", "params": {"duration_s": -1}}]}', "/children/0 (hover): params.duration_s"),
+        (
+            '{"kind": "seq", "children": [{"kind": "hover", "params": {"duration_s": -1}}]}',
+            "/children/0 (hover): params.duration_s",
+        ),
     ],
 )
 def test_a_bad_goal_gets_a_message_naming_the_problem(tmp_path, content, expected):
     goal = tmp_path / "goal.json"
     goal.write_text(content)
-    for proc in (skyfuse("tst", "validate", str(goal)),
-                 skyfuse("plan", str(goal), "--fleet", str(EXAMPLE / "fleet.yaml"), "--out", str(tmp_path / "o"))):
+    for proc in (
+        skyfuse("tst", "validate", str(goal)),
+        skyfuse("plan", str(goal), "--fleet", str(EXAMPLE / "fleet.yaml"), "--out", str(tmp_path / "o")),
+    ):
         assert proc.returncode == 1
         assert expected in proc.stderr
         assert "Traceback" not in proc.stderr

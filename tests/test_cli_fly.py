@@ -15,9 +15,7 @@ from mavlink_peers import executable, free_udp_port, log_tail, peer_process, wai
 HOME = "58.5,15.0,100"
 
 
-def leaf(
-    path=((15.0003, 58.5002, 25.0), (15.0015, 58.5002, 25.0)), kind="scan-map-single"
-) -> dict:
+def leaf(path=((15.0003, 58.5002, 25.0), (15.0015, 58.5002, 25.0)), kind="scan-map-single") -> dict:
     region = {
         "type": "Polygon",
         "coordinates": [
@@ -99,10 +97,7 @@ def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_p
     assert landed, log_tail(log)
     assert "items" in done.stderr and "points" in done.stderr  # the progress line
     summary = json.loads((out / "flight.json").read_text())
-    assert (
-        summary["items_reached"] == summary["items_total"]
-        and summary["crs"] == "EPSG:32633"
-    )
+    assert summary["items_reached"] == summary["items_total"] and summary["crs"] == "EPSG:32633"
     assert summary["on_complete"] == {"action": "rtl", "result": "accepted"}
     chunks = sorted(out.glob("chunk_*.laz"))
     assert len(chunks) == summary["chunks"] >= 3
@@ -115,9 +110,7 @@ def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_p
     poses = np.loadtxt(out / "poses.csv", delimiter=",")
     assert poses.shape[1] == 8 and np.all(np.diff(poses[:, 0]) > 0)
     t = np.concatenate([c.attributes["time"] for c in clouds])
-    assert (
-        poses[0, 0] <= t.min() and t.max() <= poses[-1, 0]
-    )  # the poses file covers every return
+    assert poses[0, 0] <= t.min() and t.max() <= poses[-1, 0]  # the poses file covers every return
     assert not list(tmp_path.glob(".out.*")), "the staging directory was left behind"
 
 
@@ -129,9 +122,7 @@ def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_p
         (json.dumps({"kind": "seq", "children": []}), "not a scan-map-single leaf"),
     ],
 )
-def test_a_malformed_leaf_exits_1_with_one_clear_line_and_writes_nothing(
-    tmp_path, content, reason
-):
+def test_a_malformed_leaf_exits_1_with_one_clear_line_and_writes_nothing(tmp_path, content, reason):
     leaf_file = tmp_path / "leaf.json"
     leaf_file.write_text(content)
     out = tmp_path / "out"
@@ -141,9 +132,7 @@ def test_a_malformed_leaf_exits_1_with_one_clear_line_and_writes_nothing(
     )
     assert done.returncode == 1
     lines = [line for line in done.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:") and reason in lines[0], (
-        done.stderr
-    )
+    assert len(lines) == 1 and lines[0].startswith("error:") and reason in lines[0], done.stderr
     assert "Traceback" not in done.stderr and not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["leaf.json"]
 
@@ -156,18 +145,14 @@ def test_a_malformed_leaf_exits_1_with_one_clear_line_and_writes_nothing(
         ("udpin:127.0.0.1:99999", "port"),
     ],
 )
-def test_a_bad_connection_string_exits_1_with_one_clear_line_and_writes_nothing(
-    tmp_path, connection, reason
-):
+def test_a_bad_connection_string_exits_1_with_one_clear_line_and_writes_nothing(tmp_path, connection, reason):
     leaf_file = tmp_path / "leaf.json"
     leaf_file.write_text(json.dumps(leaf()))
     out = tmp_path / "out"
     done = run_fly([leaf_file, "--mavlink", connection, "--out", out], timeout=30)
     assert done.returncode == 1
     lines = [line for line in done.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:") and reason in lines[0], (
-        done.stderr
-    )
+    assert len(lines) == 1 and lines[0].startswith("error:") and reason in lines[0], done.stderr
     assert not out.exists()
 
 
@@ -195,13 +180,8 @@ def test_no_vehicle_on_the_link_exits_1_naming_the_link_and_writes_nothing(tmp_p
 def test_an_unknown_sensor_exits_1(tmp_path):
     leaf_file = tmp_path / "leaf.json"
     leaf_file.write_text(json.dumps(leaf()))
-    done = run_fly(
-        [leaf_file, "--sensor", "sonar", "--out", tmp_path / "out"], timeout=30
-    )
-    assert (
-        done.returncode == 1
-        and "--sensor 'sonar' is not one of lidar, camera, radar" in done.stderr
-    )
+    done = run_fly([leaf_file, "--sensor", "sonar", "--out", tmp_path / "out"], timeout=30)
+    assert done.returncode == 1 and "--sensor 'sonar' is not one of lidar, camera, radar" in done.stderr
 
 
 def test_an_unknown_pose_source_exits_1(tmp_path):

@@ -19,7 +19,9 @@ from services.cli import app
 
 ROOT = Path(__file__).resolve().parent.parent
 RADAR_DATA = ROOT / ".." / "shared" / "data" / "radar"
-needs_data = pytest.mark.skipif(not RADAR_DATA.exists(), reason="../shared/data/radar is missing: real-data tests need it")
+needs_data = pytest.mark.skipif(
+    not RADAR_DATA.exists(), reason="../shared/data/radar is missing: real-data tests need it"
+)
 
 # A small IWR1443 config: 3 Tx (Tx0, Tx2, Tx1), 4 Rx, 16 loops, 128 complex samples (short_range_3D.cfg's chirp).
 CFG = """\
@@ -149,8 +151,21 @@ def test_simulate_writes_a_capture_of_whole_frames_and_the_same_seed_gives_the_s
     config = parse_cfg(CFG)
     a, b, c = files / "a.bin", files / "b.bin", files / "c.bin"
     for out, seed in ((a, 3), (b, 3), (c, 4)):
-        result = radar("simulate", "--targets", files / "targets.json", "--cfg", files / "radar.cfg", "--out", out,
-                       "--frames", "2", "--snr-db", "10", "--seed", seed)
+        result = radar(
+            "simulate",
+            "--targets",
+            files / "targets.json",
+            "--cfg",
+            files / "radar.cfg",
+            "--out",
+            out,
+            "--frames",
+            "2",
+            "--snr-db",
+            "10",
+            "--seed",
+            seed,
+        )
         assert result.exit_code == 0, result.output
     assert a.stat().st_size == 2 * bytes_per_frame(config)
     assert a.read_bytes() == b.read_bytes() != c.read_bytes()
@@ -188,8 +203,21 @@ def test_simulate_with_a_malformed_cfg_fails_and_writes_nothing(files):
 @pytest.fixture()
 def capture(files: Path) -> Path:
     out = files / "cube.bin"
-    result = radar("simulate", "--targets", files / "targets.json", "--cfg", files / "radar.cfg", "--out", out,
-                   "--frames", "3", "--snr-db", "15", "--seed", "1")
+    result = radar(
+        "simulate",
+        "--targets",
+        files / "targets.json",
+        "--cfg",
+        files / "radar.cfg",
+        "--out",
+        out,
+        "--frames",
+        "3",
+        "--snr-db",
+        "15",
+        "--seed",
+        "1",
+    )
     assert result.exit_code == 0, result.output
     return out
 
@@ -211,8 +239,18 @@ def test_raw_finds_the_simulated_targets_in_every_frame(files, capture):
 
 def test_raw_runs_each_cfar_with_mobf_and_the_azimuth_elevation_map(files, capture):
     for cfar in ("ca", "caso", "cago", "os"):
-        result = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", files / f"{cfar}.xyz",
-                       "--cfar", cfar, "--mobf", "--azel")
+        result = radar(
+            "raw",
+            capture,
+            "--cfg",
+            files / "radar.cfg",
+            "--out",
+            files / f"{cfar}.xyz",
+            "--cfar",
+            cfar,
+            "--mobf",
+            "--azel",
+        )
         assert result.exit_code == 0, (cfar, result.output)
         assert f"{cfar} CFAR" in result.stdout and "MOBF on" in result.stdout and "az-el map" in result.stdout
         assert len(read_cloud(files / f"{cfar}.xyz")) >= 3 * len(TARGETS) // 2
@@ -221,8 +259,9 @@ def test_raw_runs_each_cfar_with_mobf_and_the_azimuth_elevation_map(files, captu
 def test_raw_defaults_to_a_hann_doppler_window_and_takes_another(files, capture):
     result = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", files / "hann.xyz")
     assert result.exit_code == 0 and "Doppler window hann" in result.stdout, result.output
-    result = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", files / "rect.xyz",
-                   "--doppler-window", "rect")
+    result = radar(
+        "raw", capture, "--cfg", files / "radar.cfg", "--out", files / "rect.xyz", "--doppler-window", "rect"
+    )
     assert result.exit_code == 0 and "Doppler window rect" in result.stdout, result.output
     out = files / "cloud.xyz"
     bad = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", out, "--doppler-window", "kaiser")
@@ -242,14 +281,30 @@ def test_raw_of_a_capture_whose_size_does_not_match_the_cfg_fails_and_writes_not
 def test_raw_of_a_missing_capture_or_an_unknown_cfar_fails_and_writes_nothing(files, capture):
     out = files / "cloud.laz"
     assert_fails_in_one_line(radar("raw", files / "none.bin", "--cfg", files / "radar.cfg", "--out", out), "none.bin")
-    assert_fails_in_one_line(radar("raw", capture, "--cfg", files / "radar.cfg", "--out", out, "--cfar", "max"),
-                             "--cfar", "max")
+    assert_fails_in_one_line(
+        radar("raw", capture, "--cfg", files / "radar.cfg", "--out", out, "--cfar", "max"), "--cfar", "max"
+    )
     assert not out.exists()
 
 
 def test_the_installed_command_reports_bad_input_without_a_traceback(files):
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "radar", "raw", str(files / "none.bin"),
-                           "--cfg", str(files / "radar.cfg"), "--out", str(files / "cloud.ply")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "radar",
+            "raw",
+            str(files / "none.bin"),
+            "--cfg",
+            str(files / "radar.cfg"),
+            "--out",
+            str(files / "cloud.ply"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1
     assert "Traceback" not in proc.stderr and proc.stderr.startswith("error:"), proc.stderr

@@ -12,11 +12,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PAIR = ROOT / ".." / "shared" / "data" / "registration"
-needs_pair = pytest.mark.skipif(not PAIR.exists(), reason="../shared/data/registration is missing: real-data tests need it")
+needs_pair = pytest.mark.skipif(
+    not PAIR.exists(), reason="../shared/data/registration is missing: real-data tests need it"
+)
 
 
 def skyfuse(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
 
 
 def final_errors(stdout: str) -> tuple[float, float]:
@@ -29,9 +33,21 @@ def final_errors(stdout: str) -> tuple[float, float]:
 @pytest.mark.parametrize("method", ["ipda", "gicp"])
 def test_the_real_scan_pair_aligns_to_its_reference(tmp_path, method):
     out = tmp_path / "aligned.laz"
-    proc = skyfuse("register", str(PAIR / "source.ply"), str(PAIR / "target.ply"), "--method", method,
-                   "--truth", str(PAIR / "T_target_source.txt"), "--plot", str(tmp_path / "conv.png"),
-                   "--save-transform", str(tmp_path / "T.txt"), "--out", str(out))
+    proc = skyfuse(
+        "register",
+        str(PAIR / "source.ply"),
+        str(PAIR / "target.ply"),
+        "--method",
+        method,
+        "--truth",
+        str(PAIR / "T_target_source.txt"),
+        "--plot",
+        str(tmp_path / "conv.png"),
+        "--save-transform",
+        str(tmp_path / "T.txt"),
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     e_trans, e_rot = final_errors(proc.stdout)
     assert e_trans < 0.05 and e_rot < 0.005  # the reference is itself an estimate, printed to 6 digits
@@ -42,7 +58,15 @@ def test_the_real_scan_pair_aligns_to_its_reference(tmp_path, method):
 
 @needs_pair
 def test_method_parameters_come_from_flags_and_unknown_ones_are_named(tmp_path):
-    args = ["register", str(PAIR / "source.ply"), str(PAIR / "target.ply"), "--method", "icp", "--out", str(tmp_path / "a.ply")]
+    args = [
+        "register",
+        str(PAIR / "source.ply"),
+        str(PAIR / "target.ply"),
+        "--method",
+        "icp",
+        "--out",
+        str(tmp_path / "a.ply"),
+    ]
     proc = skyfuse(*args, "-p", "not_a_parameter=3")
     assert proc.returncode == 1 and "no parameter not_a_parameter" in proc.stderr and "Traceback" not in proc.stderr
     proc = skyfuse(*args, "-p", "max_iterations=abc")
@@ -64,7 +88,9 @@ def test_a_malformed_transform_file_is_named(tmp_path, content, expected):
     np.savetxt(cloud, np.random.default_rng(0).uniform(0, 10, (200, 3)))
     init = tmp_path / "init.txt"
     init.write_text(content)
-    proc = skyfuse("register", str(cloud), str(cloud), "--method", "icp", "--init", str(init), "--out", str(tmp_path / "o.xyz"))
+    proc = skyfuse(
+        "register", str(cloud), str(cloud), "--method", "icp", "--init", str(init), "--out", str(tmp_path / "o.xyz")
+    )
     assert proc.returncode == 1 and expected in proc.stderr and "init.txt" in proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "o.xyz").exists()
 
@@ -74,7 +100,15 @@ def test_clouds_in_different_crss_are_refused(tmp_path):
     for name, crs in (("a", "EPSG:32633"), ("b", "EPSG:32634")):
         np.savetxt(tmp_path / f"{name}.xyz", cloud)
         (tmp_path / f"{name}.xyz.prj").write_text(__import__("pyproj").CRS.from_user_input(crs).to_wkt())
-    proc = skyfuse("register", str(tmp_path / "a.xyz"), str(tmp_path / "b.xyz"), "--method", "icp", "--out", str(tmp_path / "o.xyz"))
+    proc = skyfuse(
+        "register",
+        str(tmp_path / "a.xyz"),
+        str(tmp_path / "b.xyz"),
+        "--method",
+        "icp",
+        "--out",
+        str(tmp_path / "o.xyz"),
+    )
     assert proc.returncode == 1 and "CRS" in proc.stderr and "Traceback" not in proc.stderr
 
 
@@ -87,8 +121,19 @@ def test_an_output_that_names_a_folder_is_refused_before_registering(tmp_path):
     cloud = tmp_path / "c.xyz"
     np.savetxt(cloud, np.random.default_rng(0).uniform(0, 10, (200, 3)))
     (tmp_path / "conv").mkdir()
-    proc = skyfuse("register", str(cloud), str(cloud), "--method", "icp", "--plot", str(tmp_path / "conv"),
-                   "--save-transform", str(tmp_path / "T.txt"), "--out", str(tmp_path / "o.xyz"))
+    proc = skyfuse(
+        "register",
+        str(cloud),
+        str(cloud),
+        "--method",
+        "icp",
+        "--plot",
+        str(tmp_path / "conv"),
+        "--save-transform",
+        str(tmp_path / "T.txt"),
+        "--out",
+        str(tmp_path / "o.xyz"),
+    )
     assert proc.returncode == 1 and "conv: is a folder" in proc.stderr and "Traceback" not in proc.stderr
     assert "iterations" not in proc.stdout  # refused before registering
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.xyz", "conv"]

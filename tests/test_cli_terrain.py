@@ -15,7 +15,9 @@ needs_data = pytest.mark.skipif(not DATA.exists(), reason="../shared/data is mis
 
 
 def skyfuse(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +140,9 @@ def test_a_ground_filter_grid_past_the_limit_is_named_with_the_cell_size_that_fi
     message = _one_line_error(proc)
     assert "ground filter" in message and "144,024,001 cells" in message and "100,000,000" in message
     finest = float(message.rsplit("finest smrf.cell_m that fits is ", 1)[1].split()[0])
-    assert (12_000 // finest + 1) ** 2 <= 100_000_000 < (12_000 // (finest - 0.1) + 1) ** 2  # two figures: 1.3 fits, 1.2 not
+    assert (
+        (12_000 // finest + 1) ** 2 <= 100_000_000 < (12_000 // (finest - 0.1) + 1) ** 2
+    )  # two figures: 1.3 fits, 1.2 not
     assert not (tmp_path / "o").exists()
 
 

@@ -101,7 +101,7 @@ def test_require_crs_says_who_needed_it():
     with pytest.raises(CloudError, match="ground segmentation needs the cloud's CRS"):
         PointCloud(UTM_XYZ).require_crs("ground segmentation")
     with pytest.raises(CloudError, match="unit conversion"):
-        PointCloud(UTM_XYZ).units
+        _ = PointCloud(UTM_XYZ).units
 
 
 def test_concatenate_keeps_shared_attributes_and_refuses_mixed_crs():

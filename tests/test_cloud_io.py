@@ -26,7 +26,11 @@ def three_points(crs=32633) -> PointCloud:
     """Three points in UTM 33N with every attribute a cloud can carry."""
     return PointCloud(
         np.array(
-            [[500_000.0004, 6_480_000.0009, 101.2504], [500_010.5, 6_480_020.25, 99.5], [499_990.125, 6_479_990.5, 100.0]]
+            [
+                [500_000.0004, 6_480_000.0009, 101.2504],
+                [500_010.5, 6_480_020.25, 99.5],
+                [499_990.125, 6_479_990.5, 100.0],
+            ]
         ),
         crs,
         attributes={
@@ -99,7 +103,9 @@ def _coloured_lidar(n: int = 200) -> PointCloud:
         attributes={
             "intensity": rng.integers(0, 65536, n),
             "time": 1_300_000_000 + np.sort(rng.uniform(0, 60, n)),
-            "red": rng.integers(0, 65536, n), "green": rng.integers(0, 65536, n), "blue": rng.integers(0, 65536, n),
+            "red": rng.integers(0, 65536, n),
+            "green": rng.integers(0, 65536, n),
+            "blue": rng.integers(0, 65536, n),
             "number_of_returns": returns,
             "return_number": np.minimum(rng.integers(1, 5, n), returns),
             "classification": np.full(n, 2),
@@ -114,9 +120,15 @@ def test_las_is_valid_1_4_and_keeps_colour_intensity_gps_time_and_returns(tmp_pa
     assert str(las.header.version) == "1.4" and las.point_format.id == 7  # format 6 plus RGB
     returns, count = np.asarray(las.return_number), np.asarray(las.number_of_returns)
     assert (returns >= 1).all() and (count >= returns).all()
-    for las_name, name in [("red", "red"), ("green", "green"), ("blue", "blue"), ("intensity", "intensity"),
-                           ("gps_time", "time"), ("return_number", "return_number"),
-                           ("number_of_returns", "number_of_returns")]:
+    for las_name, name in [
+        ("red", "red"),
+        ("green", "green"),
+        ("blue", "blue"),
+        ("intensity", "intensity"),
+        ("gps_time", "time"),
+        ("return_number", "return_number"),
+        ("number_of_returns", "number_of_returns"),
+    ]:
         assert np.array_equal(np.asarray(las[las_name]), cloud.attributes[name]), name
     assert_same_cloud(read_cloud(tmp_path / "ground.laz"), cloud, 0.0005)
 
@@ -307,7 +319,11 @@ def test_open3d_files_truncated_anywhere_are_caught(tmp_path, suffix, write_asci
 @pytest.mark.parametrize(
     "name, content",
     [
-        ("none.ply", "ply\nformat ascii 1.0\nelement vertex 0\n" "property float x\nproperty float y\nproperty float z\nend_header\n"),
+        (
+            "none.ply",
+            "ply\nformat ascii 1.0\nelement vertex 0\n"
+            "property float x\nproperty float y\nproperty float z\nend_header\n",
+        ),
         ("none.pcd", "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 0\nHEIGHT 1\nPOINTS 0\nDATA ascii\n"),
         ("header-only.txt", "# x y z intensity\n"),
         ("comments-only.xyz", "# exported by hand\n\n"),
@@ -481,8 +497,16 @@ def _cloud_with_a_fractional_intensity_outside_the_subset(n: int = 5000) -> tupl
     keep = rng.random(n) < 0.7
     intensity[np.flatnonzero(~keep)[0]] = 0.5  # in the cloud, not in the subset: the subset is lossless
     world[np.flatnonzero(~keep)[1]] = [400_000.0, 6_000_000.0, -50.0]  # far outside the subset's box
-    cloud = PointCloud(world, 32633, attributes={"intensity": intensity, "time": rng.random(n) * 1e3,
-                                                 "sensor": rng.integers(0, 4, n), "classification": np.full(n, 2)})
+    cloud = PointCloud(
+        world,
+        32633,
+        attributes={
+            "intensity": intensity,
+            "time": rng.random(n) * 1e3,
+            "sensor": rng.integers(0, 4, n),
+            "classification": np.full(n, 2),
+        },
+    )
     return cloud, keep
 
 

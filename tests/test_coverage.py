@@ -81,12 +81,19 @@ def test_the_planned_lidar_swath_is_the_ground_the_simulated_lms511_sees():
     fleet = read_model(Path(__file__).parent.parent / "examples" / "motala" / "fleet.yaml", Fleet)
     sensor = next(s for agent in fleet.agents for s in agent.sensors if s.type == "lidar")
     planned = swath_width(sensor.type, sensor.fov_deg, sensor.ground_range_m(48.0), 48.0)
-    config = LidarConfig(max_range_m=sensor.range_m, reference_range_m=sensor.reference_range_m,
-                         reference_reflectivity=sensor.reference_remission, dropout=0.0)
+    config = LidarConfig(
+        max_range_m=sensor.range_m,
+        reference_range_m=sensor.reference_range_m,
+        reference_reflectivity=sensor.reference_remission,
+        dropout=0.0,
+    )
     world = World.build((60.0, 200.0))  # flat ground, remission 0.30
     t = np.arange(0.0, 2.0 + 1e-9, 0.01)
-    trajectory = Trajectory(t, np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1)),
-                            np.column_stack([10.0 + 6.0 * t, np.full(len(t), 100.0), np.full(len(t), 48.0)]))
+    trajectory = Trajectory(
+        t,
+        np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1)),
+        np.column_stack([10.0 + 6.0 * t, np.full(len(t), 100.0), np.full(len(t), 48.0)]),
+    )
     returns = LineScanLidar(config).capture(world, trajectory, 0.0, 2.0, rng=0)
     xyz = integrate_points(returns.points_body, returns.times, Pose.identity(), trajectory)
     seen = np.abs(xyz[:, 1] - 100.0).max()
@@ -108,8 +115,14 @@ def test_a_sensor_without_a_dark_target_figure_sees_the_ground_to_its_range():
 
 @pytest.mark.parametrize(
     "sensor, fov, rng, h",
-    [("lidar", 190, 40, 48), ("radar", 120, 10, 10), ("camera", 0, 100, 50), ("sonar", 60, 100, 50),
-     ("camera", 60, 100, 0), ("camera", 180, 1000, 50)],
+    [
+        ("lidar", 190, 40, 48),
+        ("radar", 120, 10, 10),
+        ("camera", 0, 100, 50),
+        ("sonar", 60, 100, 50),
+        ("camera", 60, 100, 0),
+        ("camera", 180, 1000, 50),
+    ],
 )
 def test_swath_width_rejects_a_sensor_that_sees_no_ground(sensor, fov, rng, h):
     with pytest.raises(CoverageError):

@@ -16,7 +16,10 @@ TINY = RadarConfig(
 # 2 Tx, 8 loops, 16 samples: 16 chirps a frame.
 SMALL = RadarConfig(
     profile=ProfileCfg(num_adc_samples=16),
-    chirps=(ChirpCfg(start_index=0, end_index=0, tx_enable_mask=1), ChirpCfg(start_index=1, end_index=1, tx_enable_mask=4)),
+    chirps=(
+        ChirpCfg(start_index=0, end_index=0, tx_enable_mask=1),
+        ChirpCfg(start_index=1, end_index=1, tx_enable_mask=4),
+    ),
     frame=FrameCfg(chirp_start=0, chirp_end=1, num_loops=8),
     channel={"rx_mask": 15, "tx_mask": 5},
 )

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
@@ -20,8 +20,11 @@ from services.inputs import read_model, read_tst
 from tst.model import HoverNode, ScanMapSingleNode, node_from_dict
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "motala"
-START = datetime(2026, 6, 12, 11, 0, tzinfo=timezone.utc)  # 13:00 in Motala (CEST)
-SMALL = {"type": "Polygon", "coordinates": [[[15.0, 58.53], [15.004, 58.53], [15.004, 58.532], [15.0, 58.532], [15.0, 58.53]]]}
+START = datetime(2026, 6, 12, 11, 0, tzinfo=UTC)  # 13:00 in Motala (CEST)
+SMALL = {
+    "type": "Polygon",
+    "coordinates": [[[15.0, 58.53], [15.004, 58.53], [15.004, 58.532], [15.0, 58.532], [15.0, 58.53]]],
+}
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +43,9 @@ def example_plan(fleet):
 
 
 def scan_leaf(**constraints) -> ScanMapSingleNode:
-    return node_from_dict({"kind": "scan-map-single", "params": {"region": SMALL}, "constraints": list(constraints.values())})
+    return node_from_dict(
+        {"kind": "scan-map-single", "params": {"region": SMALL}, "constraints": list(constraints.values())}
+    )
 
 
 # --- profiles ---
@@ -146,11 +151,16 @@ def test_a_refused_award_goes_to_the_next_bidder(fleet):
 
 
 def test_a_sequence_of_leaves_goes_to_one_agent(fleet):
-    tree = node_from_dict({"kind": "seq", "children": [
-        {"kind": "take-off", "params": {"altitude_m": 30}},
-        {"kind": "hover", "params": {"duration_s": 20}},
-        {"kind": "land"},
-    ]})
+    tree = node_from_dict(
+        {
+            "kind": "seq",
+            "children": [
+                {"kind": "take-off", "params": {"altitude_m": 30}},
+                {"kind": "hover", "params": {"duration_s": 20}},
+                {"kind": "land"},
+            ],
+        }
+    )
     out = plan_mission(tree, fleet, START)
     assert out.ok
     assert {n.agent for _, n in out.plan.walk()} == {"rmax0"}  # the fixed-wing cannot hover
@@ -174,7 +184,7 @@ def test_the_example_becomes_a_concurrent_scan_by_the_lidar_rotary_wing_and_came
 
 
 def test_the_example_plan_is_scheduled_within_the_deadline(example_plan):
-    deadline = datetime(2026, 6, 12, 12, 0, tzinfo=timezone.utc)
+    deadline = datetime(2026, 6, 12, 12, 0, tzinfo=UTC)
     assert example_plan.schedule.consistent
     for leaf in leaves(example_plan.plan):
         assert leaf.ts.earliest is not None and leaf.te.earliest <= deadline
@@ -211,8 +221,15 @@ def test_an_impossible_deadline_fails_with_the_reason(fleet):
 
 def test_an_impossible_altitude_fails_naming_the_constraint(fleet):
     goal = read_tst(EXAMPLE / "goal.json")
-    goal = goal.model_copy(update={"constraints": [node_from_dict(
-        {"kind": "seq", "children": [{"kind": "land"}], "constraints": [{"type": "altitude", "min_m": 500}]}).constraints[0]]})
+    goal = goal.model_copy(
+        update={
+            "constraints": [
+                node_from_dict(
+                    {"kind": "seq", "children": [{"kind": "land"}], "constraints": [{"type": "altitude", "min_m": 500}]}
+                ).constraints[0]
+            ]
+        }
+    )
     result = plan_mission(goal, fleet, START)
     assert not result.ok
     assert "no agent can scan map-motala" in result.reason
@@ -222,8 +239,14 @@ def test_an_impossible_altitude_fails_naming_the_constraint(fleet):
 def test_a_sequence_that_cannot_fit_its_duration_fails_with_the_conflicting_constraints(fleet):
     # Each scan fits the 5-minute bound on its own (Can-do passes); both in sequence cannot.
     leaf = {"kind": "scan-map-single", "params": {"region": SMALL, "sensor": "lidar"}}
-    tree = node_from_dict({"kind": "seq", "name": "two-scans", "children": [leaf, leaf],
-                           "constraints": [{"type": "duration", "max_s": 300}]})
+    tree = node_from_dict(
+        {
+            "kind": "seq",
+            "name": "two-scans",
+            "children": [leaf, leaf],
+            "constraints": [{"type": "duration", "max_s": 300}],
+        }
+    )
     result = plan_mission(tree, fleet, START)
     assert not result.ok
     assert result.schedule is not None and not result.schedule.consistent
@@ -302,35 +325,56 @@ def test_when_a_part_cannot_be_placed_delegation_expands_again_with_one_agent_fe
     # but not that and the radar's share after it, and a deadline 5 s past the two-agent plan: nobody
     # can fly the radar's share in time, so the three-way expansion fails.
     endurance = {"radar0": 60.0, "rmax0": 1700.0}
-    weak = Fleet(agents=[a.model_copy(update={"endurance_s": endurance.get(a.id, a.endurance_s)})
-                         for a in radar_fleet.agents])
+    weak = Fleet(
+        agents=[a.model_copy(update={"endurance_s": endurance.get(a.id, a.endurance_s)}) for a in radar_fleet.agents]
+    )
     goal = read_tst(EXAMPLE / "goal.json")
     deadline = example_plan.mission_start + timedelta(seconds=example_plan.makespan_s + 5)
     window = TimeWindowConstraint(not_before=example_plan.mission_start, not_after=deadline)
     result = plan_mission(goal.model_copy(update={"constraints": [goal.constraints[0], window]}), weak)
     assert result.ok, result.reason
     expansions = [e.detail for e in result.events if e.outcome == "expanded"]
-    assert expansions == ["into scan-map", "into C(scan-map-single × 3) for fw0, rmax0, radar0",
-                          "into C(scan-map-single × 2) for fw0, rmax0"]
+    assert expansions == [
+        "into scan-map",
+        "into C(scan-map-single × 3) for fw0, rmax0, radar0",
+        "into C(scan-map-single × 2) for fw0, rmax0",
+    ]
     assert sorted(leaf.agent for leaf in leaves(result.plan)) == ["fw0", "rmax0"]
 
 
 def test_a_no_fly_zone_that_cuts_the_region_in_two_is_reported(fleet):
     goal = read_tst(EXAMPLE / "goal.json")
-    wall = {"type": "Polygon", "coordinates": [[[15.010, 58.529], [15.011, 58.529], [15.011, 58.540], [15.010, 58.540], [15.010, 58.529]]]}
-    params = goal.params.model_copy(update={"no_fly": [node_from_dict({"kind": "scan-map", "params": {"region": wall}}).params.region]})
+    wall = {
+        "type": "Polygon",
+        "coordinates": [[[15.010, 58.529], [15.011, 58.529], [15.011, 58.540], [15.010, 58.540], [15.010, 58.529]]],
+    }
+    params = goal.params.model_copy(
+        update={"no_fly": [node_from_dict({"kind": "scan-map", "params": {"region": wall}}).params.region]}
+    )
     result = plan_mission(goal.model_copy(update={"params": params}), fleet)
     assert not result.ok
     assert "cannot partition map-motala" in result.reason and "into 2 disconnected pieces" in result.reason
 
 
 def test_clashing_altitude_and_sensor_constraints_are_named_before_any_agent_is_asked(fleet):
-    tree = node_from_dict({
-        "kind": "seq", "name": "mission",
-        "constraints": [{"type": "altitude", "min_m": 40}, {"type": "sensor", "any_of": ["lidar"]}],
-        "children": [{"kind": "scan-map-single", "name": "low-scan", "params": {"region": SMALL},
-                      "constraints": [{"type": "altitude", "max_m": 30}, {"type": "sensor", "any_of": ["camera", "radar"]}]}],
-    })
+    tree = node_from_dict(
+        {
+            "kind": "seq",
+            "name": "mission",
+            "constraints": [{"type": "altitude", "min_m": 40}, {"type": "sensor", "any_of": ["lidar"]}],
+            "children": [
+                {
+                    "kind": "scan-map-single",
+                    "name": "low-scan",
+                    "params": {"region": SMALL},
+                    "constraints": [
+                        {"type": "altitude", "max_m": 30},
+                        {"type": "sensor", "any_of": ["camera", "radar"]},
+                    ],
+                }
+            ],
+        }
+    )
     result = plan_mission(tree, fleet, START)
     assert not result.ok and result.events == []
     assert "mission requires at least 40 m and low-scan at most 30 m" in result.reason

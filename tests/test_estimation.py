@@ -43,12 +43,8 @@ G = 9.80665
 IMU_HZ, GNSS_HZ = 50.0, 20.0
 # The SITL's error model (agents.sitl.errors): a biased receiver with a slow wander, a MEMS IMU with biases.
 VEHICLE = ErrorModel.per_vehicle(seed=11)
-NO_WANDER = VEHICLE.model_copy(
-    update={"gnss_walk_m": 0.0}
-)  # white noise + bias only: the noise is measurable
-UNBIASED = NO_WANDER.model_copy(
-    update={"gnss_bias_m": (0.0, 0.0, 0.0)}
-)  # for consistency checks against truth
+NO_WANDER = VEHICLE.model_copy(update={"gnss_walk_m": 0.0})  # white noise + bias only: the noise is measurable
+UNBIASED = NO_WANDER.model_copy(update={"gnss_bias_m": (0.0, 0.0, 0.0)})  # for consistency checks against truth
 
 
 TRUTH = lawnmower(rate=IMU_HZ)
@@ -72,9 +68,7 @@ def config(model=VEHICLE):
 def test_the_measurements_are_of_this_truth():
     t, p, _, q, gyro, force = TRUTH
     g, f = true_imu(t, p, q)
-    inner = slice(
-        1, -1
-    )  # the generator's one-sided differences at the ends are first order
+    inner = slice(1, -1)  # the generator's one-sided differences at the ends are first order
     np.testing.assert_allclose(g[inner], gyro[inner], atol=2e-3)
     np.testing.assert_allclose(f[inner], force[inner], atol=2e-2)
 
@@ -98,13 +92,9 @@ def rms(x, axis=None):
 def test_filter_position_beats_raw_gnss_on_a_lawnmower():
     imu, gnss, truth_g = measure(seed=1)
     result = run_ins_gnss(imu, gnss, rough_start(1), config())
-    settled = (
-        result.times >= 10.0
-    )  # after the first half-turn has made the heading observable
+    settled = result.times >= 10.0  # after the first half-turn has made the heading observable
     filt_rmse = rms(np.linalg.norm(result.position_ned - TRUTH[1], axis=1)[settled])
-    gnss_rmse = rms(
-        np.linalg.norm(gnss.position_ned - truth_g, axis=1)[gnss.times >= 10.0]
-    )
+    gnss_rmse = rms(np.linalg.norm(gnss.position_ned - truth_g, axis=1)[gnss.times >= 10.0])
     assert filt_rmse < gnss_rmse, (
         f"filter position RMSE {filt_rmse:.3f} m is not below raw GNSS {gnss_rmse:.3f} m "
         f"(receiver bias {VEHICLE.gnss_bias_m} m, wander σ {VEHICLE.gnss_walk_m} m: shared by both)"
@@ -125,9 +115,7 @@ def test_filter_removes_most_of_the_fixes_noise_but_keeps_the_receiver_bias():
         f"filter position noise {filt_noise:.3f} m is not below 40% of the raw fixes' {gnss_noise:.3f} m"
     )
     offset = np.median(err, axis=0)
-    assert np.all(np.abs(offset - bias) < 0.15), (
-        f"the filter's offset {offset} m is not the receiver bias {bias} m"
-    )
+    assert np.all(np.abs(offset - bias) < 0.15), f"the filter's offset {offset} m is not the receiver bias {bias} m"
 
 
 def test_filter_attitude_beats_the_course_over_ground_of_raw_gnss():
@@ -135,13 +123,9 @@ def test_filter_attitude_beats_the_course_over_ground_of_raw_gnss():
     result = run_ins_gnss(imu, gnss, rough_start(3), config())
     q_true = TRUTH[3]
     tilt, heading = tilt_heading_errors(result.q_ned_frd, q_true)
-    settled = (
-        result.times >= 30.0
-    )  # two turns in: heading and the accelerometer biases are separated
+    settled = result.times >= 30.0  # two turns in: heading and the accelerometer biases are separated
     tilt_rms, heading_rms = rms(tilt[settled]), rms(heading[settled])
-    assert tilt_rms < math.radians(0.3), (
-        f"tilt RMS {math.degrees(tilt_rms):.3f}° ≥ 0.3°"
-    )
+    assert tilt_rms < math.radians(0.3), f"tilt RMS {math.degrees(tilt_rms):.3f}° ≥ 0.3°"
     # GNSS alone gives heading only as the course over ground (coordinated flight: course = heading),
     # here over a 1 s baseline of raw fixes.
     step = int(GNSS_HZ)
@@ -156,9 +140,7 @@ def test_filter_attitude_beats_the_course_over_ground_of_raw_gnss():
         f"filter heading RMS {math.degrees(heading_rms):.2f}° is not below the raw GNSS course's "
         f"{math.degrees(course_rms):.2f}°"
     )
-    assert heading_rms < math.radians(2.0), (
-        f"heading RMS {math.degrees(heading_rms):.2f}° ≥ 2°"
-    )
+    assert heading_rms < math.radians(2.0), f"heading RMS {math.degrees(heading_rms):.2f}° ≥ 2°"
 
 
 def test_biases_are_estimated():
@@ -166,25 +148,17 @@ def test_biases_are_estimated():
     result = run_ins_gnss(imu, gnss, rough_start(4), config())
     gyro_err = np.abs(result.gyro_bias[-1] - VEHICLE.gyro_bias_rad_s)
     accel_err = np.abs(result.accel_bias[-1] - VEHICLE.accel_bias_mps2)
-    assert np.all(gyro_err < 5e-4), (
-        f"gyro bias error {gyro_err} rad/s (true {VEHICLE.gyro_bias_rad_s})"
-    )
-    assert np.all(accel_err < 0.02), (
-        f"accelerometer bias error {accel_err} m/s² (true {VEHICLE.accel_bias_mps2})"
-    )
+    assert np.all(gyro_err < 5e-4), f"gyro bias error {gyro_err} rad/s (true {VEHICLE.gyro_bias_rad_s})"
+    assert np.all(accel_err < 0.02), f"accelerometer bias error {accel_err} m/s² (true {VEHICLE.accel_bias_mps2})"
 
 
 @pytest.mark.parametrize("seed", [5, 6])
 def test_a_gnss_outage_grows_the_error_within_its_sigma_and_the_fixes_pull_it_back(
     seed,
 ):
-    imu, gnss, _ = measure(
-        seed, model=UNBIASED
-    )  # no bias: the filter's σ is about the truth
+    imu, gnss, _ = measure(seed, model=UNBIASED)  # no bias: the filter's σ is about the truth
     start, stop = 50.0, 58.0  # 8 s without fixes, from the end of a turn into a leg
-    result = run_ins_gnss(
-        imu, gnss.without(start, stop), rough_start(seed), config(UNBIASED)
-    )
+    result = run_ins_gnss(imu, gnss.without(start, stop), rough_start(seed), config(UNBIASED))
     t, p = result.times, TRUTH[1]
     err = np.linalg.norm(result.position_ned - p, axis=1)
     sigma = result.position_sigma_m
@@ -194,21 +168,15 @@ def test_a_gnss_outage_grows_the_error_within_its_sigma_and_the_fixes_pull_it_ba
     assert np.all(np.diff(np.linalg.norm(sigma[during], axis=1)) > 0)
     before = err[at(start - 2) : at(start)].mean()
     end = err[at(stop - 0.5) : at(stop)].mean()
-    assert end > 2 * before, (
-        f"error at the outage's end {end:.2f} m did not grow from {before:.2f} m"
-    )
+    assert end > 2 * before, f"error at the outage's end {end:.2f} m did not grow from {before:.2f} m"
     # ... and the error stays within what it claims (3σ per axis), through the outage and after it.
     axis_err = np.abs(result.position_ned - p)
     within = np.mean(axis_err[at(10.0) :] <= 3 * sigma[at(10.0) :])
     assert within > 0.99, f"only {within:.3f} of the position errors lie within 3σ"
-    assert np.all(axis_err[during] <= 3 * sigma[during]), (
-        "an error outside 3σ during the outage"
-    )
+    assert np.all(axis_err[during] <= 3 * sigma[during]), "an error outside 3σ during the outage"
     # Recovery: a few seconds of fixes bring both back to their pre-outage level.
     after = err[at(stop + 3) : at(stop + 6)].mean()
-    assert after < max(2 * before, 0.5), (
-        f"error {after:.2f} m 3 s after the outage (before: {before:.2f} m)"
-    )
+    assert after < max(2 * before, 0.5), f"error {after:.2f} m 3 s after the outage (before: {before:.2f} m)"
     assert np.linalg.norm(sigma[at(stop + 5)]) < 1.2 * np.linalg.norm(sigma[at(start)])
 
 
@@ -236,19 +204,13 @@ def test_static_alignment_levels_on_gravity_and_takes_the_gyro_bias():
     q = quat_from_euler_ned(roll, pitch, yaw)
     n = 100
     rng = np.random.default_rng(7)
-    force = np.tile(
-        quat_rotate(quat_conjugate(q), [0.0, 0.0, -G]), (n, 1)
-    ) + rng.normal(0, 0.01, (n, 3))
+    force = np.tile(quat_rotate(quat_conjugate(q), [0.0, 0.0, -G]), (n, 1)) + rng.normal(0, 0.01, (n, 3))
     gyro_bias = np.asarray(VEHICLE.gyro_bias_rad_s)
-    imu = ImuSamples(
-        np.arange(n) / IMU_HZ, gyro_bias + rng.normal(0, 1e-4, (n, 3)), force
-    )
+    imu = ImuSamples(np.arange(n) / IMU_HZ, gyro_bias + rng.normal(0, 1e-4, (n, 3)), force)
     gnss = GnssFixes(np.arange(0.0, 2.0, 0.05), np.tile([10.0, -5.0, -1.0], (40, 1)))
     start = align_static(imu, gnss, yaw_rad=yaw)
     tilt, heading = tilt_heading_errors(start.q_ned_frd[None], q[None])
-    assert (
-        tilt[0] < math.radians(0.05) and heading[0] < 1e-4
-    )  # heading is given, not estimated
+    assert tilt[0] < math.radians(0.05) and heading[0] < 1e-4  # heading is given, not estimated
     np.testing.assert_allclose(start.gyro_bias, gyro_bias, atol=5e-5)
     np.testing.assert_allclose(start.position_ned, [10.0, -5.0, -1.0])
     np.testing.assert_array_equal(start.velocity_ned, 0.0)
@@ -361,7 +323,9 @@ def test_the_magnetometer_holds_the_heading_on_the_straight_legs():
         imu, gnss, _ = measure(seed)
         without = run_ins_gnss(imu, gnss, rough_start(seed), config())
         with_mag = ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, magnetometer(seed))
-        result = run_ins_gnss(with_mag, gnss, rough_start(seed), config().model_copy(update={"mag_sigma_gauss": MAG_SIGMA}))
+        result = run_ins_gnss(
+            with_mag, gnss, rough_start(seed), config().model_copy(update={"mag_sigma_gauss": MAG_SIGMA})
+        )
         before = rms(tilt_heading_errors(without.q_ned_frd, q_true)[1][legs])
         after = rms(tilt_heading_errors(result.q_ned_frd, q_true)[1][legs])
         assert after < 0.5 * before and after < 0.010, (

@@ -237,7 +237,7 @@ def _elm_reference(xyz: np.ndarray, cell_m: float, threshold_m: float) -> np.nda
     """ELM as its docstring states it, cell by cell in plain Python: the test's independent reference."""
     lo = xyz[:, :2].min(axis=0)
     cells = {}
-    for i, (x, y, z) in enumerate(xyz):
+    for i, (x, y, _z) in enumerate(xyz):
         cells.setdefault((int(np.floor((x - lo[0]) / cell_m)), int(np.floor((y - lo[1]) / cell_m))), []).append(i)
     keep = np.ones(len(xyz), dtype=bool)
     for members in cells.values():

@@ -12,10 +12,20 @@ from tst.model import node_from_dict
 
 
 def fleet(*starts: tuple[float, float]) -> Fleet:
-    return Fleet.model_validate({"agents": [
-        {"id": f"a{i}", "platform": "rotary-wing", "cruise_speed_mps": 5, "endurance_s": 1800,
-         "start": {"lon": lon, "lat": lat}} for i, (lon, lat) in enumerate(starts)
-    ]})
+    return Fleet.model_validate(
+        {
+            "agents": [
+                {
+                    "id": f"a{i}",
+                    "platform": "rotary-wing",
+                    "cruise_speed_mps": 5,
+                    "endurance_s": 1800,
+                    "start": {"lon": lon, "lat": lat},
+                }
+                for i, (lon, lat) in enumerate(starts)
+            ]
+        }
+    )
 
 
 def goal(region: shapely.Polygon):

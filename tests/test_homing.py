@@ -105,8 +105,9 @@ def zone_on_the_way_home():
             with_zones = with_zone(with_zones, shapely.box(*(centre - 25.0), *(centre + 25.0)), crs)
         result = plan_mission(with_zones, fleet)
         zones = zones_of(with_zones, crs)
-        if result.ok and all(straight_home_cuts_the_margin(leaf, fleet.get(a), crs, zones)
-                             for a, leaf in leaves(result.plan).items()):
+        if result.ok and all(
+            straight_home_cuts_the_margin(leaf, fleet.get(a), crs, zones) for a, leaf in leaves(result.plan).items()
+        ):
             return with_zones, fleet, result
     pytest.fail("no zone placement left both straight lines home across the margin")
 
@@ -123,9 +124,14 @@ def test_every_leaf_carries_its_way_home_round_a_zone_and_its_mission_keeps_the_
         assert straight < p.keep_out_m, (agent_id, straight)  # RTL from the path's end would cut the margin
         assert p.homing and {w.alt for w in p.homing} == {p.altitude_m}
         # the mission as the bridge plans it for the leaf, and RTL's leg home from its last item
-        items = mavlink_mission(list(p.path), homing=list(p.homing), home=(home[1], home[0], 0.0),
-                                speed_mps=p.speed_mps, fixed_wing=agent.platform == "fixed-wing").items
-        assert [i.kind for i in items][-len(p.homing):] == ["homing"] * len(p.homing)
+        items = mavlink_mission(
+            list(p.path),
+            homing=list(p.homing),
+            home=(home[1], home[0], 0.0),
+            speed_mps=p.speed_mps,
+            fixed_wing=agent.platform == "fixed-wing",
+        ).items
+        assert [i.kind for i in items][-len(p.homing) :] == ["homing"] * len(p.homing)
         assert closest_approach(flown_with_rtl(items, home), crs, zones) >= p.keep_out_m - TOL, agent_id
         # the bends are the planner's way home, and a fixed-wing's turns on it keep the margin on their true arcs
         again = can_do(agent, leaf, DelegationContext(mission_start=result.mission_start), exact=True).estimate.path
@@ -139,13 +145,28 @@ def test_every_leaf_carries_its_way_home_round_a_zone_and_its_mission_keeps_the_
 def test_skyfuse_plan_writes_the_way_home_into_plan_json_and_plan_geojson(zone_on_the_way_home, tmp_path):
     goal, fleet, result = zone_on_the_way_home
     (tmp_path / "goal.json").write_text(dumps(goal, "json"))
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "plan", str(tmp_path / "goal.json"), "--fleet",
-                           str(EXAMPLE / "fleet.yaml"), "--out", str(tmp_path / "plan")], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "plan",
+            str(tmp_path / "goal.json"),
+            "--fleet",
+            str(EXAMPLE / "fleet.yaml"),
+            "--out",
+            str(tmp_path / "plan"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     written = leaves(read_tst(tmp_path / "plan" / "plan.json"))
     assert {a: leaf.params.homing for a, leaf in written.items()} == {
-        a: leaf.params.homing for a, leaf in leaves(result.plan).items()}
+        a: leaf.params.homing for a, leaf in leaves(result.plan).items()
+    }
     features = json.loads((tmp_path / "plan" / "plan.geojson").read_text())["features"]
     ways = {f["properties"]["agent"]: f for f in features if f["properties"]["role"] == "homing"}
     zones = zones_of(goal, result.crs)
@@ -157,8 +178,9 @@ def test_skyfuse_plan_writes_the_way_home_into_plan_json_and_plan_geojson(zone_o
         assert line == [[w.lon, w.lat] for w in [p.path[-1], *p.homing]] + [[start.lon, start.lat]]
         assert way["properties"]["bends"] == len(p.homing) and way["properties"]["keep_out_m"] == p.keep_out_m
         assert closest_approach(line, result.crs, zones) >= p.keep_out_m - TOL
-        again = can_do(fleet.get(agent_id), written[agent_id], DelegationContext(mission_start=result.mission_start),
-                       exact=True).estimate.path
+        again = can_do(
+            fleet.get(agent_id), written[agent_id], DelegationContext(mission_start=result.mission_start), exact=True
+        ).estimate.path
         assert way["properties"]["length_m"] == pytest.approx(again.homing_m, abs=0.1)
 
 
@@ -224,12 +246,22 @@ def read_back_mission(port: int, attempts: int = 3) -> list:
 
 
 def test_the_example_leafs_mission_read_back_from_the_vehicle_keeps_the_margin_on_every_leg_home(
-        zone_on_the_way_home, tmp_path):
+    zone_on_the_way_home, tmp_path
+):
     goal, fleet, result = zone_on_the_way_home
     leaf, start = leaves(result.plan)["rmax0"], fleet.get("rmax0").start
     port = free_udp_port()
-    sitl = [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--no-raw-sensors",
-            "--home", f"{start.lat},{start.lon},100"]
+    sitl = [
+        skyfuse(),
+        "sitl",
+        "--connect",
+        f"udpout:127.0.0.1:{port}",
+        "--speedup",
+        "10",
+        "--no-raw-sensors",
+        "--home",
+        f"{start.lat},{start.lon},100",
+    ]
     log = tmp_path / "sitl.log"
     with peer_process(sitl, log):
         with MavlinkBridge(f"udpin:127.0.0.1:{port}") as bridge:
@@ -240,8 +272,9 @@ def test_the_example_leafs_mission_read_back_from_the_vehicle_keeps_the_margin_o
         items = read_back_mission(port)
     assert report.aborted and report.abort_reason == "cancelled" and report.arm is None, log_tail(log)
     assert len(items) == len(report.mission) == 2 + len(leaf.params.path) + len(leaf.params.homing)
-    assert [i.command for i in items][-len(leaf.params.homing):] == [mavlink.MAV_CMD_NAV_WAYPOINT] * len(
-        leaf.params.homing)
+    assert [i.command for i in items][-len(leaf.params.homing) :] == [mavlink.MAV_CMD_NAV_WAYPOINT] * len(
+        leaf.params.homing
+    )
     zones = zones_of(goal, result.crs)
     home = (start.lon, start.lat)
     assert closest_approach(flown_with_rtl(items, home), result.crs, zones) >= leaf.params.keep_out_m - TOL
@@ -260,9 +293,17 @@ def small_site():
     x0, y0 = utm_xy(HOME[1], HOME[0], CRS)
     region = shapely.box(x0 + 200, y0 + 370, x0 + 400, y0 + 430)
     zone = shapely.box(x0 + 146, y0 + 120, x0 + 186, y0 + 160)
-    goal = node_from_dict({"kind": "goal", "name": "homeward", "params": {
-        "goal": "map-region", "region": shapely.geometry.mapping(geometry_utm2lonlat(region, CRS)),
-        "no_fly": [shapely.geometry.mapping(geometry_utm2lonlat(zone, CRS))]}})
+    goal = node_from_dict(
+        {
+            "kind": "goal",
+            "name": "homeward",
+            "params": {
+                "goal": "map-region",
+                "region": shapely.geometry.mapping(geometry_utm2lonlat(region, CRS)),
+                "no_fly": [shapely.geometry.mapping(geometry_utm2lonlat(zone, CRS))],
+            },
+        }
+    )
     rmax = read_model(EXAMPLE / "fleet.yaml", Fleet).get("rmax0")
     rmax = rmax.model_copy(update={"start": LonLat(lon=HOME[1], lat=HOME[0]), "survey_altitude_m": 30.0})
     return goal, Fleet(agents=[rmax])
@@ -285,12 +326,37 @@ def test_skyfuse_fly_flies_the_way_home_under_the_mission_captures_only_the_surv
     assert p.homing and closest_approach([(p.path[-1].lon, p.path[-1].lat), home], result.crs, zones) == 0.0
     (tmp_path / "leaf.json").write_text(dumps(leaf, "json"))
     port, out, log = free_udp_port(), tmp_path / "out", tmp_path / "sitl.log"
-    sitl = [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--no-raw-sensors",
-            "--home", f"{HOME[0]},{HOME[1]},100"]  # no IMU/GNSS streams: fewer datagrams for a busy reader to lose
+    sitl = [
+        skyfuse(),
+        "sitl",
+        "--connect",
+        f"udpout:127.0.0.1:{port}",
+        "--speedup",
+        "10",
+        "--no-raw-sensors",
+        "--home",
+        f"{HOME[0]},{HOME[1]},100",
+    ]  # no IMU/GNSS streams: fewer datagrams for a busy reader to lose
     with peer_process(sitl, log):
-        done = subprocess.run([skyfuse(), "fly", str(tmp_path / "leaf.json"), "--mavlink", f"udpin:127.0.0.1:{port}",
-                               "--sensor", "lidar", "--out", str(out), "--timeout", "120"],
-                              capture_output=True, text=True, timeout=180, check=False)
+        done = subprocess.run(
+            [
+                skyfuse(),
+                "fly",
+                str(tmp_path / "leaf.json"),
+                "--mavlink",
+                f"udpin:127.0.0.1:{port}",
+                "--sensor",
+                "lidar",
+                "--out",
+                str(out),
+                "--timeout",
+                "120",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            check=False,
+        )
         landed = wait_until(lambda: "landed" in log.read_text().split("mode RTL")[-1], 60.0, 0.2)
         items = read_back_mission(port)
     assert done.returncode == 0, done.stderr + log_tail(log)

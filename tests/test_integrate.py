@@ -98,8 +98,10 @@ def test_a_cloud_keeps_its_attributes_and_takes_the_crs_given():
     origin = np.array([512_345.0, 6_489_012.0, 95.0])
     trajectory = flight(origin)
     truth, times = ground(1000, trajectory, origin)
-    sensor = PointCloud(simulate_scan(truth, times, DOWNWARD, trajectory), attributes={
-        "time": times, "intensity": np.linspace(0, 1, 1000), "sensor": np.full(1000, 3)})
+    sensor = PointCloud(
+        simulate_scan(truth, times, DOWNWARD, trajectory),
+        attributes={"time": times, "intensity": np.linspace(0, 1, 1000), "sensor": np.full(1000, 3)},
+    )
     world = integrate_cloud(sensor, DOWNWARD, trajectory, UTM33N)
     assert world.crs.equals(UTM33N) and world.origin is None
     assert set(world.attributes) == {"time", "intensity", "sensor"}

@@ -38,8 +38,12 @@ def _house(rng, n: int, centre_xy, size_xy, height: float, yaw: float) -> np.nda
 
 def _houses(rng, count: int, half: float) -> list[tuple]:
     return [
-        (tuple(rng.uniform(-0.8 * half, 0.8 * half, 2)), tuple(rng.uniform(6, 14, 2)), rng.uniform(3, 8),
-         rng.uniform(0, np.pi))
+        (
+            tuple(rng.uniform(-0.8 * half, 0.8 * half, 2)),
+            tuple(rng.uniform(6, 14, 2)),
+            rng.uniform(3, 8),
+            rng.uniform(0, np.pi),
+        )
         for _ in range(count)
     ]
 
@@ -167,7 +171,10 @@ def test_student_t_beats_point_to_point_icp_sparse_to_dense_with_outliers():
     ipda_t = align_ipda(source, target, IPDAConfig(weights="student-t")).errors_against(TRUTH)
     cloud = lambda xyz: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
     icp = o3d.pipelines.registration.registration_icp(
-        cloud(source), cloud(target), 1.5, np.eye(4),
+        cloud(source),
+        cloud(target),
+        1.5,
+        np.eye(4),
         o3d.pipelines.registration.TransformationEstimationPointToPoint(),
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100),
     )

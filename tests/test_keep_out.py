@@ -33,7 +33,8 @@ TOL = 1e-6  # m
 CRS = utm_crs_for_bounds(15.05, 58.53, 15.05, 58.53)
 X0, Y0 = 503_000.0, 6_487_300.0
 SITE = shapely.Polygon([(X0, Y0), (X0 + 900, Y0 + 60), (X0 + 860, Y0 + 640), (X0 + 40, Y0 + 560)]).difference(
-    shapely.box(X0 + 380, Y0 + 480, X0 + 520, Y0 + 700))
+    shapely.box(X0 + 380, Y0 + 480, X0 + 520, Y0 + 700)
+)
 ZONES = [
     shapely.Polygon([(X0 + 800, Y0 + 250), (X0 + 860, Y0 + 300), (X0 + 790, Y0 + 360)]),  # east end, inside
     shapely.box(X0 - 60, Y0 + 570, X0 + 20, Y0 + 640),  # beyond the north-west corner
@@ -48,15 +49,24 @@ def site_goal(keep_out_m=None):
     params = {"goal": "map-region", "region": lonlat(SITE), "no_fly": [lonlat(z) for z in ZONES]}
     if keep_out_m is not None:
         params["keep_out_m"] = keep_out_m
-    return node_from_dict({"kind": "goal", "name": "held-out", "params": params,
-                           "constraints": [{"type": "time-window", "not_before": "2026-06-12T11:00:00Z",
-                                            "not_after": "2026-06-12T14:00:00Z"}]})
+    return node_from_dict(
+        {
+            "kind": "goal",
+            "name": "held-out",
+            "params": params,
+            "constraints": [
+                {"type": "time-window", "not_before": "2026-06-12T11:00:00Z", "not_after": "2026-06-12T14:00:00Z"}
+            ],
+        }
+    )
 
 
 def wide_turning_fleet() -> Fleet:
     """The example pair, the fixed-wing with a 45 m turn radius: its margin is 45 m, the RMAX's 30 m."""
     fleet = read_model(EXAMPLE / "fleet.yaml", Fleet)
-    return Fleet(agents=[a.model_copy(update={"min_turn_radius_m": 45.0}) if a.id == "fw0" else a for a in fleet.agents])
+    return Fleet(
+        agents=[a.model_copy(update={"min_turn_radius_m": 45.0}) if a.id == "fw0" else a for a in fleet.agents]
+    )
 
 
 def leaves(plan):
@@ -69,8 +79,9 @@ def nearest_approach(result, goal, fleet):
     zones = shapely.union_all([geometry_lonlat2utm(a.to_shapely(), crs) for a in goal.params.no_fly])
     rows = []
     for leaf in leaves(result.plan):
-        path = np.column_stack(geometry_lonlat2utm(
-            shapely.LineString([(w.lon, w.lat) for w in leaf.params.path]), crs).xy)
+        path = np.column_stack(
+            geometry_lonlat2utm(shapely.LineString([(w.lon, w.lat) for w in leaf.params.path]), crs).xy
+        )
         part = geometry_lonlat2utm(leaf.params.region.to_shapely(), crs)
         chords = shapely.distance(shapely.LineString(path), zones)
         assert shapely.distance(shapely.points(path), zones).min() >= chords - TOL
@@ -146,8 +157,13 @@ def test_a_goal_margin_raises_every_agents():
 
 def test_a_hand_written_leaf_is_cut_clear_of_the_margin_and_says_so():
     fleet = read_model(EXAMPLE / "fleet.yaml", Fleet)
-    leaf = node_from_dict({"kind": "scan-map-single", "name": "by-hand",
-                           "params": {"region": lonlat(SITE), "no_fly": [lonlat(z) for z in ZONES]}})
+    leaf = node_from_dict(
+        {
+            "kind": "scan-map-single",
+            "name": "by-hand",
+            "params": {"region": lonlat(SITE), "no_fly": [lonlat(z) for z in ZONES]},
+        }
+    )
     result = plan_mission(leaf, fleet)
     assert result.ok, result.reason
     (planned,) = leaves(result.plan)
@@ -164,8 +180,9 @@ def test_the_coverage_planner_keeps_the_margin_round_a_zone_inside_a_part(radius
     part = shapely.box(0, 0, 600, 400)
     zone = shapely.box(420, 150, 470, 210)
     margin = max(30.0, radius)
-    path = plan_coverage(part.difference(zone.buffer(margin, quad_segs=64)), 60.0, min_turn_radius=radius,
-                         no_fly=zone, keep_out_m=margin)
+    path = plan_coverage(
+        part.difference(zone.buffer(margin, quad_segs=64)), 60.0, min_turn_radius=radius, no_fly=zone, keep_out_m=margin
+    )
     assert path.keep_out_m == margin
     assert shapely.LineString(path.waypoints).distance(zone) >= margin
     for word in path.dubins_legs:
@@ -176,8 +193,10 @@ def test_the_coverage_planner_keeps_the_margin_round_a_zone_inside_a_part(radius
 def test_the_lost_area_is_shared_by_nearness_and_sums_to_the_whole():
     zone = shapely.box(400, 250, 550, 400)
     lost = zone.buffer(30.0).difference(zone)
-    left, right = shapely.box(0, 0, 475, 600).difference(zone.buffer(30.0)), shapely.box(475, 0, 1000, 600).difference(
-        zone.buffer(30.0))
+    left, right = (
+        shapely.box(0, 0, 475, 600).difference(zone.buffer(30.0)),
+        shapely.box(475, 0, 1000, 600).difference(zone.buffer(30.0)),
+    )
     shares = margin_shares([left, right], lost, 30.0)
     assert shares.sum() == pytest.approx(lost.area)
     assert shares[0] == pytest.approx(shares[1], rel=0.02)  # the zone sits astride the cut
@@ -189,9 +208,23 @@ def test_skyfuse_plan_reports_the_margin_and_the_ground_lost_in_its_table_and_fi
     import sys
 
     root = EXAMPLE.parent.parent
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "plan", str(EXAMPLE / "goal.json"), "--fleet",
-                           str(EXAMPLE / "fleet.yaml"), "--out", str(tmp_path)], cwd=root, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "plan",
+            str(EXAMPLE / "goal.json"),
+            "--fleet",
+            str(EXAMPLE / "fleet.yaml"),
+            "--out",
+            str(tmp_path),
+        ],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     header = next(line for line in proc.stdout.splitlines() if line.strip().startswith("agent"))
     assert header.split()[-4:] == ["margin", "m", "lost", "ha"]
@@ -218,8 +251,13 @@ def test_a_margin_that_cuts_the_region_apart_is_refused_naming_the_pieces():
     # its 30 m margin does not.
     wall = shapely.box(X0 + 200, Y0 + 34, X0 + 220, Y0 + 555)
     assert SITE.difference(wall).geom_type == "Polygon"
-    goal = node_from_dict({"kind": "goal", "name": "walled", "params": {
-        "goal": "map-region", "region": lonlat(SITE), "no_fly": [lonlat(wall)]}})
+    goal = node_from_dict(
+        {
+            "kind": "goal",
+            "name": "walled",
+            "params": {"goal": "map-region", "region": lonlat(SITE), "no_fly": [lonlat(wall)]},
+        }
+    )
     result = plan_mission(goal, read_model(EXAMPLE / "fleet.yaml", Fleet))
     assert not result.ok
     assert "cannot partition walled: the no-fly zones and their 30 m keep-out margin cut walled into 2" in result.reason
@@ -235,10 +273,16 @@ STARTS = {"rmax0": (X0 - 1000, Y0 + 150), "fw0": (X0 - 1000, Y0 + 450)}
 def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the_margin():
     from agents.mavlink.mission import plan_mission as mavlink_mission
 
-    goal = node_from_dict({"kind": "goal", "name": "beyond-the-wall", "params": {
-        "goal": "map-region", "region": lonlat(SITE), "no_fly": [lonlat(z) for z in ZONES + [WALL]]},
-        "constraints": [{"type": "time-window", "not_before": "2026-06-12T11:00:00Z",
-                         "not_after": "2026-06-12T14:00:00Z"}]})
+    goal = node_from_dict(
+        {
+            "kind": "goal",
+            "name": "beyond-the-wall",
+            "params": {"goal": "map-region", "region": lonlat(SITE), "no_fly": [lonlat(z) for z in ZONES + [WALL]]},
+            "constraints": [
+                {"type": "time-window", "not_before": "2026-06-12T11:00:00Z", "not_after": "2026-06-12T14:00:00Z"}
+            ],
+        }
+    )
     fleet = wide_turning_fleet()
     starts = {}
     for agent in fleet.agents:
@@ -260,8 +304,11 @@ def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the
         # the straight line the vehicle flew before, from take-off to the entry, crosses the wall
         assert shapely.LineString([home, path.waypoints[0]]).intersects(wall)
         # the mission as uploaded: take-off at home, then the leaf's waypoints
-        items = mavlink_mission(list(leaf.params.path), home=(agent.start.lat, agent.start.lon, 0.0),
-                                fixed_wing=agent.platform == "fixed-wing").items
+        items = mavlink_mission(
+            list(leaf.params.path),
+            home=(agent.start.lat, agent.start.lon, 0.0),
+            fixed_wing=agent.platform == "fixed-wing",
+        ).items
         lonlat_flown = [(i.y / 1e7, i.x / 1e7) for i in items if i.kind in ("takeoff", "waypoint")]
         flown = shapely.LineString(lonlat_flown)
         xy = np.column_stack(geometry_lonlat2utm(flown, crs).xy)
@@ -284,7 +331,8 @@ def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the
         climb = leaf.params.altitude_m / agent.climb_rate_mps
         turns = path.turns * agent.turn_time_s if agent.can_hover else 0.0
         assert leaf.params.duration_s == pytest.approx(
-            climb + (path.transit_m + path.length_m) / agent.cruise_speed_mps + turns, rel=1e-6)
+            climb + (path.transit_m + path.length_m) / agent.cruise_speed_mps + turns, rel=1e-6
+        )
         # and so does the way home, for the endurance check
         assert path.homing_m >= np.linalg.norm(path.waypoints[-1] - home) - 1e-6
         assert again.return_s == pytest.approx(path.homing_m / agent.cruise_speed_mps + climb, rel=1e-6)
@@ -295,8 +343,9 @@ def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the
 def test_a_start_and_home_within_the_margin_leave_it_straight_and_then_keep_it(radius):
     part, zone, margin = shapely.box(0, 0, 600, 400), shapely.box(-300, 150, -250, 250), 40.0
     start, home = (-240.0, 200.0), (-310.0, 160.0)  # 10 m east of the zone; 10 m west of it, and south
-    path = plan_coverage(part, 60.0, start_xy=start, home_xy=home, min_turn_radius=radius, no_fly=zone,
-                         keep_out_m=margin)
+    path = plan_coverage(
+        part, 60.0, start_xy=start, home_xy=home, min_turn_radius=radius, no_fly=zone, keep_out_m=margin
+    )
     assert np.allclose(path.transit[0], start) and np.allclose(path.transit[-1], path.waypoints[0])
     assert np.allclose(path.homing[0], path.waypoints[-1]) and np.allclose(path.homing[-1], home)
     for leg, inside in ((path.transit, path.transit[:2]), (path.homing[::-1], path.homing[::-1][:2])):

@@ -64,14 +64,22 @@ def quiet_mavsdk():
     mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.WARN)
     yield
     mavsdk.log_unsubscribe()
+
+
 NAV_TAKEOFF, NAV_WAYPOINT = 22, 16
 
 
 class MavsdkAutopilot:
     """A point vehicle behind MAVSDK's autopilot-side plugins: climbs, flies the mission, marks items complete."""
 
-    def __init__(self, port: int, speed_mps: float = 20.0, climb_mps: float = 10.0, rate_hz: float = 25.0,
-                 complete_last: bool = True) -> None:
+    def __init__(
+        self,
+        port: int,
+        speed_mps: float = 20.0,
+        climb_mps: float = 10.0,
+        rate_hz: float = 25.0,
+        complete_last: bool = True,
+    ) -> None:
         self.port, self.speed, self.climb, self.dt = port, speed_mps, climb_mps, 1.0 / rate_hz
         self.complete_last = complete_last  # False: arrive at the last item but never mark it complete (a lost message)
         self.enu = np.zeros(3)
@@ -159,14 +167,20 @@ class MavsdkAutopilot:
                     self.velocity = delta / dist * step / self.dt
                     self.enu = self.enu + delta / dist * step
                 last = self.current == len(self.items) - 1
-                if self.mode == FlightMode.MISSION and dist - step < 0.3 and self.current < len(self.items) and \
-                        (self.complete_last or not last):
+                if (
+                    self.mode == FlightMode.MISSION
+                    and dist - step < 0.3
+                    and self.current < len(self.items)
+                    and (self.complete_last or not last)
+                ):
                     self.mission.set_current_item_complete()
                     self.completed.append(self.current)
                     self.current += 1
             e, n, u = self.enu
             lon, lat, alt = (float(v) for v in enu2geodetic(e, n, u, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m))
-            heading = math.degrees(math.atan2(self.velocity[0], self.velocity[1])) % 360 if np.any(self.velocity[:2]) else 0.0
+            heading = (
+                math.degrees(math.atan2(self.velocity[0], self.velocity[1])) % 360 if np.any(self.velocity[:2]) else 0.0
+            )
             self.telemetry.publish_position(
                 Position(lat, lon, alt, alt - HOME.alt_amsl_m),
                 VelocityNed(float(self.velocity[1]), float(self.velocity[0]), float(-self.velocity[2])),
@@ -274,13 +288,19 @@ def test_without_mission_state_a_lost_last_item_is_concluded_from_the_position()
     # MAVSDK's MISSION_CURRENT has no mission_state; this autopilot flies to the last waypoint and stays there,
     # but its MISSION_ITEM_REACHED for it never comes.
     port = free_udp_port()
-    with MavsdkAutopilot(port, complete_last=False) as autopilot, MavlinkBridge(f"udpin:127.0.0.1:{port}", config=FAST) as bridge:
+    with (
+        MavsdkAutopilot(port, complete_last=False) as autopilot,
+        MavlinkBridge(f"udpin:127.0.0.1:{port}", config=FAST) as bridge,
+    ):
         bridge.wait_heartbeat(timeout_s=10)
         poses = bridge.poses()
         waypoints = _leg(2)
         concluded = {}  # seq -> the vehicle time of the latest pose when the bridge counted it reached
-        report = bridge.fly_waypoints(waypoints, timeout_s=60,
-                                      on_progress=lambda item, _: concluded.setdefault(item.seq, bridge.latest_pose.time_s))
+        report = bridge.fly_waypoints(
+            waypoints,
+            timeout_s=60,
+            on_progress=lambda item, _: concluded.setdefault(item.seq, bridge.latest_pose.time_s),
+        )
         samples = poses.samples
         poses.close()
     assert autopilot.completed == [0, 1]  # the take-off and the first waypoint only
@@ -288,14 +308,19 @@ def test_without_mission_state_a_lost_last_item_is_concluded_from_the_position()
     assert report.reached_seqs == [0, 1, 2] and report.inferred_seqs == [2]
     # concluded once the vehicle had been within the acceptance radius for the grace period (vehicle time)
     goal = enu_about(HOME, waypoints[-1].lat, waypoints[-1].lon, HOME.alt_amsl_m + waypoints[-1].alt)
-    arrived = min(s.time_s for s in samples if np.linalg.norm(s.position_enu_m[:2] - goal[:2]) <= FAST.acceptance_radius_m)
+    arrived = min(
+        s.time_s for s in samples if np.linalg.norm(s.position_enu_m[:2] - goal[:2]) <= FAST.acceptance_radius_m
+    )
     assert FAST.reached_grace_s - 0.1 <= concluded[2] - arrived < FAST.reached_grace_s + 1.0
 
 
 @pytest.mark.slow  # ~13 s: it has to wait out its own flight timeout
 def test_a_flight_that_overruns_its_timeout_is_aborted_to_rtl():
     port = free_udp_port()
-    with MavsdkAutopilot(port, speed_mps=0.5) as autopilot, MavlinkBridge(f"udpin:127.0.0.1:{port}", config=FAST) as bridge:
+    with (
+        MavsdkAutopilot(port, speed_mps=0.5) as autopilot,
+        MavlinkBridge(f"udpin:127.0.0.1:{port}", config=FAST) as bridge,
+    ):
         bridge.wait_heartbeat(timeout_s=10)
         report = bridge.fly_waypoints(_leg(1), timeout_s=8.0)  # 25 m at 0.5 m/s cannot make it
         assert report.aborted and not report.completed and report.abort_reason.startswith("timeout")
@@ -389,7 +414,9 @@ def test_link_reports_loss_after_silence_reopens_and_regains():
     peer = _sender(port, 1)
     lost, regained = threading.Event(), threading.Event()
     try:
-        with MavlinkLink(f"udpin:127.0.0.1:{port}", link_timeout_s=0.5, reconnect_interval_s=0.2, heartbeat_hz=0) as link:
+        with MavlinkLink(
+            f"udpin:127.0.0.1:{port}", link_timeout_s=0.5, reconnect_interval_s=0.2, heartbeat_hz=0
+        ) as link:
             link.on_link_lost(lost.set)
             link.on_link_regained(regained.set)
             _heartbeat(peer)
@@ -443,7 +470,9 @@ class ScriptedVehicle:
             if time.monotonic() - last_hb > 0.2:
                 self.conn.mav.heartbeat_send(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0, m.MAV_STATE_STANDBY)
                 last_hb = time.monotonic()
-            msg = self.conn.recv_match(type=["MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT"], blocking=True, timeout=0.05)
+            msg = self.conn.recv_match(
+                type=["MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT"], blocking=True, timeout=0.05
+            )
             if msg is None:
                 continue
             if msg.get_type() == "MISSION_COUNT":
@@ -467,7 +496,10 @@ def _upload_to(vehicle_behaviour: dict):
     """Upload a 4-item mission to a scripted vehicle; returns (vehicle, plan or the exception raised)."""
     port = free_udp_port()
     config = BridgeConfig(mission_timeout_s=0.3, mission_retries=3)
-    with ScriptedVehicle(port, **vehicle_behaviour) as vehicle, MavlinkBridge(f"udpin:127.0.0.1:{port}", config=config) as bridge:
+    with (
+        ScriptedVehicle(port, **vehicle_behaviour) as vehicle,
+        MavlinkBridge(f"udpin:127.0.0.1:{port}", config=config) as bridge,
+    ):
         bridge.wait_heartbeat(timeout_s=10)
         try:
             return vehicle, bridge.upload_mission(_leg(3))

@@ -43,16 +43,22 @@ def _missing() -> str | None:
 
 def _leaf(altitude_m: float = 12.0) -> ScanMapSingleNode:
     """A small scan-map-single leaf: a lawnmower over a 30 m × 40 m box north-east of home."""
+
     def lonlat(e: float, n: float) -> tuple[float, float]:
         lon, lat, _ = enu2geodetic(e, n, 0.0, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m)
         return float(lon), float(lat)
 
     corners = [lonlat(0, 10), lonlat(30, 10), lonlat(30, 50), lonlat(0, 50)]
-    path = [Waypoint(lon=lon, lat=lat, alt=altitude_m) for lon, lat in (lonlat(0, 10), lonlat(0, 50), lonlat(15, 50), lonlat(15, 10))]
+    path = [
+        Waypoint(lon=lon, lat=lat, alt=altitude_m)
+        for lon, lat in (lonlat(0, 10), lonlat(0, 50), lonlat(15, 50), lonlat(15, 10))
+    ]
     return ScanMapSingleNode(
         params=ScanMapSingleParams(
             region=GeoPolygon(coordinates=[[list(c) for c in corners + corners[:1]]]),
-            altitude_m=altitude_m, speed_mps=8.0, path=path,
+            altitude_m=altitude_m,
+            speed_mps=8.0,
+            path=path,
         )
     )
 
@@ -62,20 +68,44 @@ def stack(request, tmp_path):
     if (reason := _missing()) is not None:
         pytest.skip(reason)
     sitl_port, bridge_port = free_udp_ports(2)
-    sitl = [executable("skyfuse"), "sitl", "--platform", "quad", "--sysid", str(SYSID), "--autopilot", request.param,
-            "--connect", f"udpout:127.0.0.1:{sitl_port}", "--speedup", "4",
-            "--home", f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_amsl_m}"]
-    router = [executable("mavproxy.py"), f"--master=udpin:127.0.0.1:{sitl_port}", f"--out=udpout:127.0.0.1:{bridge_port}",
-              "--daemon", "--non-interactive", "--default-modules=", f"--state-basedir={tmp_path}"]
+    sitl = [
+        executable("skyfuse"),
+        "sitl",
+        "--platform",
+        "quad",
+        "--sysid",
+        str(SYSID),
+        "--autopilot",
+        request.param,
+        "--connect",
+        f"udpout:127.0.0.1:{sitl_port}",
+        "--speedup",
+        "4",
+        "--home",
+        f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_amsl_m}",
+    ]
+    router = [
+        executable("mavproxy.py"),
+        f"--master=udpin:127.0.0.1:{sitl_port}",
+        f"--out=udpout:127.0.0.1:{bridge_port}",
+        "--daemon",
+        "--non-interactive",
+        "--default-modules=",
+        f"--state-basedir={tmp_path}",
+    ]
     config = BridgeConfig(heartbeat_timeout_s=30.0, takeoff_timeout_s=60.0)
-    with peer_process(router, tmp_path / "mavproxy.log", cwd=tmp_path) as mavproxy, \
-            peer_process(sitl, tmp_path / "sitl.log", cwd=tmp_path) as vehicle, \
-            MavlinkBridge(f"udpin:127.0.0.1:{bridge_port}", target_system=SYSID, config=config) as bridge:
+    with (
+        peer_process(router, tmp_path / "mavproxy.log", cwd=tmp_path) as mavproxy,
+        peer_process(sitl, tmp_path / "sitl.log", cwd=tmp_path) as vehicle,
+        MavlinkBridge(f"udpin:127.0.0.1:{bridge_port}", target_system=SYSID, config=config) as bridge,
+    ):
         try:
             yield request.param, bridge
         finally:
             if mavproxy.poll() is not None or vehicle.poll() is not None:
-                print("mavproxy:\n" + log_tail(tmp_path / "mavproxy.log") + "\nsitl:\n" + log_tail(tmp_path / "sitl.log"))
+                print(
+                    "mavproxy:\n" + log_tail(tmp_path / "mavproxy.log") + "\nsitl:\n" + log_tail(tmp_path / "sitl.log")
+                )
 
 
 def test_bridge_flies_a_leaf_on_the_sitl_through_mavproxy(stack):
@@ -95,7 +125,9 @@ def test_bridge_flies_a_leaf_on_the_sitl_through_mavproxy(stack):
 
     # Mission: (ArduPilot: home at seq 0,) take-off, speed, then the leaf's path; every item reached once, in order.
     home = ["home"] if autopilot == "ardupilot" else []
-    assert [it.kind for it in report.mission.items] == home + ["takeoff", "speed"] + ["waypoint"] * len(leaf.params.path)
+    assert [it.kind for it in report.mission.items] == home + ["takeoff", "speed"] + ["waypoint"] * len(
+        leaf.params.path
+    )
     assert report.completed and not report.aborted
     # ArduPilot stores home at seq 0 and never flies it: the vehicle reports items from 1; PX4 flies from 0.
     first = 1 if autopilot == "ardupilot" else 0
@@ -116,8 +148,9 @@ def test_bridge_flies_a_leaf_on_the_sitl_through_mavproxy(stack):
     assert (report.start.ack, report.start.confirmed_by) == ("accepted", "ack")
     # What the vehicle holds is what was uploaded (a download through the router).
     held = bridge.download_mission()
-    assert [(i.seq, i.command, i.frame, i.x, i.y, i.z) for i in held] == \
-        [(i.seq, i.command, i.frame, i.x, i.y, i.z) for i in report.mission.items]
+    assert [(i.seq, i.command, i.frame, i.x, i.y, i.z) for i in held] == [
+        (i.seq, i.command, i.frame, i.x, i.y, i.z) for i in report.mission.items
+    ]
 
     # Truth ends at the last waypoint (ENU about home, z up); the estimate is near it, off by the error model.
     last = leaf.params.path[-1]
@@ -128,8 +161,11 @@ def test_bridge_flies_a_leaf_on_the_sitl_through_mavproxy(stack):
     end_estimate = poses.samples[-1].position_enu_m
     assert np.linalg.norm(end_estimate - end_truth) < 15.0
     # The northward first leg is +y in both streams.
-    north = [s for s in truth.samples if s.position_enu_m[2] > 10.0 and 15.0 < s.position_enu_m[1] < 45.0
-             and abs(s.position_enu_m[0]) < 3.0]
+    north = [
+        s
+        for s in truth.samples
+        if s.position_enu_m[2] > 10.0 and 15.0 < s.position_enu_m[1] < 45.0 and abs(s.position_enu_m[0]) < 3.0
+    ]
     assert north and all(s.velocity_enu_mps[1] > 0 for s in north)
     poses.close()
     truth.close()

@@ -53,7 +53,9 @@ def senders_to():
 
 def _receive(mode: str, senders_to) -> tuple[MavlinkLink, list[int]]:
     port = free_udp_port()
-    link = MavlinkLink(f"udpin:127.0.0.1:{port}", target_system=1, signing=SigningConfig(mode=mode, key=KEY), heartbeat_hz=0)
+    link = MavlinkLink(
+        f"udpin:127.0.0.1:{port}", target_system=1, signing=SigningConfig(mode=mode, key=KEY), heartbeat_hz=0
+    )
     got: list[int] = []
     link.subscribe(lambda m: got.append(m.get_srcComponent()), types=["SYSTEM_TIME"])
     link.open()
@@ -92,7 +94,9 @@ def test_outgoing_messages_are_signed_with_the_key(mode):
     listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
     listener.setup_signing(KEY, sign_outgoing=False, allow_unsigned_callback=lambda mav, msg_id: False)
     try:
-        with MavlinkLink(f"udpout:127.0.0.1:{port}", target_system=1, signing=SigningConfig(mode=mode, key=KEY), heartbeat_hz=5):
+        with MavlinkLink(
+            f"udpout:127.0.0.1:{port}", target_system=1, signing=SigningConfig(mode=mode, key=KEY), heartbeat_hz=5
+        ):
             hb = listener.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
     finally:
         listener.close()

@@ -82,8 +82,11 @@ def test_a_lost_item_reached_is_inferred_from_mission_current_moving_past_it(fly
     _vehicle, bridge, events = fly(platform="quad", speedup=10, drop_item_reached=(2,))
     progress = []
 
-    report = bridge.fly_waypoints(waypoints((0, 15), (15, 15), (15, 0)), timeout_s=SAFETY_TIMEOUT_S,
-                                  on_progress=lambda item, _: progress.append((item.seq, item.inferred)))
+    report = bridge.fly_waypoints(
+        waypoints((0, 15), (15, 15), (15, 0)),
+        timeout_s=SAFETY_TIMEOUT_S,
+        on_progress=lambda item, _: progress.append((item.seq, item.inferred)),
+    )
 
     assert report.completed and not report.aborted
     assert report.reached_seqs == [0, 1, 2, 3] and [seq for seq, _ in progress] == [0, 1, 2, 3]
@@ -116,8 +119,9 @@ def test_a_cancelled_flight_aborts_at_once_and_says_why(fly, action, mode):
         if item.kind == "waypoint":  # the first waypoint is reached: the operator cancels
             cancel.set()
 
-    report = bridge.fly_waypoints(waypoints((0, 15), (0, 60), (40, 60)), timeout_s=SAFETY_TIMEOUT_S,
-                                  on_progress=on_progress, cancel=cancel)
+    report = bridge.fly_waypoints(
+        waypoints((0, 15), (0, 60), (40, 60)), timeout_s=SAFETY_TIMEOUT_S, on_progress=on_progress, cancel=cancel
+    )
 
     assert report.aborted and report.abort_reason == "cancelled" and not report.completed
     assert report.reached_seqs == [0, 1] and report.waypoints_reached == [0]

@@ -57,8 +57,10 @@ def test_a_transform_round_trips_through_its_file_exactly(tmp_path):
 
 
 def test_a_printed_transform_is_projected_back_onto_a_rotation(tmp_path):
-    (tmp_path / "T.txt").write_text("0.999925 0.0121483 -0.00177009 0.488882\n-0.0121523 0.999924 -0.00228657 0.121214\n"
-                                    "0.00174218 0.00230791 0.999996 -0.0253342\n0 0 0 1\n")
+    (tmp_path / "T.txt").write_text(
+        "0.999925 0.0121483 -0.00177009 0.488882\n-0.0121523 0.999924 -0.00228657 0.121214\n"
+        "0.00174218 0.00230791 0.999996 -0.0253342\n0 0 0 1\n"
+    )
     rotation = read_transform(tmp_path / "T.txt")[:3, :3]
     np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-12)
     assert np.linalg.det(rotation) == pytest.approx(1.0)

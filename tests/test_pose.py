@@ -92,11 +92,13 @@ def test_slerp_between_two_quaternions_is_scipys():
 def eq8_as_printed(q):
     """Eq. 8 of the radar terrain-mapping paper, exactly as printed."""
     q0, q1, q2, q3 = q
-    return np.array([
-        [1 - 2 * q2**2 - 2 * q3**2, 2 * (q1 * q2 + q0 * q3), 2 * (q1 * q2 - q0 * q3)],
-        [2 * (q1 * q2 - q0 * q3), 1 - 2 * q1**2 - 2 * q3**2, 2 * (q2 * q3 + q0 * q1)],
-        [2 * (q1 * q3 + q0 * q2), 2 * (q2 * q3 - q0 * q1), 1 - 2 * q1**2 - 2 * q2**2],
-    ])
+    return np.array(
+        [
+            [1 - 2 * q2**2 - 2 * q3**2, 2 * (q1 * q2 + q0 * q3), 2 * (q1 * q2 - q0 * q3)],
+            [2 * (q1 * q2 - q0 * q3), 1 - 2 * q1**2 - 2 * q3**2, 2 * (q2 * q3 + q0 * q1)],
+            [2 * (q1 * q3 + q0 * q2), 2 * (q2 * q3 - q0 * q1), 1 - 2 * q1**2 - 2 * q2**2],
+        ]
+    )
 
 
 def test_eq8_as_printed_is_not_a_rotation_and_ours_is_scipys():

@@ -165,7 +165,9 @@ def test_2d_ca_factor_gives_the_design_false_alarm_rate_on_a_noise_map():
     g, t = (1, 2), (2, 4)
     ring = (2 * 3 + 1) * (2 * 6 + 1) - 3 * 5
     pfa = 1e-3
-    result = C.cfar_2d(x, guard=g, training=t, offset_db=C.factor_to_offset_db(C.ca_threshold_factor(ring, pfa)), edge="wrap")
+    result = C.cfar_2d(
+        x, guard=g, training=t, offset_db=C.factor_to_offset_db(C.ca_threshold_factor(ring, pfa)), edge="wrap"
+    )
     assert pfa / 1.5 < result.detections.mean() < pfa * 1.5
 
 
@@ -174,7 +176,9 @@ def test_os_factor_gives_the_design_false_alarm_rate_on_noise_alone():
     x = rng.exponential(size=200_000)
     n, k, pfa = 16, 12, 1e-2
     alpha = C.os_threshold_factor(n, k, pfa)
-    result = C.cfar_1d(x, guard=1, training=n // 2, offset_db=C.factor_to_offset_db(alpha), kind="os", os_rank=k, edge="wrap")
+    result = C.cfar_1d(
+        x, guard=1, training=n // 2, offset_db=C.factor_to_offset_db(alpha), kind="os", os_rank=k, edge="wrap"
+    )
     assert pfa / 1.3 < result.detections.mean() < pfa * 1.3
 
 

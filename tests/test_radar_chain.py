@@ -106,7 +106,10 @@ def test_noise_alone_through_simulator_and_ffts_gives_the_design_false_alarm_rat
     guard, training, pfa = (1, 2), (3, 6), 1e-3
     ring = (2 * 4 + 1) * (2 * 8 + 1) - 3 * 5
     chain = CH.RawChainConfig(
-        window="rect", doppler_window="rect", guard=guard, training=training,
+        window="rect",
+        doppler_window="rect",
+        guard=guard,
+        training=training,
         offset_db=C.factor_to_offset_db(C.ca_threshold_factor(ring, pfa)),
         range_cyclic=True,
     )
@@ -161,7 +164,10 @@ def test_mobf_reports_no_second_point_below_its_threshold():
 
 
 def test_the_azimuth_elevation_map_returns_two_points_where_the_single_peak_path_returns_one():
-    scene = [Target(range_m=2.5, azimuth_rad=-0.4, elevation_rad=0.1), Target(range_m=2.5, azimuth_rad=0.35, elevation_rad=0.1)]
+    scene = [
+        Target(range_m=2.5, azimuth_rad=-0.4, elevation_rad=0.1),
+        Target(range_m=2.5, azimuth_rad=0.35, elevation_rad=0.1),
+    ]
     frame = simulate_frame(SMALL, scene, snr_db=0.0, rng=6)
     single = CH.process_frame(frame, SMALL, CH.RawChainConfig(mobf=False))
     azel = CH.process_frame(frame, SMALL, CH.RawChainConfig(azel=True))
@@ -192,8 +198,9 @@ def test_elevation_from_the_phase_has_the_sign_of_tis_code_not_the_papers():
     assert len(det) == 1 and det.xyz[0] == pytest.approx(target.position, abs=0.05)
     # the same P1, P2 with the paper's exp(−2j·w_x) misses the elevation by 4·w_x/π in u
     products = CH.run_frame(frame, SMALL)
-    vectors = CH.channel_vectors(products.doppler_cube, products.doppler_rows, products.range_bins, products.doppler,
-                                 SMALL, CH.RawChainConfig())
+    vectors = CH.channel_vectors(
+        products.doppler_cube, products.doppler_rows, products.range_bins, products.doppler, SMALL, CH.RawChainConfig()
+    )
     array = SMALL.virtual_array
     spectrum = A.azimuth_spectrum(vectors, array, 64)
     k = int(np.argmax(np.abs(spectrum[0])))
@@ -243,8 +250,12 @@ def test_the_elevation_of_a_target_between_doppler_bins_is_within_half_a_degree(
     errors = []
     for k in BETWEEN_BINS:
         for azimuth in (-0.3, 0.1):
-            target = Target(range_m=2.0, velocity_mps=k * SMALL.velocity_resolution_mps, azimuth_rad=azimuth,
-                            elevation_rad=np.radians(elevation_deg))
+            target = Target(
+                range_m=2.0,
+                velocity_mps=k * SMALL.velocity_resolution_mps,
+                azimuth_rad=azimuth,
+                elevation_rad=np.radians(elevation_deg),
+            )
             frame = simulate_frame(SMALL, [target], snr_db=10.0, rng=4)
             det = CH.process_frame(frame, SMALL, CH.RawChainConfig(mobf=False))
             assert len(det) == 1
@@ -260,8 +271,10 @@ def test_a_strong_and_a_weak_target_on_one_range_give_exactly_two_points(strong_
     weak one is 14, 26 or 40 dB below it at the same range. Hann's sidelobes (−31 dB, falling fast) stay out.
     """
     dv = SMALL.velocity_resolution_mps
-    scene = [Target(range_m=2.5, velocity_mps=2.5 * dv, azimuth_rad=0.2, rcs=strong_rcs),
-             Target(range_m=2.5, velocity_mps=-4.0 * dv, azimuth_rad=-0.3, rcs=1.0)]
+    scene = [
+        Target(range_m=2.5, velocity_mps=2.5 * dv, azimuth_rad=0.2, rcs=strong_rcs),
+        Target(range_m=2.5, velocity_mps=-4.0 * dv, azimuth_rad=-0.3, rcs=1.0),
+    ]
     chain = CH.RawChainConfig(cfar_dimensions="range", cfar_kind="caso")
     for seed in range(3):
         det = CH.process_frame(simulate_frame(SMALL, scene, snr_db=0.0, rng=seed), SMALL, chain)
@@ -271,8 +284,10 @@ def test_a_strong_and_a_weak_target_on_one_range_give_exactly_two_points(strong_
 
 def test_a_rectangular_doppler_window_lets_a_strong_targets_sidelobes_through_as_ghosts():
     dv = SMALL.velocity_resolution_mps
-    scene = [Target(range_m=2.5, velocity_mps=2.5 * dv, azimuth_rad=0.2, rcs=5.0),
-             Target(range_m=2.5, velocity_mps=-4.0 * dv, azimuth_rad=-0.3, rcs=1.0)]
+    scene = [
+        Target(range_m=2.5, velocity_mps=2.5 * dv, azimuth_rad=0.2, rcs=5.0),
+        Target(range_m=2.5, velocity_mps=-4.0 * dv, azimuth_rad=-0.3, rcs=1.0),
+    ]
     chain = CH.RawChainConfig(cfar_dimensions="range", cfar_kind="caso", doppler_window="rect")
     det = CH.process_frame(simulate_frame(SMALL, scene, snr_db=0.0, rng=0), SMALL, chain)
     ghosts = np.min(np.abs(det.velocity[:, None] / dv - np.array([2.5, -4.0])), axis=1) > 1.0
@@ -304,7 +319,9 @@ def test_clutter_removal_drops_a_static_target_and_keeps_a_moving_one():
 
 
 def test_peak_grouping_keeps_one_cell_of_a_target_that_spreads_into_its_neighbours():
-    target = Target(range_m=2.0 + 0.5 * SMALL.range_resolution_m, velocity_mps=0.5 * SMALL.velocity_resolution_mps, rcs=30.0)
+    target = Target(
+        range_m=2.0 + 0.5 * SMALL.range_resolution_m, velocity_mps=0.5 * SMALL.velocity_resolution_mps, rcs=30.0
+    )
     frame = simulate_frame(SMALL, [target], snr_db=0.0, rng=8)
     grouped = CH.run_frame(frame, SMALL, CH.RawChainConfig(peak_grouping=True, mobf=False))
     ungrouped = CH.run_frame(frame, SMALL, CH.RawChainConfig(peak_grouping=False, mobf=False))
@@ -352,7 +369,9 @@ def test_the_range_doppler_map_has_zero_velocity_in_the_middle_row():
 
 def test_log2_integration_runs_with_the_threshold_in_db():
     det = CH.process_frame(
-        simulate_frame(SMALL, [Target(range_m=2.0)], 0.0, rng=3), SMALL, CH.RawChainConfig(integration="log2", offset_db=10.0)
+        simulate_frame(SMALL, [Target(range_m=2.0)], 0.0, rng=3),
+        SMALL,
+        CH.RawChainConfig(integration="log2", offset_db=10.0),
     )
     assert len(det) == 1 and det.snr_db[0] > 10.0
 

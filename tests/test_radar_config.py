@@ -115,7 +115,9 @@ def test_short_range_3d_header_matches_ti_visualizer_formulas():
     assert visualizer["Range Resolution(m)"] == pytest.approx(float(header["Range Resolution(m)"]), abs=5e-4)
     assert visualizer["Maximum unambiguous Range(m)"] == pytest.approx(5.022, abs=1e-3)
     assert float(header["Maximum unambiguous Range(m)"]) == pytest.approx(5.03)
-    assert visualizer["Maximum Radial Velocity(m/s)"] == pytest.approx(float(header["Maximum Radial Velocity(m/s)"]), abs=5e-3)
+    assert visualizer["Maximum Radial Velocity(m/s)"] == pytest.approx(
+        float(header["Maximum Radial Velocity(m/s)"]), abs=5e-3
+    )
     assert visualizer["Radial velocity resolution(m/s)"] == pytest.approx(0.633, abs=1e-3)
     assert float(header["Radial velocity resolution(m/s)"]) == 0.64
     assert visualizer["Range Detection Threshold (dB)"] == float(header["Range Detection Threshold (dB)"]) == 15
@@ -135,7 +137,13 @@ def test_1443config_parses_with_two_tx_and_the_sdk2_cfar_layout():
     assert cfg.chirp_tx == (0, 2)
     assert cfg.num_virtual == 8 and cfg.num_loops == 16 and cfg.num_samples == 240
     (cfar,) = cfg.cfar  # "cfarCfg 0 2 8 4 3 0 1280": procDirection averageMode winLen guardLen divShift cyclic scale
-    assert (cfar.sub_frame_idx, cfar.proc_direction, cfar.average_mode, cfar.win_len, cfar.guard_len) == (None, 0, 2, 8, 4)
+    assert (cfar.sub_frame_idx, cfar.proc_direction, cfar.average_mode, cfar.win_len, cfar.guard_len) == (
+        None,
+        0,
+        2,
+        8,
+        4,
+    )
     assert (cfar.noise_div_shift, cfar.cyclic_mode, cfar.threshold_scale) == (3, 0, 1280)
     assert cfg.cfar_threshold_db == pytest.approx(15.0)
     assert cfg.peak_grouping.end_range_index == 229 and cfg.peak_grouping.range_dim
@@ -181,8 +189,7 @@ def test_receiver_mask_selects_receivers():
 
 def test_xwr16xx_sdk2_and_sdk3_layouts_carry_a_subframe_index():
     sdk2 = parse_cfg(
-        MINIMAL
-        + "cfarCfg -1 0 2 8 4 3 0 1280\ncfarCfg -1 1 0 4 2 3 1 1280\npeakGrouping -1 1 1 1 1 229\n"
+        MINIMAL + "cfarCfg -1 0 2 8 4 3 0 1280\ncfarCfg -1 1 0 4 2 3 1 1280\npeakGrouping -1 1 1 1 1 229\n"
         "multiObjBeamForming -1 1 0.5\nclutterRemoval -1 1\n"
     )
     assert [c.proc_direction for c in sdk2.cfar] == [0, 1]
@@ -221,7 +228,12 @@ def test_unknown_field_counts_are_refused_naming_line_command_and_counts(line, c
     ("original", "replacement", "blamed", "says"),
     [
         ("frameCfg 0 1 16", "frameCfg 0 2 16", "line 8 (frameCfg)", "no chirpCfg defines chirp 2"),
-        ("channelCfg 15 5 0", "channelCfg 15 1 0", "line 7 (chirpCfg)", "Tx mask 4, but channelCfg enables only Tx mask 1"),
+        (
+            "channelCfg 15 5 0",
+            "channelCfg 15 1 0",
+            "line 7 (chirpCfg)",
+            "Tx mask 4, but channelCfg enables only Tx mask 1",
+        ),
         ("chirpCfg 0 0 0 0 0 0 0 1", "chirpCfg 0 0 1 0 0 0 0 1", "line 5 (chirpCfg)", "use profile 1"),
         ("chirpCfg 0 0 0 0 0 0 0 1", "chirpCfg 0 0 0 0 0 0 0 5", "line 5 (chirpCfg)", "exactly one transmitter"),
         ("chirpCfg 1 1 0 0 0 0 0 4", "chirpCfg 1 1 0 0 0 0 0 1", "line 8 (frameCfg)", "both transmit on Tx0"),
@@ -277,5 +289,8 @@ def test_config_is_frozen_and_forbids_unknown_fields():
     with pytest.raises(ValidationError, match="no chirpCfg defines chirp 2"):
         RadarConfig(
             frame={"chirp_start": 0, "chirp_end": 2},
-            chirps=[{"start_index": 0, "end_index": 0, "tx_enable_mask": 1}, {"start_index": 1, "end_index": 1, "tx_enable_mask": 4}],
+            chirps=[
+                {"start_index": 0, "end_index": 0, "tx_enable_mask": 1},
+                {"start_index": 1, "end_index": 1, "tx_enable_mask": 4},
+            ],
         )

@@ -43,12 +43,12 @@ def test_defaults_are_the_papers_values_with_the_boresight_as_principal_axis():
 def test_gates_drop_near_far_and_off_axis_returns_and_keep_attributes_aligned():
     # altitude 10 m: keep ranges in [0.5, 15] m within 25° of +y
     points = [
-        off_axis(0.3, 0.0),   # 0: antenna leakage, too close
-        off_axis(5.0, 0.0),   # 1: kept
+        off_axis(0.3, 0.0),  # 0: antenna leakage, too close
+        off_axis(5.0, 0.0),  # 1: kept
         off_axis(16.0, 0.0),  # 2: beyond 1.5 × altitude
         off_axis(8.0, 30.0),  # 3: outside the cone
         off_axis(8.0, 20.0),  # 4: kept
-        off_axis(14.9, 24.0), # 5: kept, near both limits
+        off_axis(14.9, 24.0),  # 5: kept, near both limits
     ]
     kept = post_filter(detections(points), 10.0, GATES_ONLY)
     assert kept.velocity.tolist() == [1.0, 4.0, 5.0]
@@ -107,7 +107,9 @@ def test_disabled_filters_keep_everything_and_empty_detections_stay_empty():
 
 
 def test_custom_gates_come_from_mapping_filters_config():
-    config = RadarPostFilterConfig(gates=SensorGateConfig(min_range_m=2.0, cone_half_angle_deg=10.0), apply_dbscan=False)
+    config = RadarPostFilterConfig(
+        gates=SensorGateConfig(min_range_m=2.0, cone_half_angle_deg=10.0), apply_dbscan=False
+    )
     points = [off_axis(1.5, 0.0), off_axis(5.0, 15.0), off_axis(5.0, 5.0)]
     assert post_filter(detections(points), 10.0, config).velocity.tolist() == [2.0]
 

@@ -82,8 +82,12 @@ def test_the_papers_printed_minus_sign_gives_a_wrong_elevation():
 def test_points_outside_the_sphere_are_clipped_to_y_zero_and_marked():
     # w_x near π and a large elevation phase: x² + z² > R².
     points = onchip_xyz(
-        np.array([100, 100]), np.array([31, 0]), np.array([1 + 0j, 1 + 0j]), np.exp(-1j * np.array([2.5, 0.5])),
-        CONFIG, elevation_offset=0,
+        np.array([100, 100]),
+        np.array([31, 0]),
+        np.array([1 + 0j, 1 + 0j]),
+        np.exp(-1j * np.array([2.5, 0.5])),
+        CONFIG,
+        elevation_offset=0,
     )
     np.testing.assert_array_equal(points.clipped, [True, False])
     assert points.num_clipped == 1 and points.xyz[0, 1] == 0.0 and points.xyz[1, 1] > 0
@@ -91,7 +95,10 @@ def test_points_outside_the_sphere_are_clipped_to_y_zero_and_marked():
 
 def test_two_tx_arrays_have_no_elevation_row_and_give_z_zero():
     two_tx = RadarConfig(
-        chirps=[{"start_index": 0, "end_index": 0, "tx_enable_mask": 1}, {"start_index": 1, "end_index": 1, "tx_enable_mask": 4}],
+        chirps=[
+            {"start_index": 0, "end_index": 0, "tx_enable_mask": 1},
+            {"start_index": 1, "end_index": 1, "tx_enable_mask": 4},
+        ],
         frame={"chirp_start": 0, "chirp_end": 1},
         channel={"tx_mask": 5},
     )

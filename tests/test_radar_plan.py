@@ -13,7 +13,9 @@ from agents.radar.simulate import Target, simulate_frame
 
 @pytest.mark.parametrize("length", [16, 15])
 def test_the_shifted_doppler_window_gives_the_fftshifted_spectrum(length):
-    x = np.random.default_rng(0).standard_normal((length, 3)) + 1j * np.random.default_rng(1).standard_normal((length, 3))
+    x = np.random.default_rng(0).standard_normal((length, 3)) + 1j * np.random.default_rng(1).standard_normal(
+        (length, 3)
+    )
     w = P.window("hann", length)
     expected = scipy.fft.fftshift(scipy.fft.fft(x * w[:, None], axis=0), axes=0)
     got = scipy.fft.fft(x * P.shifted_doppler_window("hann", length)[:, None], axis=0)
@@ -58,8 +60,8 @@ def test_peak_grouping_matches_the_neighbour_by_neighbour_definition():
         keep = P.peak_grouping(rd_map, d, r, range_dim=range_dim, doppler_dim=doppler_dim)
         for i in range(len(d)):
             ok = True
-            for dd in ((-1, 0, 1) if doppler_dim else (0,)):
-                for dr in ((-1, 0, 1) if range_dim else (0,)):
+            for dd in (-1, 0, 1) if doppler_dim else (0,):
+                for dr in (-1, 0, 1) if range_dim else (0,):
                     rn = r[i] + dr
                     if (dd, dr) != (0, 0) and 0 <= rn < 20:
                         ok &= bool(rd_map[d[i], r[i]] >= rd_map[(d[i] + dd) % 16, rn])

@@ -106,7 +106,9 @@ def test_target_direction_maps_azimuth_and_elevation_into_tis_frame():
 
 def test_targets_are_read_from_a_json_list(tmp_path):
     path = tmp_path / "targets.json"
-    path.write_text(json.dumps([{"range_m": 2.0, "azimuth_rad": 0.1}, {"range_m": 4.0, "velocity_mps": -1.0, "rcs": 0.5}]))
+    path.write_text(
+        json.dumps([{"range_m": 2.0, "azimuth_rad": 0.1}, {"range_m": 4.0, "velocity_mps": -1.0, "rcs": 0.5}])
+    )
     targets = read_targets(path)
     assert [t.range_m for t in targets] == [2.0, 4.0]
     assert targets[1].velocity_mps == -1.0 and targets[0].rcs == 1.0

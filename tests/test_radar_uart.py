@@ -121,10 +121,17 @@ def test_corrupted_stream_resynchronises_and_counts_every_skipped_byte():
     tail = len(packets[-1]) // 2  # 4) the stream ends halfway through the last packet
     stream = (
         data[: reference[0]["start"]]
-        + packets[0] + between + packets[1]
-        + packets[2][:cut] + inside + packets[2][cut:]
-        + packets[3] + packets[4] + packets[5][:keep]
-        + b"".join(packets[6:-1]) + packets[-1][:tail]
+        + packets[0]
+        + between
+        + packets[1]
+        + packets[2][:cut]
+        + inside
+        + packets[2][cut:]
+        + packets[3]
+        + packets[4]
+        + packets[5][:keep]
+        + b"".join(packets[6:-1])
+        + packets[-1][:tail]
     )
     recording = parse_stream([stream])
 
@@ -178,7 +185,9 @@ def sdk3_packet(frame: int, xyzv: np.ndarray, snr_tenths: np.ndarray, noise_tent
     """A 40-byte-header SDK 3.x packet: float points (TLV 1), side info (TLV 7), a temperature TLV 9, padding."""
     points = xyzv.astype("<f4").tobytes()
     side = np.stack([snr_tenths, noise_tenths], axis=1).astype("<i2").tobytes()
-    tlvs = b"".join(struct.pack("<2I", kind, len(body)) + body for kind, body in ((1, points), (7, side), (9, b"\0" * 12)))
+    tlvs = b"".join(
+        struct.pack("<2I", kind, len(body)) + body for kind, body in ((1, points), (7, side), (9, b"\0" * 12))
+    )
     length = 40 + len(tlvs)
     length += -length % 32
     header = MAGIC + struct.pack("<8I", 0x03050004, length, 0xA1843, frame, 123456, len(xyzv), 3, 0)
@@ -221,7 +230,9 @@ def test_read_serial_decodes_frames_from_an_open_port():
     port = serial.serial_for_url("loop://", timeout=0.05)
     port.write(data[:3000])
     frames = list(read_serial(port, stop_when_idle=True))
-    assert [f.frame_number for f in frames] == [p["frame"] for p in reference_packets(data) if p["start"] + p["length"] <= 3000]
+    assert [f.frame_number for f in frames] == [
+        p["frame"] for p in reference_packets(data) if p["start"] + p["length"] <= 3000
+    ]
     port.write(data[3000:6000])
     assert len(list(read_serial(port, max_frames=2))) == 2
     port.close()

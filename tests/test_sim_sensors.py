@@ -109,7 +109,9 @@ def test_lidar_loses_the_dark_barn_roof_from_high_up_but_not_the_ground():
     # Its remission (5 %) at 40–45 m is below the LMS511's 10 % at 40 m; at 20 m it is seen.
     low = flight([30.0, 40.0, 28.0], [10.0, 0.0, 0.0], 4.0)
     xyz_low = georeference(LineScanLidar().capture(world, low, 0.0, 4.0, rng=0), low)
-    assert ((np.abs(xyz_low[:, 0] - 50.0) < 10) & (np.abs(xyz_low[:, 1] - 40.0) < 5) & (xyz_low[:, 2] > 5.0)).sum() > 1000
+    assert (
+        (np.abs(xyz_low[:, 0] - 50.0) < 10) & (np.abs(xyz_low[:, 1] - 40.0) < 5) & (xyz_low[:, 2] > 5.0)
+    ).sum() > 1000
 
 
 # --------------------------------------------------------------------------- camera
@@ -188,6 +190,7 @@ def test_a_photogrammetry_file_without_a_crs_is_refused_unless_one_is_given(tmp_
         ingest(path)
     assert ingest(path, crs="EPSG:32633").crs.to_epsg() == 32633
 
+
 def test_camera_points_carry_their_expected_vertical_sigma_which_grows_with_range(camera_strips):
     for h, (returns, xyz) in camera_strips.items():
         sigma = returns.extra["sigma"]
@@ -221,7 +224,8 @@ def test_lidar_and_radar_points_carry_their_expected_vertical_sigma(flat, radar_
     cos_vertical = np.abs(ray[:, 2]) / np.linalg.norm(ray, axis=1)
     assert lidar.extra["sigma"] == pytest.approx(LidarConfig().range_sigma_m * cos_vertical, rel=0.01)
     radar = FmcwRadar(RadarSensorConfig(mode="onchip")).capture(
-        radar_field, flight([20.0, 30.0, 8.0], [2.0, 0.0, 0.0], 1.0), 0, 1, rng=0)
+        radar_field, flight([20.0, 30.0, 8.0], [2.0, 0.0, 0.0], 1.0), 0, 1, rng=0
+    )
     sigma = radar.extra["sigma"]
     assert sigma.shape == (len(radar),) and np.all(np.isfinite(sigma) & (sigma > 0))
     assert sigma.min() >= RadarSensorConfig().radar.range_bin_m / np.sqrt(12) * 0.5  # at least the range bin's
@@ -239,8 +243,12 @@ def radar_field():
 
 def test_onchip_radar_respects_the_per_frame_point_cap(radar_field):
     trajectory = flight([20.0, 30.0, 8.0], [2.0, 0.0, 0.0], 1.0)
-    capped = FmcwRadar(RadarSensorConfig(mode="onchip", max_points_per_frame=12)).capture(radar_field, trajectory, 0, 1, rng=0)
-    free = FmcwRadar(RadarSensorConfig(mode="onchip", max_points_per_frame=10_000)).capture(radar_field, trajectory, 0, 1, rng=0)
+    capped = FmcwRadar(RadarSensorConfig(mode="onchip", max_points_per_frame=12)).capture(
+        radar_field, trajectory, 0, 1, rng=0
+    )
+    free = FmcwRadar(RadarSensorConfig(mode="onchip", max_points_per_frame=10_000)).capture(
+        radar_field, trajectory, 0, 1, rng=0
+    )
     per_frame = np.bincount(capped.extra["frame"], minlength=10)
     assert len(per_frame) == 10 and per_frame.max() == 12  # 10 Hz frames, each full to the cap
     assert np.bincount(free.extra["frame"]).min() > 12  # without the cap, every frame has more

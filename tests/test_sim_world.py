@@ -34,8 +34,13 @@ HOUSE_AT = House(centre=(40.0, 30.0), heading_rad=0.0, length=10.0, width=8.0, e
 
 @pytest.fixture(scope="module")
 def flat():
-    return World.build((80.0, 60.0), ground_height_m=2.0, houses=(HOUSE_AT,),
-                       lampposts=(Lamppost((15.0, 15.0)),), reflectors=(CornerReflector((60.0, 45.0, None)),))
+    return World.build(
+        (80.0, 60.0),
+        ground_height_m=2.0,
+        houses=(HOUSE_AT,),
+        lampposts=(Lamppost((15.0, 15.0)),),
+        reflectors=(CornerReflector((60.0, 45.0, None)),),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -130,8 +135,9 @@ def test_the_generated_world_has_hills_houses_a_barn_trees_cars_and_a_lamppost(g
     relief = generated.ground_height(x, y)
     assert relief.max() - relief.min() > 4.0  # hills, not Site's ±0.8 m swell alone
     post = site.lampposts[0]
-    hits = generated.raycast([[post.centre[0] - 5.0, post.centre[1], generated.ground_height(*post.centre) + 3.0]],
-                             [[1.0, 0.0, 0.0]])
+    hits = generated.raycast(
+        [[post.centre[0] - 5.0, post.centre[1], generated.ground_height(*post.centre) + 3.0]], [[1.0, 0.0, 0.0]]
+    )
     assert hits.kind[0] == LAMPPOST and hits.distance[0] == pytest.approx(5.0 - post.pole_radius_m, abs=0.02)
 
 
@@ -164,7 +170,9 @@ def test_a_mount_is_body_from_sensor_from_rpy_or_quaternion_but_not_both():
 
 
 def test_hills_raise_the_ground_and_objects_stand_on_it():
-    world = World.build((100.0, 100.0), hills=(Hill((50.0, 50.0), 5.0, 20.0),), houses=(House((50.0, 50.0), 0.0, 8.0, 6.0, 3.0, 5.0),))
+    world = World.build(
+        (100.0, 100.0), hills=(Hill((50.0, 50.0), 5.0, 20.0),), houses=(House((50.0, 50.0), 0.0, 8.0, 6.0, 3.0, 5.0),)
+    )
     assert world.ground_height(50.0, 50.0) == pytest.approx(5.0)
     assert world.ground_height(50.0, 70.0) == pytest.approx(5.0 * np.exp(-0.5))
     # The house stands on the lowest ground under its footprint, sunk 0.2 m: its ridge is 5 m above that.
@@ -197,7 +205,12 @@ def test_a_world_from_autzen_has_its_ground_in_metres_in_utm_zone_10():
     assert lo - 1.0 < np.median(z) < hi + 1.0 and z.min() > ground[:, 2].min() * feet - 1.0
     assert z.max() < ground[:, 2].max() * feet + 1.0
     # The file's ground points, taken into the world's local frame, lie on the world's surface.
-    inside = (local[:, 0] > 5) & (local[:, 1] > 5) & (local[:, 0] < world.size_m[0] - 5) & (local[:, 1] < world.size_m[1] - 5)
+    inside = (
+        (local[:, 0] > 5)
+        & (local[:, 1] > 5)
+        & (local[:, 0] < world.size_m[0] - 5)
+        & (local[:, 1] < world.size_m[1] - 5)
+    )
     error = world.surface_height(local[inside, 0], local[inside, 1]) - local[inside, 2]
     assert np.median(np.abs(error)) < 0.1 and np.percentile(np.abs(error), 90) < 0.3
 

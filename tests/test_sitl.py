@@ -34,7 +34,9 @@ class Gcs:
     """A minimal pymavlink ground station on udpin, talking to one vehicle (sysid 1, compid 1)."""
 
     def __init__(self, port: int, target: int = 1):
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=GCS_SYSID, source_component=GCS_COMPID)
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=GCS_SYSID, source_component=GCS_COMPID
+        )
         self.target = target
 
     def close(self) -> None:
@@ -44,7 +46,9 @@ class Gcs:
         types = [types] if isinstance(types, str) else list(types)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            msg = self.conn.recv_match(type=types, blocking=True, timeout=min(0.5, max(deadline - time.monotonic(), 0.01)))
+            msg = self.conn.recv_match(
+                type=types, blocking=True, timeout=min(0.5, max(deadline - time.monotonic(), 0.01))
+            )
             if msg is not None and msg.get_srcSystem() == self.target and condition(msg):
                 return msg
         raise AssertionError(f"no {types} from sysid {self.target} within {timeout} s")
@@ -87,7 +91,9 @@ class Gcs:
 def waypoint(seq, north_m, east_m, alt_m, frame=6, command=16, param2=0.0) -> MissionItem:
     lat = HOME[0] + north_m / 111_195.0
     lon = HOME[1] + east_m / (111_195.0 * math.cos(math.radians(HOME[0])))
-    return MissionItem(seq, frame, command, 0, 1, 0.0, param2, 0.0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_m)
+    return MissionItem(
+        seq, frame, command, 0, 1, 0.0, param2, 0.0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_m
+    )
 
 
 SQUARE = [waypoint(0, 40, 0, 20), waypoint(1, 40, 40, 20), waypoint(2, 0, 40, 25), waypoint(3, 0, 0, 20)]
@@ -106,7 +112,9 @@ def link():
         fields.setdefault("telemetry_rate_hz", 2.0)
         port = free_udp_port()
         gcs = Gcs(port)
-        config = SitlConfig(connect=f"udpout:127.0.0.1:{port}", home_lat=HOME[0], home_lon=HOME[1], home_alt_m=HOME[2], **fields)
+        config = SitlConfig(
+            connect=f"udpout:127.0.0.1:{port}", home_lat=HOME[0], home_lon=HOME[1], home_alt_m=HOME[2], **fields
+        )
         vehicle = SimulatedVehicle(config, clock=clock)
         started.append((vehicle, gcs))
         vehicle.start()
@@ -139,7 +147,9 @@ def test_px4_style_heartbeat_and_mode_changes(link):
     assert gcs.command(176, 1, 4, 4) == 2  # AUTO.MISSION without a mission: denied
 
 
-@pytest.mark.parametrize(("platform", "mav_type", "boot", "guided", "loiter"), [("quad", 2, 0, 4, 5), ("techpod", 1, 0, 15, 12)])
+@pytest.mark.parametrize(
+    ("platform", "mav_type", "boot", "guided", "loiter"), [("quad", 2, 0, 4, 5), ("techpod", 1, 0, 15, 12)]
+)
 def test_ardupilot_style_heartbeat_and_mode_numbers(link, platform, mav_type, boot, guided, loiter):
     _vehicle, gcs = link(platform=platform, autopilot="ardupilot", speedup=10)
     hb = gcs.wait("HEARTBEAT")
@@ -157,7 +167,9 @@ def test_px4_flight_upload_download_arm_takeoff_mission_rtl_disarm(link):
     vehicle, gcs = link(platform="rmax", autopilot="px4", speedup=40, errors=QUIET)
     assert gcs.upload(SQUARE) == 0  # MAV_MISSION_ACCEPTED
     downloaded = gcs.download()
-    assert [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in downloaded] == [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in SQUARE]
+    assert [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in downloaded] == [
+        (i.seq, i.frame, i.command, i.x, i.y, i.z) for i in SQUARE
+    ]
 
     assert gcs.command(400, 1) == 0  # arm
     assert gcs.wait("HEARTBEAT", condition=lambda m: m.base_mode & 128)
@@ -192,10 +204,15 @@ def test_ardupilot_copter_takes_off_in_guided_and_flies_auto(link):
     assert gcs.upload(mission) == 0
     downloaded = gcs.download()
     home = (0, 16, round(HOME[0] * 1e7), round(HOME[1] * 1e7), HOME[2])  # seq, NAV_WAYPOINT, home, altitude AMSL
-    assert [(i.seq, i.command, i.x, i.y, i.z) for i in downloaded] == \
-        [home] + [(i.seq, i.command, i.x, i.y, i.z) for i in mission[1:]]
+    assert [(i.seq, i.command, i.x, i.y, i.z) for i in downloaded] == [home] + [
+        (i.seq, i.command, i.x, i.y, i.z) for i in mission[1:]
+    ]
     current = gcs.wait("MISSION_CURRENT", condition=lambda m: m.total != 0xFFFF)
-    assert (current.seq, current.total, current.mission_state) == (1, 2, 2)  # starts at 1; home not counted; NOT_STARTED
+    assert (current.seq, current.total, current.mission_state) == (
+        1,
+        2,
+        2,
+    )  # starts at 1; home not counted; NOT_STARTED
     assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 2  # disarmed: denied
     assert gcs.command(400, 1) == 0
     assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 4  # not in GUIDED: failed, as ArduCopter does
@@ -214,7 +231,12 @@ def test_ardupilot_copter_takes_off_in_guided_and_flies_auto(link):
 
 def test_fixed_wing_reaches_every_item_within_its_turn_radius_and_never_stalls(link):
     vehicle, gcs = link(platform="techpod", autopilot="px4", speedup=60, errors=QUIET)
-    mission = [waypoint(0, 0, 0, 40, command=22), waypoint(1, 250, 0, 40), waypoint(2, 250, 250, 50), waypoint(3, 0, 250, 50)]
+    mission = [
+        waypoint(0, 0, 0, 40, command=22),
+        waypoint(1, 250, 0, 40),
+        waypoint(2, 250, 250, 50),
+        waypoint(3, 0, 250, 50),
+    ]
     mission[0] = MissionItem(0, 6, 22, 0, 1, 0.0, 0.0, 0.0, float("nan"), 0, 0, 40.0)  # take off here to 40 m
     assert gcs.upload(mission) == 0
     assert gcs.command(400, 1) == 0
@@ -323,12 +345,17 @@ def test_sys_status_reports_the_prearm_check_healthy_exactly_when_arming_would_s
 
     assert prearm_healthy()  # STABILIZE, full battery: armable
     copter = {name: number for number, name in mavutil.mode_mapping_acm.items()}
-    assert gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, copter["LAND"]) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, copter["LAND"]) == M.MAV_RESULT_ACCEPTED
+    )
     gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode == copter["LAND"])
     gcs.wait("SYS_STATUS")  # (one sent before the mode change may be in flight)
     assert not prearm_healthy()  # ArduPilot does not arm in LAND ...
     assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_DENIED  # ... and says so
-    assert gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, copter["STABILIZE"]) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, copter["STABILIZE"])
+        == M.MAV_RESULT_ACCEPTED
+    )
     gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode == copter["STABILIZE"])
     gcs.wait("SYS_STATUS")
     assert prearm_healthy()
@@ -351,7 +378,9 @@ def test_a_refused_param_set_is_answered_with_the_value_in_force(link):
     gcs.conn.mav.param_request_read_send(1, 1, b"MAV_SYS_ID", -1)
     sysid = gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "MAV_SYS_ID")
     assert sysid.param_type == M.MAV_PARAM_TYPE_INT32 and int_param(sysid) == 1
-    assert int_param(param_set(b"MAV_SYS_ID", struct.unpack("<f", struct.pack("<i", 7))[0], M.MAV_PARAM_TYPE_INT32)) == 1
+    assert (
+        int_param(param_set(b"MAV_SYS_ID", struct.unpack("<f", struct.pack("<i", 7))[0], M.MAV_PARAM_TYPE_INT32)) == 1
+    )
     gcs.conn.mav.param_request_list_send(1, 1)
     listed = {m.param_id: m.param_type for m in (gcs.wait("PARAM_VALUE", 5.0) for _ in range(5))}
     assert listed["MAV_SYS_ID"] == M.MAV_PARAM_TYPE_INT32 and listed["NAV_ACC_RAD"] == M.MAV_PARAM_TYPE_REAL32
@@ -369,7 +398,9 @@ def test_ardupilot_sends_its_sysid_as_a_cast_int16(link):
     sysid = gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "SYSID_THISMAV")
     assert sysid.param_type == M.MAV_PARAM_TYPE_INT16 and sysid.param_value == 1.0  # ArduPilot casts (C_CAST)
     gcs.conn.mav.param_set_send(1, 1, b"WPNAV_SPEED", float("nan"), M.MAV_PARAM_TYPE_REAL32)
-    assert gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "WPNAV_SPEED").param_value == pytest.approx(500.0)  # cm/s
+    assert gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "WPNAV_SPEED").param_value == pytest.approx(
+        500.0
+    )  # cm/s
     assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("AUTOPILOT_VERSION").capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 
@@ -466,7 +497,9 @@ def test_heartbeat_base_mode_is_the_autopilots_for_each_mode(link, platform, aut
 
     for (p2, p3), base in modes:
         if gcs.wait("HEARTBEAT").custom_mode != custom(p2, p3):
-            assert gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, p3) == M.MAV_RESULT_ACCEPTED
+            assert (
+                gcs.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, p3) == M.MAV_RESULT_ACCEPTED
+            )
         hb = gcs.wait("HEARTBEAT", condition=lambda m, c=custom(p2, p3): m.custom_mode == c)
         assert hb.base_mode == base, f"mode {(p2, p3)}: base_mode {hb.base_mode:#x}, the autopilot sends {base:#x}"
     assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
@@ -576,7 +609,9 @@ def test_speedup_runs_simulated_time_at_speedup_times_the_wall_clock(link, speed
         assert vehicle.time_s <= wall * speedup + dt + 1e-6  # caught up, and does not race ahead
         # and the messages carry that simulated time (the telemetry runs at 2 Hz of it)
         if latest_ms < 1000 * (wall * speedup - 0.5):
-            latest_ms = gcs.wait("GLOBAL_POSITION_INT", condition=lambda m, w=wall: m.time_boot_ms >= 1000 * (w * speedup - 0.5)).time_boot_ms
+            latest_ms = gcs.wait(
+                "GLOBAL_POSITION_INT", condition=lambda m, w=wall: m.time_boot_ms >= 1000 * (w * speedup - 0.5)
+            ).time_boot_ms
         assert latest_ms / 1000.0 == pytest.approx(wall * speedup, abs=0.51)
     assert vehicle.time_s == pytest.approx(2.0 * speedup, abs=dt + 1e-6)  # K × speedup simulated seconds
     # A vehicle more than a clock second behind lets simulated time slip instead of racing to catch up.
@@ -663,7 +698,9 @@ def test_per_vehicle_errors_are_a_few_metres_and_about_a_hundredth_of_a_radian()
     assert np.all((horizontal >= 2.0) & (horizontal <= 4.0))
     attitude = np.abs(np.array([m.attitude_bias_rad for m in models]))
     assert 0.003 < attitude.mean() < 0.02
-    assert ErrorModel.per_vehicle(5) == ErrorModel.per_vehicle(5) and ErrorModel.per_vehicle(5) != ErrorModel.per_vehicle(6)
+    assert ErrorModel.per_vehicle(5) == ErrorModel.per_vehicle(5) and ErrorModel.per_vehicle(
+        5
+    ) != ErrorModel.per_vehicle(6)
 
 
 def test_gnss_measurements_carry_the_bias_and_the_white_noise_at_the_fix_rate():
@@ -687,7 +724,9 @@ def test_imu_measurements_of_a_level_turn_read_its_rate_and_centripetal_force():
     radius, speed = 40.0, 12.0
     omega = speed / radius
     times = np.arange(0.0, 20.0, 0.02)
-    positions = np.column_stack([radius * np.sin(omega * times), radius * (1 - np.cos(omega * times)), np.full_like(times, -30.0)])
+    positions = np.column_stack(
+        [radius * np.sin(omega * times), radius * (1 - np.cos(omega * times)), np.full_like(times, -30.0)]
+    )
     quats = np.array([quat_from_euler_ned(0.0, 0.0, omega * t) for t in times])  # nose along the track, wings level
     _, gyro, accel = imu_measurements(times, positions, quats, ErrorModel.perfect(), np.random.default_rng(0))
     inner = slice(2, -2)

@@ -19,7 +19,9 @@ from pathlib import Path
 import pytest
 from mavlink_peers import free_tcp_port, free_udp_port, stop_group
 
-mavsdk_grpc = pytest.importorskip("mavsdk_grpc", reason="PyPI mavsdk-grpc (which bundles mavsdk_server) is not installed")
+mavsdk_grpc = pytest.importorskip(
+    "mavsdk_grpc", reason="PyPI mavsdk-grpc (which bundles mavsdk_server) is not installed"
+)
 
 HOME = (58.5, 15.0, 100.0)
 
@@ -33,8 +35,6 @@ def mavsdk_server_binary() -> str:
     if b"Usage" not in probe.stdout + probe.stderr:
         pytest.skip(f"mavsdk_server cannot run here (exit {probe.returncode})")
     return str(path)
-
-
 
 
 @pytest.fixture
@@ -115,7 +115,9 @@ async def fly(grpc_port: int) -> dict:
     await asyncio.sleep(0.5)  # let the subscriptions reach mavsdk_server before the flight starts
     await asyncio.wait_for(drone.action.arm(), 10)
     await asyncio.wait_for(drone.mission_raw.start_mission(), 10)
-    seen["mode_flying"] = str(await asyncio.wait_for(first(drone.telemetry.flight_mode(), lambda m: str(m) == "MISSION"), 10))
+    seen["mode_flying"] = str(
+        await asyncio.wait_for(first(drone.telemetry.flight_mode(), lambda m: str(m) == "MISSION"), 10)
+    )
     try:
         await asyncio.wait_for(asyncio.gather(*watchers), 40)
     finally:
@@ -161,7 +163,8 @@ async def expectations(grpc_port: int) -> dict:
     await asyncio.wait_for(drone.action.arm(), 10)
     await asyncio.wait_for(drone.action.takeoff(), 10)
     seen["hud_climbing"] = await asyncio.wait_for(
-        first(drone.telemetry.fixedwing_metrics(), lambda m: m.climb_rate_m_s > 1.0), 20)
+        first(drone.telemetry.fixedwing_metrics(), lambda m: m.climb_rate_m_s > 1.0), 20
+    )
     return seen
 
 
@@ -181,7 +184,9 @@ def test_mavsdk_server_flies_a_mission_raw_mission_on_skyfuse_sitl(sitl_and_serv
     seen = asyncio.run(asyncio.wait_for(fly(sitl_and_server), 90))
 
     position, attitude = seen["position"], seen["attitude"]
-    assert abs(position.latitude_deg - HOME[0]) < 1e-4 and abs(position.longitude_deg - HOME[1]) < 1e-4  # within the bias
+    assert (
+        abs(position.latitude_deg - HOME[0]) < 1e-4 and abs(position.longitude_deg - HOME[1]) < 1e-4
+    )  # within the bias
     assert abs(position.absolute_altitude_m - HOME[2]) < 5.0
     assert math.isclose(math.sqrt(attitude.w**2 + attitude.x**2 + attitude.y**2 + attitude.z**2), 1.0, abs_tol=1e-4)
     assert seen["mode_before"] == "HOLD"  # PX4 AUTO.LOITER, as MAVSDK names it

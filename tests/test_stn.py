@@ -30,12 +30,24 @@ def test_sequence_with_deadline_has_the_hand_computed_windows():
     assert result.consistent and result.conflict is None
     # Earliest: durations pushed forward from 0; latest: pulled back from the 1000 s deadline.
     assert result.earliest == {
-        X0: 0, "TS[scan]": 0, "TE[scan]": 100, "TS[fly]": 100,
-        "TE[fly]": 300, "TS[map]": 300, "TE[map]": 350, "TE[report]": 360,
+        X0: 0,
+        "TS[scan]": 0,
+        "TE[scan]": 100,
+        "TS[fly]": 100,
+        "TE[fly]": 300,
+        "TS[map]": 300,
+        "TE[map]": 350,
+        "TE[report]": 360,
     }
     assert result.latest == {
-        X0: 0, "TS[scan]": 650, "TE[scan]": 750, "TS[fly]": 750,
-        "TE[fly]": 950, "TS[map]": 950, "TE[map]": 1000, "TE[report]": math.inf,
+        X0: 0,
+        "TS[scan]": 650,
+        "TE[scan]": 750,
+        "TS[fly]": 750,
+        "TE[fly]": 950,
+        "TS[map]": 950,
+        "TE[map]": 1000,
+        "TE[report]": math.inf,
     }
 
 

@@ -41,8 +41,13 @@ def _utm_frame() -> MetricFrame:
 def test_geotiff_reopens_with_crs_nodata_bands_and_a_transform_to_world_coordinates(tmp_path):
     dem = _dem()
     traversable = np.full(dem.grid.shape, 0.75)
-    layers = {"elevation": dem.elevation, "variance": dem.variance, "count": dem.count, "filled": dem.filled,
-              "traversability": traversable}
+    layers = {
+        "elevation": dem.elevation,
+        "variance": dem.variance,
+        "count": dem.count,
+        "filled": dem.filled,
+        "traversability": traversable,
+    }
     path = write_geotiff(tmp_path / "dem.tif", dem, layers, UTM_33N, _utm_frame())
     with rasterio.open(path) as tif:
         assert pyproj.CRS(tif.crs.to_wkt()).equals(UTM_33N)

@@ -43,8 +43,11 @@ def test_the_dem_weights_each_point_by_its_sigma(tmp_path):
     xy = rng.uniform(0, 60, (2 * n, 2))
     z = np.concatenate([rng.normal(0.0, 0.02, n), 0.3 + rng.normal(0.0, 0.3, n)])
     sigma = np.concatenate([np.full(n, 0.02), np.full(n, 0.3)])
-    cloud = PointCloud(np.column_stack([xy, z]) + [500_000.0, 6_480_000.0, 100.0], pyproj.CRS.from_epsg(32633),
-                       attributes={"sigma": sigma})
+    cloud = PointCloud(
+        np.column_stack([xy, z]) + [500_000.0, 6_480_000.0, 100.0],
+        pyproj.CRS.from_epsg(32633),
+        attributes={"sigma": sigma},
+    )
     path = tmp_path / "two-passes.laz"
     write_cloud(cloud, path)
     back = read_cloud(path)

@@ -198,6 +198,7 @@ def test_a_dark_roof_between_its_seen_walls_is_the_building_and_a_gap_past_the_s
     assert not object_cells(dem, walls, 0.3, claim_m=1.0, span_m=10.0)[2:6, 6:16].any()  # wider than the span
     assert not object_cells(dem, walls, 0.3, claim_m=1.0)[2:6, 6:16].any()  # no span: the old rule
 
+
 def test_packed_rows_is_the_selection_written_over_the_arrays_own_front():
     from mapping.terrain.pipeline import packed_rows
 

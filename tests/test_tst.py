@@ -14,7 +14,10 @@ from tst.render import render_tree
 from tst.serialization import dumps, json_schema, loads
 from tst.validate import TSTValidationError, parse_tst
 
-SQUARE = {"type": "Polygon", "coordinates": [[[15.0, 58.53], [15.01, 58.53], [15.01, 58.54], [15.0, 58.54], [15.0, 58.53]]]}
+SQUARE = {
+    "type": "Polygon",
+    "coordinates": [[[15.0, 58.53], [15.01, 58.53], [15.01, 58.54], [15.0, 58.54], [15.0, 58.53]]],
+}
 
 
 def mission() -> dict:
@@ -25,7 +28,11 @@ def mission() -> dict:
         "name": "mission",
         "constraints": [
             {"type": "altitude", "min_m": 20, "max_m": 120},
-            {"type": "time-window", "not_before": "2026-06-12T13:00:00+02:00", "not_after": "2026-06-12T14:00:00+02:00"},
+            {
+                "type": "time-window",
+                "not_before": "2026-06-12T13:00:00+02:00",
+                "not_after": "2026-06-12T14:00:00+02:00",
+            },
         ],
         "children": [
             {"kind": "take-off", "name": "up", "params": {"altitude_m": 50}},
@@ -36,13 +43,32 @@ def mission() -> dict:
                     {"kind": "goal", "params": {"goal": "map-region", "region": copy.deepcopy(SQUARE)}},
                 ],
             },
-            {"kind": "test", "params": {"condition": {"variable": "battery_fraction", "op": ">", "value": 0.3}},
-             "children": [{"kind": "hover", "params": {"duration_s": 30}}, {"kind": "fly-to", "params": {"position": wp}}]},
-            {"kind": "loop", "params": {"mode": "repeat", "count": 2},
-             "children": [{"kind": "fly-waypoints", "params": {"waypoints": [wp, wp]}}]},
+            {
+                "kind": "test",
+                "params": {"condition": {"variable": "battery_fraction", "op": ">", "value": 0.3}},
+                "children": [
+                    {"kind": "hover", "params": {"duration_s": 30}},
+                    {"kind": "fly-to", "params": {"position": wp}},
+                ],
+            },
+            {
+                "kind": "loop",
+                "params": {"mode": "repeat", "count": 2},
+                "children": [{"kind": "fly-waypoints", "params": {"waypoints": [wp, wp]}}],
+            },
             {"kind": "scan-map-single", "params": {"region": copy.deepcopy(SQUARE)}, "agent": "rmax0"},
-            {"kind": "land", "name": "down",
-             "constraints": [{"type": "temporal", "from": {"node": "up", "point": "end"}, "to": {"node": "down", "point": "start"}, "min_s": 60}]},
+            {
+                "kind": "land",
+                "name": "down",
+                "constraints": [
+                    {
+                        "type": "temporal",
+                        "from": {"node": "up", "point": "end"},
+                        "to": {"node": "down", "point": "start"},
+                        "min_s": 60,
+                    }
+                ],
+            },
         ],
     }
 
@@ -58,7 +84,20 @@ def test_round_trips_through_json_and_yaml():
     assert loads(dumps(tree, "json"), "json") == tree
     assert loads(dumps(tree, "yaml"), "yaml") == tree
     kinds = {node.kind for _, node in tree.walk()}
-    assert kinds == {"seq", "conc", "goal", "test", "loop", "take-off", "land", "fly-to", "fly-waypoints", "hover", "scan-map", "scan-map-single"}
+    assert kinds == {
+        "seq",
+        "conc",
+        "goal",
+        "test",
+        "loop",
+        "take-off",
+        "land",
+        "fly-to",
+        "fly-waypoints",
+        "hover",
+        "scan-map",
+        "scan-map-single",
+    }
 
 
 def test_every_node_gets_a_uuid_and_time_points():
@@ -75,23 +114,55 @@ def test_every_node_gets_a_uuid_and_time_points():
         (lambda d: d["children"][0].update(kind="teleport"), "/children/0: unknown kind 'teleport'"),
         (lambda d: d["children"][0].pop("kind"), "/children/0: missing 'kind'"),
         (lambda d: d["children"][0].update(colour="red"), "/children/0 (take-off): colour: unknown field"),
-        (lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0].pop(), "/children/1/children/0 (scan-map): params.region.coordinates: exterior ring is not closed"),
-        (lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0].__setitem__(slice(1, 4), []),
-         "/children/1/children/0 (scan-map): params.region.coordinates.0: List should have at least 4 items"),
-        (lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0][1].__setitem__(1, 95), "latitude 95"),
-        (lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0].__setitem__(
-            slice(0, 5), [[15, 58.53], [15.01, 58.54], [15.01, 58.53], [15, 58.54], [15, 58.53]]), "Self-intersection"),
+        (
+            lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0].pop(),
+            "/children/1/children/0 (scan-map): params.region.coordinates: exterior ring is not closed",
+        ),
+        (
+            lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0].__setitem__(
+                slice(1, 4), []
+            ),
+            "/children/1/children/0 (scan-map): params.region.coordinates.0: List should have at least 4 items",
+        ),
+        (
+            lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0][1].__setitem__(1, 95),
+            "latitude 95",
+        ),
+        (
+            lambda d: d["children"][1]["children"][0]["params"]["region"]["coordinates"][0].__setitem__(
+                slice(0, 5), [[15, 58.53], [15.01, 58.54], [15.01, 58.53], [15, 58.54], [15, 58.53]]
+            ),
+            "Self-intersection",
+        ),
         (lambda d: d["children"][2]["params"]["condition"].update(op="~"), "/children/2 (test): params.condition.op"),
         (lambda d: d["children"][3]["params"].pop("count"), "/children/3 (loop): params: a repeat loop needs count"),
-        (lambda d: d["children"][3]["children"].append(d["children"][0]), "/children/3 (loop): children: a loop node takes exactly 1 child, found 2"),
-        (lambda d: d["children"][0].update(children=[{"kind": "land"}]), "/children/0 (take-off): children: a take-off node takes no children"),
-        (lambda d: d["children"][1].update(children=[]), "/children/1 (conc): children: a conc node needs at least one child"),
+        (
+            lambda d: d["children"][3]["children"].append(d["children"][0]),
+            "/children/3 (loop): children: a loop node takes exactly 1 child, found 2",
+        ),
+        (
+            lambda d: d["children"][0].update(children=[{"kind": "land"}]),
+            "/children/0 (take-off): children: a take-off node takes no children",
+        ),
+        (
+            lambda d: d["children"][1].update(children=[]),
+            "/children/1 (conc): children: a conc node needs at least one child",
+        ),
         (lambda d: d["constraints"][0].update(min_m=200), "/ (seq): constraints.0: min_m 200.0 is above max_m 120.0"),
-        (lambda d: d["constraints"][1].update(not_after="2026-06-12T12:00:00+02:00"), "/ (seq): constraints.1: not_before"),
+        (
+            lambda d: d["constraints"][1].update(not_after="2026-06-12T12:00:00+02:00"),
+            "/ (seq): constraints.1: not_before",
+        ),
         (lambda d: d["constraints"][1].update(not_after="2026-06-12T14:00:00"), "time must include a timezone"),
-        (lambda d: d["children"][5]["constraints"][0]["to"].update(node="nowhere"), "/children/5 (land): constraints.0.to.node: no node has id or name 'nowhere'"),
+        (
+            lambda d: d["children"][5]["constraints"][0]["to"].update(node="nowhere"),
+            "/children/5 (land): constraints.0.to.node: no node has id or name 'nowhere'",
+        ),
         (lambda d: d["children"][4]["params"].update(sensor="sonar"), "/children/4 (scan-map-single): params.sensor"),
-        (lambda d: d["children"][0].update(constraints=[{"type": "altitude", "min_m": 60}]), "/children/0 (take-off): params.altitude_m: 50 m breaks constraints.0"),
+        (
+            lambda d: d["children"][0].update(constraints=[{"type": "altitude", "min_m": 60}]),
+            "/children/0 (take-off): params.altitude_m: 50 m breaks constraints.0",
+        ),
     ],
 )
 def test_each_kind_of_invalid_tst_is_rejected_with_its_path(mutate, expected):
@@ -117,7 +188,20 @@ def test_non_object_and_broken_text_are_clear_errors():
 
 def test_schema_describes_every_kind():
     schema = json.dumps(json_schema())
-    for kind in ("seq", "conc", "goal", "test", "loop", "take-off", "land", "fly-to", "fly-waypoints", "hover", "scan-map", "scan-map-single"):
+    for kind in (
+        "seq",
+        "conc",
+        "goal",
+        "test",
+        "loop",
+        "take-off",
+        "land",
+        "fly-to",
+        "fly-waypoints",
+        "hover",
+        "scan-map",
+        "scan-map-single",
+    ):
         assert f'"{kind}"' in schema
 
 
@@ -137,7 +221,22 @@ json_values = st.recursive(
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
     max_leaves=20,
 )
-field_names = st.sampled_from(["kind", "params", "children", "constraints", "id", "agent", "name", "region", "type", "coordinates", "altitude_m", "min_m"])
+field_names = st.sampled_from(
+    [
+        "kind",
+        "params",
+        "children",
+        "constraints",
+        "id",
+        "agent",
+        "name",
+        "region",
+        "type",
+        "coordinates",
+        "altitude_m",
+        "min_m",
+    ]
+)
 
 
 @st.composite
@@ -147,7 +246,11 @@ def mutated_missions(draw):
         # walk to a random dict inside the document and replace, drop or add a field
         target = doc
         for _ in range(draw(st.integers(0, 6))):
-            inner = [v for v in (target.values() if isinstance(target, dict) else target) if isinstance(v, (dict, list)) and v]
+            inner = [
+                v
+                for v in (target.values() if isinstance(target, dict) else target)
+                if isinstance(v, (dict, list)) and v
+            ]
             if not inner:
                 break
             target = draw(st.sampled_from(inner))
@@ -192,10 +295,15 @@ def test_arbitrary_text_is_rejected_cleanly(text):
 
 
 def executor_for_scan():
-    tree = parse_tst({"kind": "conc", "children": [
-        {"kind": "scan-map-single", "params": {"region": SQUARE}},
-        {"kind": "land"},
-    ]})
+    tree = parse_tst(
+        {
+            "kind": "conc",
+            "children": [
+                {"kind": "scan-map-single", "params": {"region": SQUARE}},
+                {"kind": "land"},
+            ],
+        }
+    )
     return tree, Executor(tree)
 
 

@@ -9,7 +9,7 @@ simple temporal network over the nodes' start and end times (TS, TE).
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, model_validator
 
@@ -128,13 +128,7 @@ class TemporalConstraint(_Constraint):
 
 
 Constraint = Annotated[
-    Union[
-        AltitudeConstraint,
-        TimeWindowConstraint,
-        DurationConstraint,
-        SensorConstraint,
-        TemporalConstraint,
-    ],
+    AltitudeConstraint | TimeWindowConstraint | DurationConstraint | SensorConstraint | TemporalConstraint,
     Field(discriminator="type"),
 ]
 

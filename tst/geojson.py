@@ -7,7 +7,7 @@ closed rings, coordinates in range and a valid (OGC simple-feature) polygon.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 import shapely
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -87,4 +87,4 @@ class GeoMultiPolygon(BaseModel):
         return shape(self.model_dump())
 
 
-Area = Annotated[Union[GeoPolygon, GeoMultiPolygon], Field(discriminator="type")]
+Area = Annotated[GeoPolygon | GeoMultiPolygon, Field(discriminator="type")]

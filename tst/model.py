@@ -15,7 +15,7 @@ say which executor commands it accepts.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 from uuid import UUID, uuid4
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, model_validator
@@ -24,9 +24,7 @@ from tst.constraints import Constraint, SensorType
 from tst.geojson import Area, GeoPolygon
 
 CONTROL_KINDS = frozenset({"seq", "conc", "test", "loop"})
-ELEMENTARY_KINDS = frozenset(
-    {"take-off", "land", "fly-to", "fly-waypoints", "hover", "scan-map", "scan-map-single"}
-)
+ELEMENTARY_KINDS = frozenset({"take-off", "land", "fly-to", "fly-waypoints", "hover", "scan-map", "scan-map-single"})
 #: Kinds that delegation expands from templates rather than hands to one agent.
 EXPANDABLE_KINDS = frozenset({"goal", "scan-map"})
 
@@ -275,7 +273,7 @@ _NODE_TYPES = (
     ScanMapNode,
     ScanMapSingleNode,
 )
-Node = Annotated[Union[_NODE_TYPES], Field(discriminator="kind")]  # type: ignore[valid-type]
+Node = Annotated[_NODE_TYPES, Field(discriminator="kind")]  # type: ignore[valid-type]
 
 NODE_CLASSES: dict[str, type[_NodeBase]] = {cls.model_fields["kind"].default: cls for cls in _NODE_TYPES}
 
@@ -301,4 +299,3 @@ def find(root: Node, ref: str) -> Node | None:
         if ref in (str(node.id), node.id.hex[:8], node.name):
             return node
     return None
-

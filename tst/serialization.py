@@ -72,11 +72,15 @@ def _decode(text: str, fmt: Format) -> Any:
             return json.loads(text)
         return _yaml_plain(yaml.safe_load(text))
     except json.JSONDecodeError as exc:
-        raise TSTValidationError([TSTError("/", "", f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}")]) from None
+        raise TSTValidationError(
+            [TSTError("/", "", f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}")]
+        ) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1} column {mark.column + 1}" if mark else ""
-        raise TSTValidationError([TSTError("/", "", f"not valid YAML: {getattr(exc, 'problem', exc)}{where}")]) from None
+        raise TSTValidationError(
+            [TSTError("/", "", f"not valid YAML: {getattr(exc, 'problem', exc)}{where}")]
+        ) from None
     except RecursionError:
         raise TSTValidationError([TSTError("/", "", "the document is nested too deeply")]) from None
 

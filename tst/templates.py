@@ -42,9 +42,12 @@ def concurrent_scan(scan: ScanMapNode, parts: list[GeoPolygon], kept_out_m2: lis
     leaves = [
         ScanMapSingleNode(
             name=f"{base} part {i + 1}",
-            params=ScanMapSingleParams(region=part, no_fly=p.no_fly, overlap=p.overlap, keep_out_m=p.keep_out_m,
-                                       kept_out_m2=lost[i]),
+            params=ScanMapSingleParams(
+                region=part, no_fly=p.no_fly, overlap=p.overlap, keep_out_m=p.keep_out_m, kept_out_m2=lost[i]
+            ),
         )
         for i, part in enumerate(parts)
     ]
-    return ConcNode(id=scan.id, name=scan.name, constraints=scan.constraints, expanded_from=_trail(scan), children=leaves)
+    return ConcNode(
+        id=scan.id, name=scan.name, constraints=scan.constraints, expanded_from=_trail(scan), children=leaves
+    )

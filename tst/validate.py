@@ -67,7 +67,9 @@ def tree_errors(root: Node) -> list[TSTError]:
         elif node.kind in ("seq", "conc") and n == 0:
             errors.append(TSTError(where, "children", f"a {node.kind} node needs at least one child"))
         elif node.kind == "test" and n not in (1, 2):
-            errors.append(TSTError(where, "children", f"a test node takes 1 (then) or 2 (then, else) children, found {n}"))
+            errors.append(
+                TSTError(where, "children", f"a test node takes 1 (then) or 2 (then, else) children, found {n}")
+            )
         elif node.kind == "loop" and n != 1:
             errors.append(TSTError(where, "children", f"a loop node takes exactly 1 child, found {n}"))
 
@@ -144,7 +146,7 @@ def _message(err: dict) -> str:
     if err["type"] == "union_tag_not_found":
         return f"missing 'kind'; expected one of {', '.join(sorted(NODE_CLASSES))}"
     if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
+        msg = msg[len("Value error, ") :]
     if err["type"] == "extra_forbidden":
         return "unknown field"
     if err["type"] == "timezone_aware":

@@ -96,7 +96,9 @@ class BridgeConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    source_system: int = Field(DEFAULT_SOURCE_SYSTEM, ge=1, le=255, description="Our MAVLink system id (a ground station).")
+    source_system: int = Field(
+        DEFAULT_SOURCE_SYSTEM, ge=1, le=255, description="Our MAVLink system id (a ground station)."
+    )
     source_component: int = Field(DEFAULT_SOURCE_COMPONENT, ge=0, le=255, description="Our MAVLink component id.")
     link_timeout_s: float = Field(3.0, gt=0, description="Silence after which the link counts as lost.")
     reconnect: bool = Field(True, description="Reopen the connection while the link is lost.")
@@ -105,21 +107,35 @@ class BridgeConfig(BaseModel):
     command_retries: int = Field(3, ge=0, description="Resends of a COMMAND_LONG that got no ACK.")
     mission_timeout_s: float = Field(1.5, gt=0, description="Wait for each mission-protocol answer.")
     mission_retries: int = Field(5, ge=0, description="Resends in the mission protocol.")
-    start_ack_timeout_s: float = Field(1.5, gt=0, description="Wait for MISSION_START's ACK before treating it as unknown.")
-    start_confirm_timeout_s: float = Field(10.0, gt=0, description="Wait for evidence that the mission started, when unACKed.")
+    start_ack_timeout_s: float = Field(
+        1.5, gt=0, description="Wait for MISSION_START's ACK before treating it as unknown."
+    )
+    start_confirm_timeout_s: float = Field(
+        10.0, gt=0, description="Wait for evidence that the mission started, when unACKed."
+    )
     takeoff_timeout_s: float = Field(60.0, gt=0, description="Wait for the take-off altitude.")
-    takeoff_reached_fraction: float = Field(0.9, gt=0, le=1, description="Fraction of the take-off altitude that counts as reached.")
+    takeoff_reached_fraction: float = Field(
+        0.9, gt=0, le=1, description="Fraction of the take-off altitude that counts as reached."
+    )
     acceptance_radius_m: float = Field(2.0, gt=0, description="NAV_WAYPOINT acceptance radius.")
     abort_action: Literal["rtl", "land"] = Field("rtl", description="What abort() commands.")
-    after_mission: Literal["hold", "rtl", "land"] = Field("hold", description="What fly_waypoints does after the last item.")
+    after_mission: Literal["hold", "rtl", "land"] = Field(
+        "hold", description="What fly_waypoints does after the last item."
+    )
     home_wait_s: float = Field(5.0, gt=0, description="Wait for a position fix (the ENU origin) before planning.")
-    home_grace_s: float = Field(1.5, ge=0, description="After the first fix, wait this long for HOME_POSITION before using the fix as home.")
+    home_grace_s: float = Field(
+        1.5, ge=0, description="After the first fix, wait this long for HOME_POSITION before using the fix as home."
+    )
     ardupilot_home_item: bool = Field(
-        True, description="ArduPilot: put home at mission seq 0 (ArduPilot's convention; it never flies item 0).")
+        True, description="ArduPilot: put home at mission seq 0 (ArduPilot's convention; it never flies item 0)."
+    )
     reached_grace_s: float = Field(
-        2.0, gt=0, description="Autopilots without MISSION_CURRENT.mission_state: vehicle seconds after entering the last "
-                               "waypoint's acceptance radius (with it current) before it counts as reached without "
-                               "MISSION_ITEM_REACHED.")
+        2.0,
+        gt=0,
+        description="Autopilots without MISSION_CURRENT.mission_state: vehicle seconds after entering the last "
+        "waypoint's acceptance radius (with it current) before it counts as reached without "
+        "MISSION_ITEM_REACHED.",
+    )
     signing: SigningConfig = Field(default_factory=SigningConfig, description="MAVLink 2 signing on the link.")
 
 
@@ -331,8 +347,21 @@ class MavlinkBridge:
 
     def _request_home(self, sysid: int, compid: int) -> None:
         """Ask for HOME_POSITION (MAV_CMD_REQUEST_MESSAGE), the ENU origin; the ACK is not waited for."""
-        self.link.send(lambda mav: mav.command_long_send(
-            sysid, compid, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0))
+        self.link.send(
+            lambda mav: mav.command_long_send(
+                sysid,
+                compid,
+                mavlink.MAV_CMD_REQUEST_MESSAGE,
+                0,
+                mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
 
     # -- state -------------------------------------------------------------
 
@@ -491,13 +520,17 @@ class MavlinkBridge:
         before_changes = self._state.mission_current_changes
         before_pose = self._latest
         with self.link.inbox(["MISSION_ITEM_REACHED"]) as reached:
-            result = self.command(mavlink.MAV_CMD_MISSION_START, 0.0, 0.0,
-                                  timeout_s=self.config.start_ack_timeout_s, retries=0)
+            result = self.command(
+                mavlink.MAV_CMD_MISSION_START, 0.0, 0.0, timeout_s=self.config.start_ack_timeout_s, retries=0
+            )
             if result.accepted:
                 return StartResult("accepted", "ack")
             if result.acked:
                 raise CommandError("mission start", result)
-            log.info("MISSION_START got no ACK within %.1f s; confirming from the vehicle's behaviour", self.config.start_ack_timeout_s)
+            log.info(
+                "MISSION_START got no ACK within %.1f s; confirming from the vehicle's behaviour",
+                self.config.start_ack_timeout_s,
+            )
             deadline = time.monotonic() + self.config.start_confirm_timeout_s
             while time.monotonic() < deadline:
                 self._check_cancel()
@@ -508,16 +541,27 @@ class MavlinkBridge:
                 if reached.get(0.05) is not None:
                     return StartResult("unknown", "item_reached")
                 now = self._latest
-                if before_pose is not None and now is not None and \
-                        math.dist(now.position_enu_m[:2], before_pose.position_enu_m[:2]) > 2 * self.config.acceptance_radius_m:
+                if (
+                    before_pose is not None
+                    and now is not None
+                    and math.dist(now.position_enu_m[:2], before_pose.position_enu_m[:2])
+                    > 2 * self.config.acceptance_radius_m
+                ):
                     return StartResult("unknown", "position")
         raise FlightError(
-            f"MISSION_START was not ACKed and the vehicle showed no sign of starting within {self.config.start_confirm_timeout_s} s")
+            f"MISSION_START was not ACKed and the vehicle showed no sign of starting within {self.config.start_confirm_timeout_s} s"
+        )
 
     # -- missions ----------------------------------------------------------
 
-    def plan(self, waypoints: list[Waypoint], *, speed_mps: float | None = None, takeoff_alt_m: float | None = None,
-             homing: list[Waypoint] = ()) -> MissionPlan:
+    def plan(
+        self,
+        waypoints: list[Waypoint],
+        *,
+        speed_mps: float | None = None,
+        takeoff_alt_m: float | None = None,
+        homing: list[Waypoint] = (),
+    ) -> MissionPlan:
         v = self._require_vehicle()
         home = self.home
         return plan_mission(
@@ -533,16 +577,24 @@ class MavlinkBridge:
         )
 
     def upload_mission(
-        self, waypoints: list[Waypoint], speed_mps: float | None = None, *, takeoff_alt_m: float | None = None,
+        self,
+        waypoints: list[Waypoint],
+        speed_mps: float | None = None,
+        *,
+        takeoff_alt_m: float | None = None,
         homing: list[Waypoint] = (),
     ) -> MissionPlan:
         """Plan and upload the mission for `waypoints` (then `homing`); returns the plan that the vehicle ACKed."""
         plan = self.plan(waypoints, speed_mps=speed_mps, takeoff_alt_m=takeoff_alt_m, homing=homing)
-        upload_mission(self.link, self.target, plan, timeout_s=self.config.mission_timeout_s, retries=self.config.mission_retries)
+        upload_mission(
+            self.link, self.target, plan, timeout_s=self.config.mission_timeout_s, retries=self.config.mission_retries
+        )
         return plan
 
     def download_mission(self) -> list[MissionItem]:
-        return download_mission(self.link, self.target, timeout_s=self.config.mission_timeout_s, retries=self.config.mission_retries)
+        return download_mission(
+            self.link, self.target, timeout_s=self.config.mission_timeout_s, retries=self.config.mission_retries
+        )
 
     def fly_leaf(self, leaf, **kwargs) -> FlightReport:
         """Fly a `scan-map-single` (params.path, then its way home params.homing) or `fly-waypoints`
@@ -591,7 +643,9 @@ class MavlinkBridge:
             if v.autopilot == "ardupilot":
                 self._must("set mode GUIDED", self.set_mode(guided_mode(v.autopilot)))
             self._check_cancel()
-            report.arm = self.arm() if not self.armed else CommandResult(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, "accepted", False)
+            report.arm = (
+                self.arm() if not self.armed else CommandResult(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, "accepted", False)
+            )
             self._check_cancel()
             report.takeoff = self.takeoff(alt_m)
             self._wait_altitude(alt_m)
@@ -644,8 +698,9 @@ class MavlinkBridge:
                 seen.add(seq)
                 item = report.mission.items[seq]
                 concluded = inferred or seq != upto
-                done = ReachedItem(seq, item.kind, item.waypoint_index, self._reached_time(seq), time.monotonic(),
-                                   inferred=concluded)
+                done = ReachedItem(
+                    seq, item.kind, item.waypoint_index, self._reached_time(seq), time.monotonic(), inferred=concluded
+                )
                 report.reached.append(done)
                 if on_progress is not None:
                     on_progress(done, report)
@@ -671,7 +726,9 @@ class MavlinkBridge:
                     elif msg is not None:  # MISSION_CURRENT
                         state = getattr(msg, "mission_state", 0)
                         has_state = has_state or state != 0
-                        if state == _MISSION_STATE_COMPLETE and self._plausible_total(getattr(msg, "total", 0), report, flown):
+                        if state == _MISSION_STATE_COMPLETE and self._plausible_total(
+                            getattr(msg, "total", 0), report, flown
+                        ):
                             mark(last, True, including=True)
                             report.completed_by = "mission_state"
                         elif msg.seq > last and msg.seq < 0xFFFF:
@@ -682,7 +739,11 @@ class MavlinkBridge:
                     if last not in seen and not has_state:
                         near_since = self._near_last(report, flown, seen, near_since)
                         pose = self._latest
-                        if near_since is not None and pose is not None and pose.time_s - near_since >= self.config.reached_grace_s:
+                        if (
+                            near_since is not None
+                            and pose is not None
+                            and pose.time_s - near_since >= self.config.reached_grace_s
+                        ):
                             mark(last, True, including=True)
                             report.completed_by = "position"
             except _Cancelled:
@@ -733,7 +794,9 @@ class MavlinkBridge:
         """MISSION_CURRENT.total agrees with our mission: 0 (not supported), its length, or its length without home."""
         return total in (0, len(report.mission), len(flown))
 
-    def _near_last(self, report: FlightReport, flown: list[int], seen: set[int], near_since: float | None) -> float | None:
+    def _near_last(
+        self, report: FlightReport, flown: list[int], seen: set[int], near_since: float | None
+    ) -> float | None:
         """Vehicle time since which the vehicle has been near the last waypoint with it current (None: it is not)."""
         item = report.mission.items[flown[-1]]
         pose, home, current = self._latest, self.home, self._state.mission_current

@@ -61,7 +61,9 @@ class LinkError(ValueError):
 # Connection strings
 
 _NET_SCHEMES = ("udpin", "udpout", "tcp", "tcpin")
-_HOSTNAME = re.compile(r"^(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+_HOSTNAME = re.compile(
+    r"^(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$"
+)
 _EXAMPLE = "e.g. udpin:127.0.0.1:14550, udpout:127.0.0.1:14550, tcp:127.0.0.1:5760 or serial:/dev/ttyUSB0:57600"
 
 
@@ -123,7 +125,7 @@ def parse_connection(connection: str) -> Endpoint:
     if not isinstance(connection, str) or not connection.strip():
         raise LinkError(f"empty connection string ({_EXAMPLE})")
     text = connection.strip()
-    serial = text[len("serial:"):] if text.startswith("serial:") else None
+    serial = text[len("serial:") :] if text.startswith("serial:") else None
     if serial is None and (text.startswith("/dev/") or re.match(r"COM\d", text)):
         serial = text
     if serial is not None:
@@ -159,7 +161,9 @@ class SigningConfig(BaseModel):
     key: bytes | None = Field(
         None, description="The 32-byte secret key (bytes or 64 hex digits). Required unless mode is off."
     )
-    link_id: int | None = Field(None, ge=0, le=255, description="Link id in outgoing signatures (None: pymavlink picks).")
+    link_id: int | None = Field(
+        None, ge=0, le=255, description="Link id in outgoing signatures (None: pymavlink picks)."
+    )
 
     @field_validator("key", mode="before")
     @classmethod
@@ -494,7 +498,9 @@ class MavlinkLink:
         while not self._stop.wait(period):
             try:
                 self.send(
-                    lambda mav: mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
+                    lambda mav: mav.heartbeat_send(
+                        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+                    )
                 )
             except (OSError, LinkError):
                 pass

@@ -128,7 +128,9 @@ def plan_mission(
         raise MissionError(f"speed_mps must be a positive number, got {speed_mps}")
     alt = waypoints[0].alt if takeoff_alt_m is None else takeoff_alt_m
     if not (math.isfinite(alt) and alt > 0):
-        raise MissionError(f"the take-off altitude must be positive, got {alt} m (set takeoff_alt_m, or a first waypoint above 0 m)")
+        raise MissionError(
+            f"the take-off altitude must be positive, got {alt} m (set takeoff_alt_m, or a first waypoint above 0 m)"
+        )
     if acceptance_radius_m <= 0:
         raise MissionError(f"acceptance_radius_m must be positive, got {acceptance_radius_m}")
     rel = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
@@ -137,23 +139,59 @@ def plan_mission(
     with_home = dialect == "ardupilot" if home_item is None else home_item
     if with_home:
         h = home or (to_lat, to_lon, 0.0)
-        items.append(MissionItem(0, mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_GLOBAL_INT, _e7(h[0]), _e7(h[1]), h[2], kind="home"))
+        items.append(
+            MissionItem(
+                0, mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_GLOBAL_INT, _e7(h[0]), _e7(h[1]), h[2], kind="home"
+            )
+        )
     # NAV_TAKEOFF: param1 pitch (fixed-wing), param4 yaw (NaN: keep).
     items.append(
-        MissionItem(len(items), mavlink.MAV_CMD_NAV_TAKEOFF, rel, _e7(to_lat), _e7(to_lon), float(alt),
-                    param1=15.0 if fixed_wing else 0.0, param4=math.nan, kind="takeoff")
+        MissionItem(
+            len(items),
+            mavlink.MAV_CMD_NAV_TAKEOFF,
+            rel,
+            _e7(to_lat),
+            _e7(to_lon),
+            float(alt),
+            param1=15.0 if fixed_wing else 0.0,
+            param4=math.nan,
+            kind="takeoff",
+        )
     )
     if speed_mps is not None:
         speed_type = mavlink.SPEED_TYPE_AIRSPEED if fixed_wing else mavlink.SPEED_TYPE_GROUNDSPEED
-        items.append(MissionItem(len(items), mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_FRAME_MISSION, 0, 0, 0.0,
-                                 param1=float(speed_type), param2=float(speed_mps), param3=-1.0, kind="speed"))
+        items.append(
+            MissionItem(
+                len(items),
+                mavlink.MAV_CMD_DO_CHANGE_SPEED,
+                mavlink.MAV_FRAME_MISSION,
+                0,
+                0,
+                0.0,
+                param1=float(speed_type),
+                param2=float(speed_mps),
+                param3=-1.0,
+                kind="speed",
+            )
+        )
     legs = [("waypoint", waypoints), ("homing", homing)]
     for kind, points in legs:
         for i, wp in enumerate(points):
             # NAV_WAYPOINT: param1 hold s, param2 acceptance radius m, param3 pass radius, param4 yaw (NaN: autopilot's choice).
-            items.append(MissionItem(len(items), mavlink.MAV_CMD_NAV_WAYPOINT, rel, _e7(wp.lat), _e7(wp.lon),
-                                     float(wp.alt), param2=acceptance_radius_m, param4=math.nan, kind=kind,
-                                     waypoint_index=i if kind == "waypoint" else None))
+            items.append(
+                MissionItem(
+                    len(items),
+                    mavlink.MAV_CMD_NAV_WAYPOINT,
+                    rel,
+                    _e7(wp.lat),
+                    _e7(wp.lon),
+                    float(wp.alt),
+                    param2=acceptance_radius_m,
+                    param4=math.nan,
+                    kind=kind,
+                    waypoint_index=i if kind == "waypoint" else None,
+                )
+            )
     items[0] = replace(items[0], current=1)
     return MissionPlan(tuple(items), dialect)
 
@@ -165,16 +203,49 @@ def _result_name(result: int) -> str:
 
 def _send_item(link: MavlinkLink, target: tuple[int, int], item: MissionItem, as_int: bool) -> None:
     if as_int:
-        link.send(lambda mav: mav.mission_item_int_send(
-            target[0], target[1], item.seq, item.frame, item.command, item.current, item.autocontinue,
-            item.param1, item.param2, item.param3, item.param4, item.x, item.y, item.z, mavlink.MAV_MISSION_TYPE_MISSION))
+        link.send(
+            lambda mav: mav.mission_item_int_send(
+                target[0],
+                target[1],
+                item.seq,
+                item.frame,
+                item.command,
+                item.current,
+                item.autocontinue,
+                item.param1,
+                item.param2,
+                item.param3,
+                item.param4,
+                item.x,
+                item.y,
+                item.z,
+                mavlink.MAV_MISSION_TYPE_MISSION,
+            )
+        )
     else:  # the deprecated float form, for a vehicle that asked with MISSION_REQUEST (≈1e-7° float32 rounding)
-        frame = {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                 mavlink.MAV_FRAME_GLOBAL_INT: mavlink.MAV_FRAME_GLOBAL}.get(item.frame, item.frame)
-        link.send(lambda mav: mav.mission_item_send(
-            target[0], target[1], item.seq, frame, item.command, item.current, item.autocontinue,
-            item.param1, item.param2, item.param3, item.param4, item.x / 1e7, item.y / 1e7, item.z,
-            mavlink.MAV_MISSION_TYPE_MISSION))
+        frame = {
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            mavlink.MAV_FRAME_GLOBAL_INT: mavlink.MAV_FRAME_GLOBAL,
+        }.get(item.frame, item.frame)
+        link.send(
+            lambda mav: mav.mission_item_send(
+                target[0],
+                target[1],
+                item.seq,
+                frame,
+                item.command,
+                item.current,
+                item.autocontinue,
+                item.param1,
+                item.param2,
+                item.param3,
+                item.param4,
+                item.x / 1e7,
+                item.y / 1e7,
+                item.z,
+                mavlink.MAV_MISSION_TYPE_MISSION,
+            )
+        )
 
 
 def upload_mission(
@@ -184,8 +255,9 @@ def upload_mission(
     kinds = ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"]
     mission = lambda m: getattr(m, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_MISSION
     with link.inbox(kinds) as box:
-        resend = lambda: link.send(lambda mav: mav.mission_count_send(
-            target[0], target[1], len(plan), mavlink.MAV_MISSION_TYPE_MISSION))
+        resend = lambda: link.send(
+            lambda mav: mav.mission_count_send(target[0], target[1], len(plan), mavlink.MAV_MISSION_TYPE_MISSION)
+        )
         resend()
         misses, highest = 0, -1
         while True:
@@ -196,7 +268,8 @@ def upload_mission(
                     where = "MISSION_COUNT" if highest < 0 else f"item {highest}"
                     raise MissionTransferError(
                         f"mission upload to system {target[0]} timed out: no answer after {where} "
-                        f"({retries} retries, {timeout_s} s each)")
+                        f"({retries} retries, {timeout_s} s each)"
+                    )
                 resend()
                 continue
             if msg.get_type() == "MISSION_ACK":
@@ -232,14 +305,37 @@ def download_mission(
         items: list[MissionItem] = []
         for seq in range(count_msg.count):
             for _ in range(retries + 1):
-                link.send(lambda mav, seq=seq: mav.mission_request_int_send(target[0], target[1], seq, mavlink.MAV_MISSION_TYPE_MISSION))
-                m = box.get(timeout_s, lambda m, seq=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == seq and mission(m))
+                link.send(
+                    lambda mav, seq=seq: mav.mission_request_int_send(
+                        target[0], target[1], seq, mavlink.MAV_MISSION_TYPE_MISSION
+                    )
+                )
+                m = box.get(
+                    timeout_s, lambda m, seq=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == seq and mission(m)
+                )
                 if m is not None:
                     break
             else:
                 raise MissionTransferError(f"mission download from system {target[0]} timed out at item {seq}")
-            items.append(MissionItem(m.seq, m.command, m.frame, m.x, m.y, m.z, m.param1, m.param2, m.param3, m.param4,
-                                     m.current, m.autocontinue))
-        link.send(lambda mav: mav.mission_ack_send(target[0], target[1], mavlink.MAV_MISSION_ACCEPTED,
-                                                   mavlink.MAV_MISSION_TYPE_MISSION))
+            items.append(
+                MissionItem(
+                    m.seq,
+                    m.command,
+                    m.frame,
+                    m.x,
+                    m.y,
+                    m.z,
+                    m.param1,
+                    m.param2,
+                    m.param3,
+                    m.param4,
+                    m.current,
+                    m.autocontinue,
+                )
+            )
+        link.send(
+            lambda mav: mav.mission_ack_send(
+                target[0], target[1], mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION
+            )
+        )
     return items

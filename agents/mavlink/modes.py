@@ -84,11 +84,20 @@ def set_mode_params(autopilot: Autopilot, mav_type: int, name: str) -> tuple[flo
     if autopilot == "ardupilot":
         table = {v: k for k, v in _ardupilot_table(mav_type).items()}
         if key not in table:
-            raise ModeError(f"ArduPilot {'Plane' if is_fixed_wing(mav_type) else 'Copter'} has no mode {name!r}; "
-                            f"known: {', '.join(sorted(table))}")
+            raise ModeError(
+                f"ArduPilot {'Plane' if is_fixed_wing(mav_type) else 'Copter'} has no mode {name!r}; "
+                f"known: {', '.join(sorted(table))}"
+            )
         return custom, float(table[key]), 0.0
-    aliases = {"HOLD": "LOITER", "AUTO": "MISSION", "AUTO.MISSION": "MISSION", "AUTO.LOITER": "LOITER",
-               "AUTO.RTL": "RTL", "AUTO.LAND": "LAND", "AUTO.TAKEOFF": "TAKEOFF"}
+    aliases = {
+        "HOLD": "LOITER",
+        "AUTO": "MISSION",
+        "AUTO.MISSION": "MISSION",
+        "AUTO.LOITER": "LOITER",
+        "AUTO.RTL": "RTL",
+        "AUTO.LAND": "LAND",
+        "AUTO.TAKEOFF": "TAKEOFF",
+    }
     key = aliases.get(key, key)
     table = _px4_table()
     if key not in table:
@@ -108,7 +117,9 @@ def custom_mode_of(autopilot: Autopilot, mav_type: int, name: str) -> int:
     return (int(p2) << 16) | (int(p3) << 24)
 
 
-def mode_from_set_mode(autopilot: Autopilot, mav_type: int, base_mode: float, param2: float, param3: float) -> str | None:
+def mode_from_set_mode(
+    autopilot: Autopilot, mav_type: int, base_mode: float, param2: float, param3: float
+) -> str | None:
     """The mode name that MAV_CMD_DO_SET_MODE (param1 base mode, param2/param3) asks for (the inverse of
     `set_mode_params`), or None: no CUSTOM_MODE_ENABLED flag, or a mode not in the table."""
     if not (math.isfinite(base_mode) and math.isfinite(param2) and math.isfinite(param3)):
@@ -142,11 +153,13 @@ _PX4_MANUAL_FLAGS = {
     "RATTITUDE": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
     "STABILIZED": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED,
     "ALTCTL": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED,
-    "POSCTL": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+    "POSCTL": mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+    | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
     | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED,
 }
-_PX4_AUTO_FLAGS = (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-                   | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
+_PX4_AUTO_FLAGS = (
+    mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+)
 # ArduPilot (GCS_MAVLINK_{Copter,Plane}::base_mode): never AUTO ("the system finds its own goal positions", which it
 # does not claim); STABILIZE and MANUAL_INPUT (stick mixing, on by default) in every mode; GUIDED in the modes that
 # fly to positions. Copter's list is its mode table's (newer releases ask the position controller, which agrees).

@@ -96,7 +96,9 @@ def azimuth_spectrum(vectors: np.ndarray, array: VirtualArray, fft_size: int = 6
     return scipy.fft.fftshift(scipy.fft.fft(row, n=fft_size, axis=-1), axes=-1)
 
 
-def range_azimuth_map(doppler_cube: np.ndarray, doppler_row: int, array: VirtualArray, fft_size: int = 64) -> np.ndarray:
+def range_azimuth_map(
+    doppler_cube: np.ndarray, doppler_row: int, array: VirtualArray, fft_size: int = 64
+) -> np.ndarray:
     """(range bins, fft_size) azimuth power for one Doppler row of the (doppler, channel, range) cube (thesis Fig. 5)."""
     vectors = doppler_cube[doppler_row].T  # (range, channel)
     spectrum = azimuth_spectrum(vectors, array, fft_size)
@@ -235,9 +237,11 @@ def to_cartesian(
         ele = np.arccos(uz_c)  # polar angle from the vertical
         uy = np.sqrt(np.maximum(1.0 - ux * ux - uz_c * uz_c, 0.0))
         azi = np.arctan2(uy, ux)  # from +X towards +Y (boresight)
-        return np.column_stack([
-            r * np.sin(ele) * np.cos(azi),
-            r * np.sin(ele) * np.sin(azi),
-            r * np.cos(ele) + height_m,
-        ])
+        return np.column_stack(
+            [
+                r * np.sin(ele) * np.cos(azi),
+                r * np.sin(ele) * np.sin(azi),
+                r * np.cos(ele) + height_m,
+            ]
+        )
     raise AngleError(f"unknown axis convention {convention!r}; use 'ti' or 'thesis'")

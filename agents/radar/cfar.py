@@ -303,8 +303,10 @@ def _cell_average_noise_2d(x: np.ndarray, g: tuple[int, int], t: tuple[int, int]
         r0, r1 = p0 + a0, p0 + b0 + 1
         q0, q1 = p1 + a1, p1 + b1 + 1
         total = (
-            sv[r1 : r1 + n0, q1 : q1 + n1] - sv[r0 : r0 + n0, q1 : q1 + n1]
-            - sv[r1 : r1 + n0, q0 : q0 + n1] + sv[r0 : r0 + n0, q0 : q0 + n1]
+            sv[r1 : r1 + n0, q1 : q1 + n1]
+            - sv[r0 : r0 + n0, q1 : q1 + n1]
+            - sv[r1 : r1 + n0, q0 : q0 + n1]
+            + sv[r0 : r0 + n0, q0 : q0 + n1]
         )
         count = np.outer(c0[r1 : r1 + n0] - c0[r0 : r0 + n0], c1[q1 : q1 + n1] - c1[q0 : q0 + n1])
         return total, count

@@ -51,8 +51,9 @@ class RawChainConfig(BaseModel):
     integration: processing.Integration = Field("power", description="'power' Σ|X|² or TI's 'log2' Σ log2|X|")
     cfar_kind: CFARKind = Field("ca", description="ca | caso | cago | os")
     cfar_dimensions: CFARDimensions = Field(
-        "2d", description="'2d' ring over the range-Doppler map; 'range' 1-D per Doppler row (TI xWR14xx); "
-        "'range_doppler' both 1-D passes must detect"
+        "2d",
+        description="'2d' ring over the range-Doppler map; 'range' 1-D per Doppler row (TI xWR14xx); "
+        "'range_doppler' both 1-D passes must detect",
     )
     guard: tuple[int, int] = Field((1, 4), description="guard cells per side, (Doppler, range)")
     training: tuple[int, int] = Field((4, 8), description="training cells per side, (Doppler, range)")
@@ -193,12 +194,18 @@ _THREAD_PLANS = threading.local()
 def _plan_for(radar: RadarConfig, chain: RawChainConfig) -> FramePlan:
     """This thread's plan for (radar, chain): the last one when the same configs come again, else a new one."""
     plan = getattr(_THREAD_PLANS, "plan", None)
-    if plan is None or not (plan.radar is radar or plan.radar == radar) or not (plan.chain is chain or plan.chain == chain):
+    if (
+        plan is None
+        or not (plan.radar is radar or plan.radar == radar)
+        or not (plan.chain is chain or plan.chain == chain)
+    ):
         plan = _THREAD_PLANS.plan = FramePlan(radar, chain)
     return plan
 
 
-def run_frame(frame: np.ndarray, radar: RadarConfig, chain: RawChainConfig | None = None, frame_number: int = 0) -> FrameProducts:
+def run_frame(
+    frame: np.ndarray, radar: RadarConfig, chain: RawChainConfig | None = None, frame_number: int = 0
+) -> FrameProducts:
     """One ADC frame (chirps, rx, samples) → FrameProducts, step by step as in the thesis §4.2.
 
     The products are the caller's own arrays (a plan of their own); to run
@@ -207,7 +214,9 @@ def run_frame(frame: np.ndarray, radar: RadarConfig, chain: RawChainConfig | Non
     return FramePlan(radar, chain).run_frame(frame, frame_number)
 
 
-def process_frame(frame: np.ndarray, radar: RadarConfig, chain: RawChainConfig | None = None, frame_number: int = 0) -> RadarDetections:
+def process_frame(
+    frame: np.ndarray, radar: RadarConfig, chain: RawChainConfig | None = None, frame_number: int = 0
+) -> RadarDetections:
     """One ADC frame → its RadarDetections (see `run_frame` for the intermediate products).
 
     Runs on this thread's cached `FramePlan` for (radar, chain), so a stream
@@ -236,7 +245,10 @@ def detect(rd_map: np.ndarray, chain: RawChainConfig, num_channels: int) -> CFAR
     domain = "linear" if chain.integration == "power" else "log"
     unit = 1.0 if domain == "linear" else processing.log2_map_unit_db(num_channels)
     common = {
-        "offset_db": chain.offset_db, "kind": chain.cfar_kind, "domain": domain, "log_unit_db": unit,
+        "offset_db": chain.offset_db,
+        "kind": chain.cfar_kind,
+        "domain": domain,
+        "log_unit_db": unit,
         "os_rank": chain.os_rank,
     }
     range_edge = "wrap" if chain.range_cyclic else "clip"
@@ -268,7 +280,11 @@ def candidate_cells(cfar: CFARResult, rd_map: np.ndarray, chain: RawChainConfig)
 
 
 def channel_vectors(
-    doppler_cube: np.ndarray, rows: np.ndarray, bins: np.ndarray, doppler: np.ndarray, radar: RadarConfig,
+    doppler_cube: np.ndarray,
+    rows: np.ndarray,
+    bins: np.ndarray,
+    doppler: np.ndarray,
+    radar: RadarConfig,
     chain: RawChainConfig,
 ) -> np.ndarray:
     """(n, num_virtual) channel values of each detection, without the TDM motion phase of its fractional Doppler."""
@@ -283,10 +299,14 @@ def find_angles(vectors: np.ndarray, radar: RadarConfig, chain: RawChainConfig) 
     array = radar.virtual_array
     if chain.azel:
         return angles.estimate_angles_azel(
-            vectors, array,
-            azimuth_fft=chain.angle_fft_size, elevation_fft=chain.azel_elevation_fft,
-            guard=chain.azel_guard, training=chain.azel_training,
-            offset_db=chain.azel_offset_db, relative_threshold=chain.azel_relative_threshold,
+            vectors,
+            array,
+            azimuth_fft=chain.angle_fft_size,
+            elevation_fft=chain.azel_elevation_fft,
+            guard=chain.azel_guard,
+            training=chain.azel_training,
+            offset_db=chain.azel_offset_db,
+            relative_threshold=chain.azel_relative_threshold,
         )
     return angles.estimate_angles(
         vectors, array, fft_size=chain.angle_fft_size, mobf_threshold=chain.mobf_threshold if chain.mobf else None

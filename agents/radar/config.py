@@ -48,6 +48,7 @@ TX_OFFSETS: dict[int, tuple[int, int]] = {0: (0, 0), 1: (2, 1), 2: (4, 0)}
 RX_AZIMUTH: tuple[int, ...] = (0, 1, 2, 3)
 ADC_BITS = {0: 12, 1: 14, 2: 16}
 
+
 class RadarConfigError(ValueError):
     """A .cfg that cannot be used: a malformed line (named by number and command) or inconsistent commands."""
 
@@ -470,42 +471,66 @@ def _inconsistency(cfg: RadarConfig) -> tuple[str, int, str] | None:
     """The first contradiction between commands as (command, which occurrence, message), or None."""
     for i, chirp in enumerate(cfg.chirps):
         if chirp.profile_id != cfg.profile.profile_id:
-            return "chirpCfg", i, (
-                f"chirps {chirp.start_index}..{chirp.end_index} use profile {chirp.profile_id}, "
-                f"but the only profileCfg is profile {cfg.profile.profile_id}"
+            return (
+                "chirpCfg",
+                i,
+                (
+                    f"chirps {chirp.start_index}..{chirp.end_index} use profile {chirp.profile_id}, "
+                    f"but the only profileCfg is profile {cfg.profile.profile_id}"
+                ),
             )
         stray = chirp.tx_enable_mask & ~cfg.channel.tx_mask
         if stray:
-            return "chirpCfg", i, (
-                f"chirps {chirp.start_index}..{chirp.end_index} transmit on Tx mask "
-                f"{chirp.tx_enable_mask}, but channelCfg enables only Tx mask {cfg.channel.tx_mask}"
+            return (
+                "chirpCfg",
+                i,
+                (
+                    f"chirps {chirp.start_index}..{chirp.end_index} transmit on Tx mask "
+                    f"{chirp.tx_enable_mask}, but channelCfg enables only Tx mask {cfg.channel.tx_mask}"
+                ),
             )
         for j in range(i):
             other = cfg.chirps[j]
             if chirp.start_index <= other.end_index and other.start_index <= chirp.end_index:
-                return "chirpCfg", i, (
-                    f"chirps {chirp.start_index}..{chirp.end_index} overlap chirps "
-                    f"{other.start_index}..{other.end_index} of an earlier chirpCfg"
+                return (
+                    "chirpCfg",
+                    i,
+                    (
+                        f"chirps {chirp.start_index}..{chirp.end_index} overlap chirps "
+                        f"{other.start_index}..{other.end_index} of an earlier chirpCfg"
+                    ),
                 )
     seen: dict[int, int] = {}
     for index in range(cfg.frame.chirp_start, cfg.frame.chirp_end + 1):
         try:
             chirp = _chirp_at(cfg.chirps, index)
         except KeyError:
-            return "frameCfg", 0, (
-                f"frame uses chirps {cfg.frame.chirp_start}..{cfg.frame.chirp_end}, "
-                f"but no chirpCfg defines chirp {index}"
+            return (
+                "frameCfg",
+                0,
+                (
+                    f"frame uses chirps {cfg.frame.chirp_start}..{cfg.frame.chirp_end}, "
+                    f"but no chirpCfg defines chirp {index}"
+                ),
             )
         bits = _mask_bits(chirp.tx_enable_mask)
         if len(bits) != 1:
-            return "chirpCfg", cfg.chirps.index(chirp), (
-                f"chirp {index} has Tx mask {chirp.tx_enable_mask}; "
-                "time-division MIMO needs exactly one transmitter per chirp (BPM is not supported)"
+            return (
+                "chirpCfg",
+                cfg.chirps.index(chirp),
+                (
+                    f"chirp {index} has Tx mask {chirp.tx_enable_mask}; "
+                    "time-division MIMO needs exactly one transmitter per chirp (BPM is not supported)"
+                ),
             )
         if bits[0] in seen:
-            return "frameCfg", 0, (
-                f"chirps {seen[bits[0]]} and {index} both transmit on Tx{bits[0]}; "
-                "each transmitter may appear once per loop"
+            return (
+                "frameCfg",
+                0,
+                (
+                    f"chirps {seen[bits[0]]} and {index} both transmit on Tx{bits[0]}; "
+                    "each transmitter may appear once per loop"
+                ),
             )
         seen[bits[0]] = index
     azimuth = VirtualArray.from_tx_rx(tuple(seen), _mask_bits(cfg.channel.rx_mask))
@@ -514,9 +539,13 @@ def _inconsistency(cfg: RadarConfig) -> tuple[str, int, str] | None:
     chirp_us = cfg.profile.idle_time_us + cfg.profile.ramp_end_time_us
     active_ms = cfg.frame.num_loops * len(seen) * chirp_us * 1e-3
     if active_ms > cfg.frame.frame_periodicity_ms:
-        return "frameCfg", 0, (
-            f"{cfg.frame.num_loops} loops × {len(seen)} chirps × {chirp_us:g} µs = "
-            f"{active_ms:.3f} ms of chirps do not fit the {cfg.frame.frame_periodicity_ms:g} ms frame period"
+        return (
+            "frameCfg",
+            0,
+            (
+                f"{cfg.frame.num_loops} loops × {len(seen)} chirps × {chirp_us:g} µs = "
+                f"{active_ms:.3f} ms of chirps do not fit the {cfg.frame.frame_periodicity_ms:g} ms frame period"
+            ),
         )
     return None
 
@@ -530,12 +559,36 @@ _TABLES: dict[str, dict[int, tuple[str, ...]]] = {
     "channelCfg": {3: tuple(ChannelCfg.model_fields)},
     "adcCfg": {2: tuple(AdcCfg.model_fields)},
     "cfarCfg": {
-        7: ("proc_direction", "average_mode", "win_len", "guard_len", "noise_div_shift", "cyclic_mode",
-            "threshold_scale"),
-        8: ("sub_frame_idx", "proc_direction", "average_mode", "win_len", "guard_len", "noise_div_shift",
-            "cyclic_mode", "threshold_scale"),
-        9: ("sub_frame_idx", "proc_direction", "average_mode", "win_len", "guard_len", "noise_div_shift",
-            "cyclic_mode", "threshold_scale", "peak_grouping_en"),
+        7: (
+            "proc_direction",
+            "average_mode",
+            "win_len",
+            "guard_len",
+            "noise_div_shift",
+            "cyclic_mode",
+            "threshold_scale",
+        ),
+        8: (
+            "sub_frame_idx",
+            "proc_direction",
+            "average_mode",
+            "win_len",
+            "guard_len",
+            "noise_div_shift",
+            "cyclic_mode",
+            "threshold_scale",
+        ),
+        9: (
+            "sub_frame_idx",
+            "proc_direction",
+            "average_mode",
+            "win_len",
+            "guard_len",
+            "noise_div_shift",
+            "cyclic_mode",
+            "threshold_scale",
+            "peak_grouping_en",
+        ),
     },
     "peakGrouping": {
         5: ("scheme", "range_dim", "doppler_dim", "start_range_index", "end_range_index"),
@@ -545,8 +598,13 @@ _TABLES: dict[str, dict[int, tuple[str, ...]]] = {
     "clutterRemoval": {1: ("enabled",), 2: ("sub_frame_idx", "enabled")},
 }
 _MODELS: dict[str, type[BaseModel]] = {
-    "profileCfg": ProfileCfg, "chirpCfg": ChirpCfg, "frameCfg": FrameCfg, "channelCfg": ChannelCfg,
-    "adcCfg": AdcCfg, "cfarCfg": CfarCfg, "peakGrouping": PeakGroupingCfg,
+    "profileCfg": ProfileCfg,
+    "chirpCfg": ChirpCfg,
+    "frameCfg": FrameCfg,
+    "channelCfg": ChannelCfg,
+    "adcCfg": AdcCfg,
+    "cfarCfg": CfarCfg,
+    "peakGrouping": PeakGroupingCfg,
     "multiObjBeamForming": MultiObjBeamFormingCfg,
 }
 _REQUIRED = ("profileCfg", "chirpCfg", "frameCfg", "channelCfg", "adcCfg")
@@ -614,8 +672,12 @@ def parse_cfg(text: str, source: str = "<cfg>") -> RadarConfig:
         "adc": found["adcCfg"][0][1],
         "other_commands": tuple(others),
     }
-    optional = {"cfarCfg": "cfar", "peakGrouping": "peak_grouping",
-                "multiObjBeamForming": "multi_object_beamforming", "clutterRemoval": "clutter_removal"}
+    optional = {
+        "cfarCfg": "cfar",
+        "peakGrouping": "peak_grouping",
+        "multiObjBeamForming": "multi_object_beamforming",
+        "clutterRemoval": "clutter_removal",
+    }
     for command, name in optional.items():
         if command in found:
             items = [item for _, item in found[command]]

@@ -107,7 +107,9 @@ def decode_dca1000(
     if layout == "two_lane":
         if config.complex_sampling:
             if n % 2:
-                raise DCA1000Error(f"{source}: the two-lane layout packs samples in pairs; {n} samples per chirp is odd")
+                raise DCA1000Error(
+                    f"{source}: the two-lane layout packs samples in pairs; {n} samples per chirp is odd"
+                )
             g = words.reshape(frames, chirps, rx, n // 2, 2, 2)  # (…, pair, I|Q, sample of the pair)
             first, second = (g[..., 0, :], g[..., 1, :]) if iq_order == "iq" else (g[..., 1, :], g[..., 0, :])
             out = (first + 1j * second.astype(np.float32)).reshape(frames, chirps, rx, n)
@@ -144,7 +146,9 @@ def write_dca1000(
     return len(data)
 
 
-def encode_dca1000(frames: np.ndarray, config: RadarConfig, *, layout: Layout = "four_lane", iq_order: IQOrder = "iq") -> bytes:
+def encode_dca1000(
+    frames: np.ndarray, config: RadarConfig, *, layout: Layout = "four_lane", iq_order: IQOrder = "iq"
+) -> bytes:
     """The bytes `write_dca1000` writes."""
     _check_layout(layout)
     _check_iq(iq_order)
@@ -201,7 +205,9 @@ def _lanes(config: RadarConfig, source: str) -> list[int]:
 
 def _check_layout(layout: str) -> None:
     if layout not in LAYOUTS:
-        raise DCA1000Error(f"unknown DCA1000 layout {layout!r}; choose two_lane (xWR16xx/18xx/68xx) or four_lane (xWR12xx/14xx)")
+        raise DCA1000Error(
+            f"unknown DCA1000 layout {layout!r}; choose two_lane (xWR16xx/18xx/68xx) or four_lane (xWR12xx/14xx)"
+        )
 
 
 def _check_iq(iq_order: str) -> None:

@@ -95,7 +95,9 @@ def onchip_xyz(
     p1 = np.asarray(p1, dtype=np.complex128)
     shapes = {k_r.shape, k.shape, p1.shape} | ({np.shape(p2)} if p2 is not None else set())
     if len(shapes) != 1 or k_r.ndim != 1:
-        raise OnChipError(f"range_index, azimuth_index, p1 and p2 must be 1-D of one length, got shapes {sorted(shapes)}")
+        raise OnChipError(
+            f"range_index, azimuth_index, p1 and p2 must be 1-D of one length, got shapes {sorted(shapes)}"
+        )
 
     r = k_r * SPEED_OF_LIGHT * fs / (2.0 * slope * n_range)  # (1)
     w_x = 2.0 * np.pi * k / azimuth_fft_size  # (2)

@@ -67,9 +67,7 @@ def virtual_cube(frame: np.ndarray, config: RadarConfig) -> np.ndarray:
     """(chirps, rx, samples) → (loops, virtual channels, samples); channel = chirp_slot·num_rx + rx."""
     expected = (config.num_chirps_per_frame, config.num_rx, config.num_samples)
     if frame.shape != expected:
-        raise CubeError(
-            f"ADC frame has shape {frame.shape}, but the config gives (chirps, rx, samples) = {expected}"
-        )
+        raise CubeError(f"ADC frame has shape {frame.shape}, but the config gives (chirps, rx, samples) = {expected}")
     return frame.reshape(config.num_loops, config.num_virtual, config.num_samples)
 
 
@@ -130,8 +128,9 @@ def doppler_fft(spectrum: np.ndarray, *, window_name: str = "hann") -> np.ndarra
     The fftshift is folded into the window (`shifted_doppler_window`), so
     the FFT's output comes out centred without a copy.
     """
-    tapered = _taper_loops(spectrum, shifted_doppler_window(window_name, spectrum.shape[0]),
-                           np.empty(spectrum.shape, dtype=np.complex64))
+    tapered = _taper_loops(
+        spectrum, shifted_doppler_window(window_name, spectrum.shape[0]), np.empty(spectrum.shape, dtype=np.complex64)
+    )
     return _fft_in_place(tapered, axis=0)
 
 
@@ -259,17 +258,24 @@ class SpectrumPlan:
     def for_config(
         cls, config: RadarConfig, *, window_name: str = "hann", doppler_window_name: str = "hann"
     ) -> SpectrumPlan:
-        return cls(config.num_loops, config.num_virtual, config.num_samples, window_name=window_name,
-                   doppler_window_name=doppler_window_name, complex_sampling=config.complex_sampling,
-                   num_range_bins=config.num_range_bins)
+        return cls(
+            config.num_loops,
+            config.num_virtual,
+            config.num_samples,
+            window_name=window_name,
+            doppler_window_name=doppler_window_name,
+            complex_sampling=config.complex_sampling,
+            num_range_bins=config.num_range_bins,
+        )
 
     def range_fft(self, cube: np.ndarray) -> np.ndarray:
         """`range_fft` of a (loops, channels, samples) cube, into the plan's range buffer."""
         if cube.shape != self.shape:
             raise CubeError(f"cube has shape {cube.shape}, the plan was made for {self.shape}")
         if not self.complex_sampling:
-            return range_fft(cube, window_name=self.window_name, complex_sampling=False,
-                             num_range_bins=self.num_range_bins)
+            return range_fft(
+                cube, window_name=self.window_name, complex_sampling=False, num_range_bins=self.num_range_bins
+            )
         np.multiply(cube, self._range_window, out=self._range)
         spectrum = _fft_in_place(self._range, axis=-1)
         return spectrum[..., : self._doppler.shape[-1]]

@@ -211,7 +211,7 @@ class UartStreamParser:
         if len(payload) < _DESCRIPTOR.size + count * _POINT_SDK2.itemsize:
             raise _Malformed
         points = np.frombuffer(payload, dtype=_POINT_SDK2, count=count, offset=_DESCRIPTOR.size)
-        scale = 2.0 ** -q_format
+        scale = 2.0**-q_format
         xyz = np.stack([points["x"], points["y"], points["z"]], axis=1) * scale
         detections = RadarDetections(
             xyz=xyz,
@@ -226,9 +226,7 @@ class UartStreamParser:
         }
         return detections, extra
 
-    def _points_sdk3(
-        self, payload: memoryview | None, side: memoryview | None, frame_number: int
-    ) -> RadarDetections:
+    def _points_sdk3(self, payload: memoryview | None, side: memoryview | None, frame_number: int) -> RadarDetections:
         if payload is None:
             return RadarDetections.empty()
         if len(payload) % _POINT_SDK3.itemsize:

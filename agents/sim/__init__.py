@@ -16,6 +16,15 @@ from agents.sim.world import (
 )
 
 __all__ = [
-    "KIND_NAMES", "LAMPPOST", "CornerReflector", "Hill", "Lamppost", "Mount", "RayHits", "Reflectivity",
-    "SensorReturns", "World", "WorldError",
+    "KIND_NAMES",
+    "LAMPPOST",
+    "CornerReflector",
+    "Hill",
+    "Lamppost",
+    "Mount",
+    "RayHits",
+    "Reflectivity",
+    "SensorReturns",
+    "World",
+    "WorldError",
 ]

@@ -103,7 +103,6 @@ class CameraConfig(BaseModel):
         b = np.maximum(np.asarray(baseline_m, dtype=np.float64), self.min_baseline_m)
         return self.matching_sigma_px * np.asarray(range_m, dtype=np.float64) ** 2 / (b * self.focal_px)
 
-
     def vertical_sigma_m(self, range_m, ray_z, baseline_m) -> np.ndarray:
         """The expected 1σ vertical error of a point: σ_depth along the ray and σ_lat = σ_px · r / f across it,
         projected on the vertical (ray_z: the ray's vertical component). What a tool reports from its stereo
@@ -129,7 +128,9 @@ class PhotogrammetryCamera:
             raise CameraError(f"capture needs t1 > t0, got t0 {t0}, t1 {t1}")
         times = self._exposure_grid(max(t0, trajectory.start), min(t1, trajectory.end), closed=t1 > trajectory.end)
         if len(times) == 0:
-            raise CameraError(f"no exposure of [{t0}, {t1}) falls on the trajectory [{trajectory.start}, {trajectory.end}]")
+            raise CameraError(
+                f"no exposure of [{t0}, {t1}) falls on the trajectory [{trajectory.start}, {trajectory.end}]"
+            )
         return times
 
     def _exposure_grid(self, t0: float, t1: float, closed: bool = False) -> np.ndarray:
@@ -138,8 +139,9 @@ class PhotogrammetryCamera:
         times = step * np.arange(k0, k1 + 1)
         return times[(times >= t0 - 1e-9) & ((times < t1 - 1e-9) | closed)]
 
-    def capture(self, world: World, trajectory: Trajectory, t0: float, t1: float,
-                rng: np.random.Generator | int | None = None) -> SensorReturns:
+    def capture(
+        self, world: World, trajectory: Trajectory, t0: float, t1: float, rng: np.random.Generator | int | None = None
+    ) -> SensorReturns:
         c = self.config
         rng = np.random.default_rng(rng)  # a Generator is returned as it is
         exposures = self.exposure_times(trajectory, t0, t1)
@@ -170,8 +172,9 @@ class PhotogrammetryCamera:
             sigmas.append(c.vertical_sigma_m(hits.distance[idx], directions[idx, 2], baselines[i]))
         if not points:
             return SensorReturns(np.empty((0, 3)), np.empty(0), None, self.sensor, {"sigma": np.empty(0)})
-        return SensorReturns(np.vstack(points), np.concatenate(times), None, self.sensor,
-                             {"sigma": np.concatenate(sigmas)})
+        return SensorReturns(
+            np.vstack(points), np.concatenate(times), None, self.sensor, {"sigma": np.concatenate(sigmas)}
+        )
 
     def _pixel_rays(self, rng: np.random.Generator) -> np.ndarray:
         """Unit rays in the camera frame through every k-th pixel, the grid offset at random within a block."""
@@ -181,8 +184,13 @@ class PhotogrammetryCamera:
         v = rng.uniform(0, k) + np.arange(0, c.image_height_px - 1e-9, k)
         u, v = u[u < c.image_width_px], v[v < c.image_height_px]
         uu, vv = np.meshgrid(u, v)
-        d = np.column_stack([(uu.ravel() - c.image_width_px / 2) / c.focal_px,
-                             (vv.ravel() - c.image_height_px / 2) / c.focal_px, np.ones(uu.size)])
+        d = np.column_stack(
+            [
+                (uu.ravel() - c.image_width_px / 2) / c.focal_px,
+                (vv.ravel() - c.image_height_px / 2) / c.focal_px,
+                np.ones(uu.size),
+            ]
+        )
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     def _baselines(self, centres: np.ndarray) -> np.ndarray:

@@ -77,9 +77,7 @@ def lawnmower(
     roll_rate = (speed * yaw_acc / G) / (1 + (speed * yaw_rate / G) ** 2)
     s = slice(None, None, fine)
     q = np.array([quat_from_euler_ned(r, 0.0, y) for r, y in zip(roll[s], yaw[s])])
-    gyro = np.stack([roll_rate, yaw_rate * np.sin(roll), yaw_rate * np.cos(roll)], 1)[
-        s
-    ]  # body rates, pitch 0
+    gyro = np.stack([roll_rate, yaw_rate * np.sin(roll), yaw_rate * np.cos(roll)], 1)[s]  # body rates, pitch 0
     force = quat_rotate(quat_conjugate(q), accel[s] - np.array([0.0, 0.0, G]))
     return FlightTruth(
         t[s],
@@ -93,9 +91,7 @@ def lawnmower(
 
 def tilt_heading_errors(q_est, q_true):
     """Rotation of the estimate from the truth, in n (NED): tilt (about north/east) and heading (about down), rad."""
-    dq = quat_multiply(
-        q_est, quat_conjugate(q_true)
-    )  # n-frame error: q_est = dq ⊗ q_true
+    dq = quat_multiply(q_est, quat_conjugate(q_true))  # n-frame error: q_est = dq ⊗ q_true
     dq = dq * np.where(dq[:, :1] < 0, -1.0, 1.0)
     rotvec = 2 * dq[:, 1:]  # small angles
     return np.hypot(rotvec[:, 0], rotvec[:, 1]), np.abs(rotvec[:, 2])
@@ -134,8 +130,12 @@ def path_trajectory(
     if bank:
         rate = np.gradient(yaw, times) if len(yaw) > 1 else np.zeros_like(yaw)
         roll = -np.arctan(speed_mps * rate / G)  # left turn (ω > 0): left wing down, a negative FLU roll
-    q = np.column_stack([
-        np.cos(yaw / 2) * np.cos(roll / 2), np.cos(yaw / 2) * np.sin(roll / 2),
-        np.sin(yaw / 2) * np.sin(roll / 2), np.sin(yaw / 2) * np.cos(roll / 2),
-    ])
+    q = np.column_stack(
+        [
+            np.cos(yaw / 2) * np.cos(roll / 2),
+            np.cos(yaw / 2) * np.sin(roll / 2),
+            np.sin(yaw / 2) * np.sin(roll / 2),
+            np.sin(yaw / 2) * np.cos(roll / 2),
+        ]
+    )
     return Trajectory(times, q, position)

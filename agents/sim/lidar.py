@@ -121,8 +121,9 @@ class LineScanLidar:
         sweep = np.repeat(np.arange(len(starts)), len(theta))
         return times, np.tile(theta, len(starts)), sweep
 
-    def capture(self, world: World, trajectory: Trajectory, t0: float, t1: float,
-                rng: np.random.Generator | int | None = None) -> SensorReturns:
+    def capture(
+        self, world: World, trajectory: Trajectory, t0: float, t1: float, rng: np.random.Generator | int | None = None
+    ) -> SensorReturns:
         c = self.config
         rng = np.random.default_rng(rng)  # a Generator is returned as it is
         times, theta, sweep = self.beam_times(t0, t1)
@@ -153,5 +154,10 @@ class LineScanLidar:
         intensity = np.clip(remission + rng.normal(0.0, c.intensity_sigma, len(idx)), 0.0, 1.0)
         # Range noise along the ray, seen vertically: σ_r · |d_z| (the crown depth is not foreseen).
         sigma = c.range_sigma_m * np.abs(directions[idx, 2])
-        return SensorReturns(points_body, times[idx], intensity, self.sensor,
-                             {"sweep": sweep[idx], "beam_angle_rad": theta[idx], "sigma": sigma})
+        return SensorReturns(
+            points_body,
+            times[idx],
+            intensity,
+            self.sensor,
+            {"sweep": sweep[idx], "beam_angle_rad": theta[idx], "sigma": sigma},
+        )

@@ -71,11 +71,14 @@ class RadarSensorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    mode: Literal["raw", "onchip"] = Field("onchip", description="'raw' ADC simulation + issue 5's chain, or "
-                                           "'onchip' TI-demo-like detections")
+    mode: Literal["raw", "onchip"] = Field(
+        "onchip", description="'raw' ADC simulation + issue 5's chain, or 'onchip' TI-demo-like detections"
+    )
     mount: Mount = Field(default_factory=_down_mount, description="body-from-sensor (TI axes) extrinsic")
     radar: RadarConfig = Field(default_factory=RadarConfig, description="the TI demo configuration")
-    chain: RawChainConfig | None = Field(None, description="raw mode's chain; None: from the radar config's cfarCfg etc.")
+    chain: RawChainConfig | None = Field(
+        None, description="raw mode's chain; None: from the radar config's cfarCfg etc."
+    )
     snr_db: float = Field(0.0, description="per-ADC-sample SNR of a 1 m² target at reference_range_m, dB")
     reference_range_m: float = Field(5.0, gt=0, description="range at which snr_db holds, m")
     sigma0: float = Field(0.1, gt=0, description="backscatter coefficient of the ground at normal incidence (−10 dB)")
@@ -124,12 +127,15 @@ class FmcwRadar:
         times = starts + 0.5 * radar.num_chirps_per_frame * chirp_s
         return times[(times >= trajectory.start) & (times <= trajectory.end)]
 
-    def capture(self, world: World, trajectory: Trajectory, t0: float, t1: float,
-                rng: np.random.Generator | int | None = None) -> SensorReturns:
+    def capture(
+        self, world: World, trajectory: Trajectory, t0: float, t1: float, rng: np.random.Generator | int | None = None
+    ) -> SensorReturns:
         rng = np.random.default_rng(rng)  # a Generator is returned as it is
         times = self.frame_times(trajectory, t0, t1)
         if len(times) == 0:
-            raise RadarSensorError(f"no frame of [{t0}, {t1}) falls on the trajectory [{trajectory.start}, {trajectory.end}]")
+            raise RadarSensorError(
+                f"no frame of [{t0}, {t1}) falls on the trajectory [{trajectory.start}, {trajectory.end}]"
+            )
         extrinsic = self.config.mount.pose()
         frames = []
         for k, t in enumerate(times):  # a frame is one ADC cube: per-frame work is the signal chain itself
@@ -143,8 +149,13 @@ class FmcwRadar:
         stamp = np.concatenate([np.full(len(f), t) for f, t in frames])
         body = extrinsic.apply(detections.xyz) if len(detections) else np.empty((0, 3))
         sigma = self.config.vertical_sigma_m(detections.xyz) if len(detections) else np.empty(0)
-        return SensorReturns(body, stamp, detections.snr_db, self.sensor,
-                             {"velocity": detections.velocity, "frame": detections.frame, "sigma": sigma})
+        return SensorReturns(
+            body,
+            stamp,
+            detections.snr_db,
+            self.sensor,
+            {"velocity": detections.velocity, "frame": detections.frame, "sigma": sigma},
+        )
 
     # ---- the scene as the radar sees it ------------------------------------------------------
 
@@ -234,8 +245,9 @@ class FmcwRadar:
         uz_m = uz[order] + rng.normal(0.0, c.elevation_sigma_u, n)
         x, z = cell_range * np.clip(ux_m, -1, 1), cell_range * np.clip(uz_m, -1, 1)
         y = np.sqrt(np.maximum(cell_range**2 - x**2 - z**2, 0.0))  # eqs. (4)–(6)
-        return RadarDetections(np.column_stack([x, y, z]), cell_velocity, snr[order],
-                               np.full(n, frame_number, dtype=np.int64))
+        return RadarDetections(
+            np.column_stack([x, y, z]), cell_velocity, snr[order], np.full(n, frame_number, dtype=np.int64)
+        )
 
 
 def _velocity(trajectory: Trajectory, t: float, h: float = 0.02) -> np.ndarray:

@@ -94,8 +94,7 @@ class HeightGrid:
         c1, r1 = np.minimum(c0 + 1, nx - 1), np.minimum(r0 + 1, ny - 1)
         u, v = fc - c0, fr - r0
         z = self.z
-        return ((1 - u) * (1 - v) * z[r0, c0] + u * (1 - v) * z[r0, c1]
-                + (1 - u) * v * z[r1, c0] + u * v * z[r1, c1])
+        return (1 - u) * (1 - v) * z[r0, c0] + u * (1 - v) * z[r0, c1] + (1 - u) * v * z[r1, c0] + u * v * z[r1, c1]
 
 
 @dataclass(frozen=True)
@@ -116,7 +115,9 @@ class Lamppost:
     def head(self, base_z: float) -> np.ndarray:
         """The lamp head's centre (x, y, z): the radar's strong point scatterer on this post."""
         c, s = np.cos(self.heading_rad), np.sin(self.heading_rad)
-        return np.array([self.centre[0] + self.arm_m * c, self.centre[1] + self.arm_m * s, base_z + self.height_m - 0.15])
+        return np.array(
+            [self.centre[0] + self.arm_m * c, self.centre[1] + self.arm_m * s, base_z + self.height_m - 0.15]
+        )
 
     def mesh(self, base_z: float) -> tuple[np.ndarray, np.ndarray]:
         import open3d as o3d  # heavy; only the meshes need it
@@ -125,10 +126,16 @@ class Lamppost:
         pole = o3d.geometry.TriangleMesh.create_cylinder(self.pole_radius_m, pole_h, resolution=10)
         parts = [(np.asarray(pole.vertices) + [0.0, 0.0, base_z + pole_h / 2], np.asarray(pole.triangles))]
         arm = o3d.geometry.TriangleMesh.create_box(self.arm_m, 0.08, 0.08)
-        parts.append((np.asarray(arm.vertices) + [0.0, -0.04, base_z + self.height_m - 0.08], np.asarray(arm.triangles)))
+        parts.append(
+            (np.asarray(arm.vertices) + [0.0, -0.04, base_z + self.height_m - 0.08], np.asarray(arm.triangles))
+        )
         lamp = o3d.geometry.TriangleMesh.create_box(0.6, 0.3, 0.15)
-        parts.append((np.asarray(lamp.vertices) + [self.arm_m - 0.4, -0.15, base_z + self.height_m - 0.22],
-                      np.asarray(lamp.triangles)))
+        parts.append(
+            (
+                np.asarray(lamp.vertices) + [self.arm_m - 0.4, -0.15, base_z + self.height_m - 0.22],
+                np.asarray(lamp.triangles),
+            )
+        )
         vertices, triangles = _merge(parts)
         return _place(vertices, self.centre, self.heading_rad), triangles
 
@@ -167,7 +174,13 @@ class Reflectivity(BaseModel):
         """Reflectivity per hit from its kind and unit normal; NaN on a miss."""
         by_kind = np.full(256, np.nan)
         by_kind[[GROUND, HOUSE, BARN, TREE, CAR, LAMPPOST]] = [
-            self.ground, self.wall, self.wall, self.tree, self.car, self.lamppost]
+            self.ground,
+            self.wall,
+            self.wall,
+            self.tree,
+            self.car,
+            self.lamppost,
+        ]
         out = by_kind[kind]
         roof = np.abs(normal[:, 2]) > 0.3
         out = np.where(roof & (kind == HOUSE), self.roof, out)
@@ -234,15 +247,21 @@ class World:
     (your own objects on a chosen terrain: test fixtures).
     """
 
-    def __init__(self, site: _WorldSite, origin_lonlat_alt: tuple[float, float, float],
-                 reflectors: tuple[CornerReflector, ...] = (), reflectivity: Reflectivity | None = None,
-                 crs: pyproj.CRS | None = None):
+    def __init__(
+        self,
+        site: _WorldSite,
+        origin_lonlat_alt: tuple[float, float, float],
+        reflectors: tuple[CornerReflector, ...] = (),
+        reflectivity: Reflectivity | None = None,
+        crs: pyproj.CRS | None = None,
+    ):
         from mapping.geo import geodetic2utm, utm_crs_for_bounds
 
         lon, lat, alt = (float(v) for v in origin_lonlat_alt)
         if not (np.isfinite(lon) and np.isfinite(alt) and -80.0 <= lat <= 84.0 and -180.0 <= lon <= 180.0):
-            raise WorldError(f"origin (lon {lon}, lat {lat}, alt {alt}) must be finite, with latitude in the UTM "
-                             "band 80°S–84°N")
+            raise WorldError(
+                f"origin (lon {lon}, lat {lat}, alt {alt}) must be finite, with latitude in the UTM band 80°S–84°N"
+            )
         self.site = site
         self.reflectivity = reflectivity or Reflectivity()
         self.origin_lonlat_alt = (lon, lat, alt)
@@ -251,18 +270,33 @@ class World:
         self.origin_utm = np.array([float(e), float(n), float(h)])
         self.origin_utm.flags.writeable = False
         self.reflectors = tuple(
-            r if r.position[2] is not None
-            else replace(r, position=(r.position[0], r.position[1],
-                                      float(site.height(np.array([r.position[0]]), np.array([r.position[1]]))[0]) + 0.3))
+            r
+            if r.position[2] is not None
+            else replace(
+                r,
+                position=(
+                    r.position[0],
+                    r.position[1],
+                    float(site.height(np.array([r.position[0]]), np.array([r.position[1]]))[0]) + 0.3,
+                ),
+            )
             for r in reflectors
         )
 
     # ---- construction -------------------------------------------------------------------------
 
     @classmethod
-    def generate(cls, seed: int = 0, size_m: tuple[float, float] = (240.0, 160.0),
-                 origin_lonlat: tuple[float, float] = (15.0, 58.5), *, origin_alt_m: float = 120.0,
-                 hills: int = 3, lampposts: int = 1, reflectors: tuple[CornerReflector, ...] = ()) -> World:
+    def generate(
+        cls,
+        seed: int = 0,
+        size_m: tuple[float, float] = (240.0, 160.0),
+        origin_lonlat: tuple[float, float] = (15.0, 58.5),
+        *,
+        origin_alt_m: float = 120.0,
+        hills: int = 3,
+        lampposts: int = 1,
+        reflectors: tuple[CornerReflector, ...] = (),
+    ) -> World:
         """Site.generate(seed, size_m) on hilly ground, with `lampposts` street lights; origin = the SW corner.
 
         The default origin is near Motala (15.0°E, 58.5°N, on UTM 33N's central
@@ -275,8 +309,11 @@ class World:
         rng = np.random.default_rng([seed, 6])
         width, depth = size_m
         hill_list = tuple(
-            Hill((float(rng.uniform(0.1, 0.9) * width), float(rng.uniform(0.1, 0.9) * depth)),
-                 float(rng.uniform(2.5, 6.0)), float(rng.uniform(22.0, 38.0)))
+            Hill(
+                (float(rng.uniform(0.1, 0.9) * width), float(rng.uniform(0.1, 0.9) * depth)),
+                float(rng.uniform(2.5, 6.0)),
+                float(rng.uniform(22.0, 38.0)),
+            )
             for _ in range(hills)
         )
         taken = [(obj.centre, obj.radius) for _, obj in base.objects()]
@@ -293,24 +330,49 @@ class World:
         return cls(site, (*origin_lonlat, origin_alt_m), reflectors)
 
     @classmethod
-    def build(cls, size_m: tuple[float, float] = (100.0, 80.0), *, origin_lonlat_alt=(15.0, 58.5, 120.0),
-              ground_height_m: float = 0.0, swell: bool = False, hills: tuple[Hill, ...] = (),
-              houses=(), trees=(), cars=(), lampposts: tuple[Lamppost, ...] = (),
-              reflectors: tuple[CornerReflector, ...] = (), reflectivity: Reflectivity | None = None) -> World:
+    def build(
+        cls,
+        size_m: tuple[float, float] = (100.0, 80.0),
+        *,
+        origin_lonlat_alt=(15.0, 58.5, 120.0),
+        ground_height_m: float = 0.0,
+        swell: bool = False,
+        hills: tuple[Hill, ...] = (),
+        houses=(),
+        trees=(),
+        cars=(),
+        lampposts: tuple[Lamppost, ...] = (),
+        reflectors: tuple[CornerReflector, ...] = (),
+        reflectivity: Reflectivity | None = None,
+    ) -> World:
         """A world of exactly the objects given (mapping.sim.site House/Tree/Car, Lamppost) on a chosen terrain.
 
         By default the ground is flat at `ground_height_m`: a fixture whose answers are known.
         """
         if min(size_m) <= 0:
             raise WorldError(f"size_m must be positive, got {size_m}")
-        site = _WorldSite(tuple(float(s) for s in size_m), tuple(houses), tuple(trees), tuple(cars),
-                          swell=swell, base_height_m=float(ground_height_m), hills=tuple(hills),
-                          lampposts=tuple(lampposts))
+        site = _WorldSite(
+            tuple(float(s) for s in size_m),
+            tuple(houses),
+            tuple(trees),
+            tuple(cars),
+            swell=swell,
+            base_height_m=float(ground_height_m),
+            hills=tuple(hills),
+            lampposts=tuple(lampposts),
+        )
         return cls(site, origin_lonlat_alt, reflectors, reflectivity)
 
     @classmethod
-    def from_las(cls, path: os.PathLike | str, *, resolution_m: float = 2.0, crs=None,
-                 lampposts: tuple[Lamppost, ...] = (), reflectors: tuple[CornerReflector, ...] = ()) -> World:
+    def from_las(
+        cls,
+        path: os.PathLike | str,
+        *,
+        resolution_m: float = 2.0,
+        crs=None,
+        lampposts: tuple[Lamppost, ...] = (),
+        reflectors: tuple[CornerReflector, ...] = (),
+    ) -> World:
         """A world whose terrain is the DEM of a real LAS/LAZ file's ground points (class 2; all points if unclassified).
 
         The points are projected into the UTM zone of their centre (mapping.geo;
@@ -401,7 +463,9 @@ class World:
             raise WorldError("a ray direction is the zero vector")
         d = d / norm
         if len(o) == 0:
-            return RayHits(np.empty(0), np.empty((0, 3)), np.empty((0, 3)), np.empty(0, np.uint8), np.empty(0), np.empty(0))
+            return RayHits(
+                np.empty(0), np.empty((0, 3)), np.empty((0, 3)), np.empty(0, np.uint8), np.empty(0), np.empty(0)
+            )
         distance, kind, normal = self.site.cast(o, d)
         beyond = distance > max_range_m
         distance = np.where(beyond, np.inf, distance)
@@ -453,17 +517,23 @@ class World:
             w, d = self.size_m
             gx, gy = np.meshgrid(np.linspace(-60, w + 60, 60), np.linspace(-60, d + 60, 60))
             ground_top = float(self.site.height(gx, gy).max())
-            tallest = max([h.ridge_height for h in self.site.houses] + [t.height for t in self.site.trees]
-                          + [p.height_m for p in self.site.lampposts] + [0.0])
+            tallest = max(
+                [h.ridge_height for h in self.site.houses]
+                + [t.height for t in self.site.trees]
+                + [p.height_m for p in self.site.lampposts]
+                + [0.0]
+            )
             self.__dict__["top_z"] = ground_top + tallest + 5.0
         return self.__dict__["top_z"]
 
     def __repr__(self) -> str:
         lon, lat, alt = self.origin_lonlat_alt
         s = self.site
-        return (f"World({s.size_m[0]:g}×{s.size_m[1]:g} m at lon {lon:.6f}, lat {lat:.6f}, alt {alt:g} m, "
-                f"{self.crs.name}; {len(s.houses)} houses, {len(s.trees)} trees, {len(s.cars)} cars, "
-                f"{len(s.lampposts)} lampposts, {len(s.hills)} hills, {len(self.reflectors)} reflectors)")
+        return (
+            f"World({s.size_m[0]:g}×{s.size_m[1]:g} m at lon {lon:.6f}, lat {lat:.6f}, alt {alt:g} m, "
+            f"{self.crs.name}; {len(s.houses)} houses, {len(s.trees)} trees, {len(s.cars)} cars, "
+            f"{len(s.lampposts)} lampposts, {len(s.hills)} hills, {len(self.reflectors)} reflectors)"
+        )
 
 
 def _points(a, name: str) -> np.ndarray:
@@ -493,7 +563,8 @@ class Mount(BaseModel):
     xyz_m: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="sensor origin in the body frame, m")
     rpy_deg: tuple[float, float, float] | None = Field(None, description="roll, pitch, yaw of the sensor, degrees")
     quaternion_wxyz: tuple[float, float, float, float] | None = Field(
-        None, description="body-from-sensor rotation, scalar-first (instead of rpy_deg)")
+        None, description="body-from-sensor rotation, scalar-first (instead of rpy_deg)"
+    )
 
     @model_validator(mode="after")
     def _one_rotation(self) -> Mount:

@@ -68,7 +68,9 @@ class ErrorModel(BaseModel):
     accel_noise_mps2: float = Field(0.03, ge=0, description="Accelerometer white noise σ per sample (m/s²).")
     gyro_bias_rad_s: Vec3 = Field((0.0, 0.0, 0.0), description="Constant gyro bias, body FRD (rad/s).")
     accel_bias_mps2: Vec3 = Field((0.0, 0.0, 0.0), description="Constant accelerometer bias, body FRD (m/s²).")
-    attitude_bias_rad: Vec3 = Field((0.0, 0.0, 0.0), description="Estimate's body-frame attitude bias (roll, pitch, yaw), rad.")
+    attitude_bias_rad: Vec3 = Field(
+        (0.0, 0.0, 0.0), description="Estimate's body-frame attitude bias (roll, pitch, yaw), rad."
+    )
     attitude_noise_rad: float = Field(0.001, ge=0, description="Estimate's attitude white noise σ per axis (rad).")
     position_noise_m: float = Field(0.02, ge=0, description="Estimate's position white noise σ per axis (m).")
     velocity_noise_mps: float = Field(0.05, ge=0, description="White noise σ of reported velocities, per axis (m/s).")
@@ -81,7 +83,11 @@ class ErrorModel(BaseModel):
         rng = np.random.default_rng([int(seed), 6])
         direction = rng.uniform(0.0, 2.0 * math.pi)
         horizontal = rng.uniform(2.0, 4.0)
-        bias = (horizontal * math.cos(direction), horizontal * math.sin(direction), float(np.clip(rng.normal(0, 1.0), -2, 2)))
+        bias = (
+            horizontal * math.cos(direction),
+            horizontal * math.sin(direction),
+            float(np.clip(rng.normal(0, 1.0), -2, 2)),
+        )
         attitude = rng.normal(0.0, 0.01, 3)
         return cls(
             gnss_bias_m=tuple(float(v) for v in bias),
@@ -165,18 +171,24 @@ def estimated_pose(
     p = _positions(truth_position_ned, "truth_position_ned")
     q = np.asarray(truth_q_ned_frd, dtype=np.float64)
     if q.shape[:-1] != p.shape[:-1] or q.shape[-1] != 4:
-        raise ErrorModelError(f"truth_q_ned_frd must be (4,) or (N, 4) matching the positions, got {q.shape} for {p.shape}")
+        raise ErrorModelError(
+            f"truth_q_ned_frd must be (4,) or (N, 4) matching the positions, got {q.shape} for {p.shape}"
+        )
     single = p.ndim == 1
     p2, q2 = p.reshape(-1, 3), q.reshape(-1, 4)
     times = np.broadcast_to(np.asarray(t, dtype=np.float64), (len(p2),))
     rng = state.rng
-    position = p2 + np.asarray(model.gnss_bias_m) + state.walk_at(times) + rng.normal(0.0, model.position_noise_m, p2.shape)
+    position = (
+        p2 + np.asarray(model.gnss_bias_m) + state.walk_at(times) + rng.normal(0.0, model.position_noise_m, p2.shape)
+    )
     noise = quat_from_rotvec(rng.normal(0.0, model.attitude_noise_rad, (len(q2), 3)))
     quat = quat_normalize(quat_multiply(quat_multiply(q2, np.broadcast_to(_bias_quat(model), q2.shape)), noise))
     return (position[0], quat[0]) if single else (position, quat)
 
 
-def gnss_fix(truth_position_ned: np.ndarray, t: float, model: ErrorModel, state: ErrorState) -> tuple[np.ndarray, np.ndarray]:
+def gnss_fix(
+    truth_position_ned: np.ndarray, t: float, model: ErrorModel, state: ErrorState
+) -> tuple[np.ndarray, np.ndarray]:
     """One GNSS fix (NED m) of a true position at time `t`, and its white-noise σ (3,): the SITL's GPS_RAW_INT."""
     p = _positions(truth_position_ned, "truth_position_ned").reshape(3)
     sigma = model.gnss_sigma_m
@@ -196,7 +208,9 @@ def gnss_measurements(
     p = _positions(truth_positions_ned, "truth_positions_ned").reshape(-1, 3)
     t = np.asarray(times, dtype=np.float64).reshape(-1)
     if len(t) != len(p) or len(t) < 2 or np.any(np.diff(t) <= 0):
-        raise ErrorModelError(f"need ≥ 2 strictly increasing times, one per position; got {len(t)} times for {len(p)} positions")
+        raise ErrorModelError(
+            f"need ≥ 2 strictly increasing times, one per position; got {len(t)} times for {len(p)} positions"
+        )
     step = 1.0 / model.gnss_rate_hz
     fix_times = np.arange(math.ceil(t[0] / step - 1e-9), math.floor(t[-1] / step + 1e-9) + 1) * step
     truth = np.column_stack([np.interp(fix_times, t, p[:, k]) for k in range(3)])
@@ -229,7 +243,9 @@ def true_imu(times: np.ndarray, positions_ned: np.ndarray, q_ned_frd: np.ndarray
     p = _positions(positions_ned, "positions_ned").reshape(-1, 3)
     q = np.asarray(q_ned_frd, dtype=np.float64).reshape(-1, 4)
     if not (len(t) == len(p) == len(q)) or len(t) < 3 or np.any(np.diff(t) <= 0):
-        raise ErrorModelError(f"need ≥ 3 strictly increasing samples with one position and quaternion each; got {len(t)}, {len(p)}, {len(q)}")
+        raise ErrorModelError(
+            f"need ≥ 3 strictly increasing samples with one position and quaternion each; got {len(t)}, {len(p)}, {len(q)}"
+        )
     velocity = np.gradient(p, t, axis=0)
     accel = np.gradient(velocity, t, axis=0)
     rates = quat_to_rotvec(quat_multiply(quat_conjugate(q[:-1]), q[1:])) / np.diff(t)[:, None]
@@ -240,7 +256,9 @@ def true_imu(times: np.ndarray, positions_ned: np.ndarray, q_ned_frd: np.ndarray
     return gyro, specific_force
 
 
-def corrupt_imu(gyro: np.ndarray, accel: np.ndarray, model: ErrorModel, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def corrupt_imu(
+    gyro: np.ndarray, accel: np.ndarray, model: ErrorModel, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Add the model's biases and white noise to true IMU readings (N, 3) or (3,)."""
     g = np.asarray(gyro, dtype=np.float64)
     a = np.asarray(accel, dtype=np.float64)

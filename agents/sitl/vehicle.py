@@ -115,13 +115,20 @@ MSG = {
     "SIM_STATE": 108, "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "HOME_POSITION": 242,
     "EXTENDED_SYS_STATE": 245, "VFR_HUD": 74, "PROTOCOL_VERSION": 300,
 }  # fmt: skip
-_ESTIMATE_MSGS = (MSG["GLOBAL_POSITION_INT"], MSG["LOCAL_POSITION_NED"], MSG["ATTITUDE_QUATERNION"], MSG["ATTITUDE"],
-                  MSG["VFR_HUD"])
+_ESTIMATE_MSGS = (
+    MSG["GLOBAL_POSITION_INT"],
+    MSG["LOCAL_POSITION_NED"],
+    MSG["ATTITUDE_QUATERNION"],
+    MSG["ATTITUDE"],
+    MSG["VFR_HUD"],
+)
 # The message each "request" command is answered with (after its COMMAND_ACK).
 _ANSWERS = {CMD_REQUEST_CAPABILITIES: MSG["AUTOPILOT_VERSION"], CMD_GET_HOME: MSG["HOME_POSITION"],
             CMD_REQUEST_PROTOCOL_VERSION: MSG["PROTOCOL_VERSION"]}  # fmt: skip
 _PLATFORM_MAV_TYPE = {"rotary": 4, "fixed_wing": 1, "multicopter": 2}  # HELICOPTER, FIXED_WING, QUADROTOR
-_SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000  # gyro acc mag baro gps angular attitude motors AHRS
+_SENSORS = (
+    0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000
+)  # gyro acc mag baro gps angular attitude motors AHRS
 _SENSOR_BATTERY = 0x2000000
 _PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK  # healthy when arming would be accepted: what MAVSDK's is_armable reads
 _FORCE_DISARM = 21196  # param2 magic of MAV_CMD_COMPONENT_ARM_DISARM
@@ -179,35 +186,60 @@ class SitlConfig(BaseModel):
     platform: Literal["rmax", "techpod", "quad"] = Field("rmax", description="Airframe preset (agents.platforms).")
     sysid: int = Field(1, ge=1, le=255, description="MAVLink system id of the vehicle.")
     compid: int = Field(1, ge=1, le=255, description="MAVLink component id (1: MAV_COMP_ID_AUTOPILOT1).")
-    connect: str = Field("udpout:127.0.0.1:14550", description="pymavlink connection string: udpout|udpin|tcp|tcpin:HOST:PORT.")
-    autopilot: Literal["px4", "ardupilot"] = Field("px4", description="Whose mode numbers and parameter names to imitate.")
+    connect: str = Field(
+        "udpout:127.0.0.1:14550", description="pymavlink connection string: udpout|udpin|tcp|tcpin:HOST:PORT."
+    )
+    autopilot: Literal["px4", "ardupilot"] = Field(
+        "px4", description="Whose mode numbers and parameter names to imitate."
+    )
     home_lat: float = Field(58.5, ge=-90, le=90, description="Home latitude, degrees (WGS84).")
     home_lon: float = Field(15.0, ge=-180, le=180, description="Home longitude, degrees (WGS84).")
     home_alt_m: float = Field(100.0, description="Home altitude AMSL, metres (also its ellipsoidal height here).")
     speedup: float = Field(1.0, gt=0, le=1000, description="Simulated seconds per wall second.")
     errors: ErrorModel | None = Field(None, description="Navigation errors; None draws ErrorModel.per_vehicle(sysid).")
     physics_rate_hz: float = Field(50.0, gt=0, le=1000, description="Kinematics step rate (simulated).")
-    telemetry_rate_hz: float = Field(10.0, gt=0, le=200, description="Rate of the estimate streams and SIM_STATE (simulated).")
-    vfr_hud_rate_hz: float = Field(4.0, gt=0, le=200, description="Rate of VFR_HUD (simulated): what MAVProxy, QGC "
-                                   "and Mission Planner read speed and climb from. PX4 and ArduPilot send it at 4 Hz.")
+    telemetry_rate_hz: float = Field(
+        10.0, gt=0, le=200, description="Rate of the estimate streams and SIM_STATE (simulated)."
+    )
+    vfr_hud_rate_hz: float = Field(
+        4.0,
+        gt=0,
+        le=200,
+        description="Rate of VFR_HUD (simulated): what MAVProxy, QGC "
+        "and Mission Planner read speed and climb from. PX4 and ArduPilot send it at 4 Hz.",
+    )
     raw_sensors: bool = Field(True, description="Send HIGHRES_IMU and GPS_RAW_INT.")
     takeoff_alt_m: float = Field(10.0, gt=0, description="Take-off altitude above home when a command gives none.")
     rtl_alt_m: float = Field(30.0, gt=0, description="Minimum return altitude above home.")
-    acceptance_radius_m: float = Field(2.0, gt=0, description="Waypoint acceptance radius of rotorcraft (fixed-wing: its turn radius).")
-    auto_disarm_s: float | None = Field(2.0, ge=0, description="Disarm this many simulated seconds after landing; None: never.")
-    protocol_timeout_s: float = Field(1.0, gt=0, description="Wall seconds to wait for a mission-protocol reply before retrying.")
-    protocol_retries: int = Field(5, ge=0, description="Retries of a mission-protocol request before the transfer is cancelled.")
-    signing_key_hex: str | None = Field(None, description="64 hex digits: sign outgoing messages and reject unsigned ones.")
+    acceptance_radius_m: float = Field(
+        2.0, gt=0, description="Waypoint acceptance radius of rotorcraft (fixed-wing: its turn radius)."
+    )
+    auto_disarm_s: float | None = Field(
+        2.0, ge=0, description="Disarm this many simulated seconds after landing; None: never."
+    )
+    protocol_timeout_s: float = Field(
+        1.0, gt=0, description="Wall seconds to wait for a mission-protocol reply before retrying."
+    )
+    protocol_retries: int = Field(
+        5, ge=0, description="Retries of a mission-protocol request before the transfer is cancelled."
+    )
+    signing_key_hex: str | None = Field(
+        None, description="64 hex digits: sign outgoing messages and reject unsigned ones."
+    )
     drop_item_reached: tuple[int, ...] = Field(
-        (), description="FOR TESTS ONLY: mission seqs whose MISSION_ITEM_REACHED is not sent, as if the link lost it "
-                        "(to test a ground station's recovery from MISSION_CURRENT). The mission is flown as usual.")
+        (),
+        description="FOR TESTS ONLY: mission seqs whose MISSION_ITEM_REACHED is not sent, as if the link lost it "
+        "(to test a ground station's recovery from MISSION_CURRENT). The mission is flown as usual.",
+    )
 
     @field_validator("connect")
     @classmethod
     def _connection(cls, value: str) -> str:
         endpoint = parse_connection(value)  # the bridge's parser: one grammar for both ends of the link
         if endpoint.scheme not in ("udpin", "udpout", "tcp", "tcpin"):
-            raise ValueError(f"{value!r}: the simulated vehicle talks over the network (udpout|udpin|tcp|tcpin:HOST:PORT)")
+            raise ValueError(
+                f"{value!r}: the simulated vehicle talks over the network (udpout|udpin|tcp|tcpin:HOST:PORT)"
+            )
         return value
 
     @field_validator("signing_key_hex")
@@ -262,7 +294,12 @@ class MissionItem:
         if self.command not in MISSION_COMMANDS:
             return MISSION_UNSUPPORTED
         positional = self.command in (CMD_NAV_WAYPOINT, CMD_NAV_TAKEOFF, CMD_NAV_LAND)
-        if positional and self.frame not in (FRAME_GLOBAL, FRAME_GLOBAL_RELATIVE_ALT, FRAME_GLOBAL_INT, FRAME_GLOBAL_RELATIVE_ALT_INT):
+        if positional and self.frame not in (
+            FRAME_GLOBAL,
+            FRAME_GLOBAL_RELATIVE_ALT,
+            FRAME_GLOBAL_INT,
+            FRAME_GLOBAL_RELATIVE_ALT_INT,
+        ):
             return MISSION_UNSUPPORTED_FRAME
         if positional and not -90e7 <= self.x <= 90e7:
             return MISSION_INVALID_PARAM5_X
@@ -315,10 +352,16 @@ class SimulatedVehicle:
     are measured on it. A test can pass a fake clock and advance it by hand to drive simulated time exactly.
     """
 
-    def __init__(self, config: SitlConfig, on_event: Callable[[str], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        config: SitlConfig,
+        on_event: Callable[[str], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.config = config
-        self._clock = clock  # the wall clock: paces the simulation (speedup) and times the protocol; injectable for tests
+        self._clock = (
+            clock  # the wall clock: paces the simulation (speedup) and times the protocol; injectable for tests
+        )
         self.model = PlatformModel.preset(config.platform)
         self.errors = config.errors if config.errors is not None else ErrorModel.per_vehicle(config.sysid)
         self._error_state = ErrorState(self.errors)
@@ -436,7 +479,10 @@ class SimulatedVehicle:
         dialect = "ardupilotmega" if self.config.autopilot == "ardupilot" else "common"
         try:
             conn = mavutil.mavlink_connection(
-                self.config.connect, source_system=self.config.sysid, source_component=self.config.compid, dialect=dialect
+                self.config.connect,
+                source_system=self.config.sysid,
+                source_component=self.config.compid,
+                dialect=dialect,
             )
         except OSError as exc:
             raise SitlError(f"cannot open {self.config.connect}: {exc}") from None
@@ -501,7 +547,12 @@ class SimulatedVehicle:
         landed_for = now.time_s - self._landed_since if self._landed_since is not None else -1.0
         if now.armed and now.landed and self._has_flown and disarm_after is not None and landed_for >= disarm_after:
             self._set_armed(False, "auto-disarmed after landing")
-        if now.armed and not now.landed and now.battery_fraction < self.model.reserve_fraction and self._mode not in (Mode.RTL, Mode.LAND):
+        if (
+            now.armed
+            and not now.landed
+            and now.battery_fraction < self.model.reserve_fraction
+            and self._mode not in (Mode.RTL, Mode.LAND)
+        ):
             self._event(f"battery at {100 * now.battery_fraction:.0f} %: failsafe RTL")
             self._set_mode(Mode.RTL)
 
@@ -518,7 +569,11 @@ class SimulatedVehicle:
                 return self._hold(s, self._guided_target), None
             return self._guided_target, None
         if mode == Mode.TAKEOFF:
-            goal = self._guided_target if self._guided_target is not None else self._climb_target(s, self.config.takeoff_alt_m)
+            goal = (
+                self._guided_target
+                if self._guided_target is not None
+                else self._climb_target(s, self.config.takeoff_alt_m)
+            )
             self._guided_target = goal
             if self._reached_altitude(s, goal):
                 self._guided_target = None
@@ -720,7 +775,9 @@ class SimulatedVehicle:
 
     def _set_mode(self, mode: Mode, point: np.ndarray | None = None) -> None:
         if mode in (Mode.HOLD, Mode.MANUAL, Mode.GUIDED, Mode.LAND):
-            self._hold_point = np.asarray(point, dtype=np.float64).copy() if point is not None else self._state.position_ned_m.copy()
+            self._hold_point = (
+                np.asarray(point, dtype=np.float64).copy() if point is not None else self._state.position_ned_m.copy()
+            )
             with self._lock:
                 self._state = replace(self._state, loiter_center_ned=None)
         if mode == Mode.RTL:
@@ -988,7 +1045,9 @@ class SimulatedVehicle:
         count = len(self._mission) if mission_type == MISSION_TYPE_MISSION else 0
         self._conn.mav.mission_count_send(peer[0], peer[1], count, mission_type)
         if count:
-            self._transfer = _Transfer("download", peer, mission_type, count, deadline=self._clock() + self.config.protocol_timeout_s)
+            self._transfer = _Transfer(
+                "download", peer, mission_type, count, deadline=self._clock() + self.config.protocol_timeout_s
+            )
 
     def _on_mission_request(self, msg) -> None:
         peer, mission_type = self._peer(msg), getattr(msg, "mission_type", 0)
@@ -1219,8 +1278,17 @@ class SimulatedVehicle:
         cells += [65535] * (10 - len(cells))
         remaining = self.model.endurance_s(battery_fraction=s.battery_fraction) if s.armed else 0
         self._conn.mav.battery_status_send(
-            0, 0, 3, 32767, cells, int(power / volts * 100), int(used_wh / volts * 1000), int(used_wh * 36),
-            round(100 * s.battery_fraction), int(remaining), 1 if s.battery_fraction > self.model.reserve_fraction else 3,
+            0,
+            0,
+            3,
+            32767,
+            cells,
+            int(power / volts * 100),
+            int(used_wh / volts * 1000),
+            int(used_wh * 36),
+            round(100 * s.battery_fraction),
+            int(remaining),
+            1 if s.battery_fraction > self.model.reserve_fraction else 3,
         )  # fmt: skip  (id, ALL, LIPO, no temperature, ..., charge state OK or CRITICAL)
 
     def _send_extended_sys_state(self) -> None:
@@ -1255,12 +1323,21 @@ class SimulatedVehicle:
                                           0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self._state.time_s * 1e6))  # fmt: skip
 
     def _send_autopilot_version(self) -> None:
-        capabilities = 1 | 2 | 4 | 8 | 8192  # MAV_PROTOCOL_CAPABILITY_ MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT, MAVLINK2
-        capabilities |= (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.config.autopilot == "px4"
-                         else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)  # how integer parameters travel
-        version = (1 << 24) | (14 << 16) | (0 << 8) | 255  # 1.14.0 "official" (PX4's encoding); a fake but sensible number
+        capabilities = (
+            1 | 2 | 4 | 8 | 8192
+        )  # MAV_PROTOCOL_CAPABILITY_ MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT, MAVLINK2
+        capabilities |= (
+            mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            if self.config.autopilot == "px4"
+            else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        )  # how integer parameters travel
+        version = (
+            (1 << 24) | (14 << 16) | (0 << 8) | 255
+        )  # 1.14.0 "official" (PX4's encoding); a fake but sensible number
         uid = 0x5F5F000000000000 | self.config.sysid
-        self._conn.mav.autopilot_version_send(capabilities, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x534B, 0x5349, uid)
+        self._conn.mav.autopilot_version_send(
+            capabilities, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x534B, 0x5349, uid
+        )
 
     def _estimate(self):
         s = self._state
@@ -1352,7 +1429,9 @@ class SimulatedVehicle:
 
     def _ned_to_lla(self, ned: np.ndarray):
         ned = np.asarray(ned, dtype=np.float64)
-        lon, lat, h = enu2geodetic(ned[..., 1], ned[..., 0], -ned[..., 2], self.config.home_lon, self.config.home_lat, self.config.home_alt_m)
+        lon, lat, h = enu2geodetic(
+            ned[..., 1], ned[..., 0], -ned[..., 2], self.config.home_lon, self.config.home_lat, self.config.home_alt_m
+        )
         return lat, lon, h
 
     def _lla_to_ned(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:

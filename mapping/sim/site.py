@@ -93,18 +93,29 @@ class House:
         # The roof's slope is kept where the eaves reach out past the walls.
         eave_z = base_z + self.eave_height - self.overhang * (self.ridge_height - self.eave_height) / (self.width / 2)
         ridge_z = base_z + self.ridge_height
-        roof_v = np.array([
-            [-hl, -hw, eave_z], [hl, -hw, eave_z], [hl, hw, eave_z], [-hl, hw, eave_z],
-            [-hl, 0.0, ridge_z], [hl, 0.0, ridge_z],
-        ])
+        roof_v = np.array(
+            [
+                [-hl, -hw, eave_z],
+                [hl, -hw, eave_z],
+                [hl, hw, eave_z],
+                [-hl, hw, eave_z],
+                [-hl, 0.0, ridge_z],
+                [hl, 0.0, ridge_z],
+            ]
+        )
         roof_t = np.array([[0, 1, 5], [0, 5, 4], [3, 4, 5], [3, 5, 2], [0, 4, 3], [1, 2, 5]])
         # Gable ends: the wall triangles between the eave line and the ridge, above the box.
         gl = self.length / 2
-        gable_v = np.array([
-            [-gl, -self.width / 2, base_z + self.eave_height], [-gl, self.width / 2, base_z + self.eave_height],
-            [-gl, 0.0, ridge_z], [gl, -self.width / 2, base_z + self.eave_height],
-            [gl, self.width / 2, base_z + self.eave_height], [gl, 0.0, ridge_z],
-        ])
+        gable_v = np.array(
+            [
+                [-gl, -self.width / 2, base_z + self.eave_height],
+                [-gl, self.width / 2, base_z + self.eave_height],
+                [-gl, 0.0, ridge_z],
+                [gl, -self.width / 2, base_z + self.eave_height],
+                [gl, self.width / 2, base_z + self.eave_height],
+                [gl, 0.0, ridge_z],
+            ]
+        )
         gable_t = np.array([[0, 1, 2], [3, 4, 5]])
         vertices, triangles = _merge([(walls_v, walls_t), (roof_v, roof_t), (gable_v, gable_t)])
         return _place(vertices, self.centre, self.heading_rad), triangles
@@ -141,8 +152,13 @@ class Tree:
             parts = [(unit * [self.crown_radius, self.crown_radius, crown_half] + [0, 0, crown_z], tris)]
             bx, by, size = self.blob
             r = size * self.crown_radius
-            parts.append((unit * [r, r, 0.8 * r] + [bx * self.crown_radius, by * self.crown_radius,
-                                                   crown_z - 0.3 * crown_half], tris))
+            parts.append(
+                (
+                    unit * [r, r, 0.8 * r]
+                    + [bx * self.crown_radius, by * self.crown_radius, crown_z - 0.3 * crown_half],
+                    tris,
+                )
+            )
             trunk_top = self.height - crown_half
         trunk = o3d.geometry.TriangleMesh.create_cylinder(trunk_r, trunk_top + 0.5, resolution=8)
         trunk_z = base_z - 0.5 + (trunk_top + 0.5) / 2  # the cylinder is centred on its axis
@@ -207,18 +223,39 @@ class Site:
             return None
 
         houses = []
-        barn = House((0.0, 0.0), road + rng.normal(0, 0.05), rng.uniform(22, 28), rng.uniform(11, 14),
-                     rng.uniform(4.2, 5.0), rng.uniform(7.5, 8.8), kind=BARN)
+        barn = House(
+            (0.0, 0.0),
+            road + rng.normal(0, 0.05),
+            rng.uniform(22, 28),
+            rng.uniform(11, 14),
+            rng.uniform(4.2, 5.0),
+            rng.uniform(7.5, 8.8),
+            kind=BARN,
+        )
         houses.append(replace(barn, centre=spot(barn.radius, 8.0)))
         for k in range(8):
             small = k >= 6
             heading = road + rng.choice([0.0, np.pi / 2]) + rng.normal(0, 0.04)
             if small:
-                house = House((0.0, 0.0), heading, rng.uniform(4.0, 5.5), rng.uniform(3.0, 4.0),
-                              rng.uniform(2.1, 2.5), rng.uniform(3.1, 3.7), overhang=0.25, small=True)
+                house = House(
+                    (0.0, 0.0),
+                    heading,
+                    rng.uniform(4.0, 5.5),
+                    rng.uniform(3.0, 4.0),
+                    rng.uniform(2.1, 2.5),
+                    rng.uniform(3.1, 3.7),
+                    overhang=0.25,
+                    small=True,
+                )
             else:
-                house = House((0.0, 0.0), heading, rng.uniform(9, 14), rng.uniform(7, 9.5),
-                              rng.uniform(2.6, 3.4), rng.uniform(5.2, 6.8))
+                house = House(
+                    (0.0, 0.0),
+                    heading,
+                    rng.uniform(9, 14),
+                    rng.uniform(7, 9.5),
+                    rng.uniform(2.6, 3.4),
+                    rng.uniform(5.2, 6.8),
+                )
             centre = spot(house.radius, 5.0)
             if centre is not None:
                 houses.append(replace(house, centre=centre))
@@ -239,8 +276,13 @@ class Site:
             centre = spot(2.5, 0.8, near=house.centre, spread=house.radius + 4.0, margin=4.0)
             if centre is not None:
                 cars.append(Car(centre, heading))
-        return cls(size_m, tuple(houses), tuple(trees), tuple(cars),
-                   (float(rng.uniform(0, 2 * np.pi)), float(rng.uniform(0, 2 * np.pi))))
+        return cls(
+            size_m,
+            tuple(houses),
+            tuple(trees),
+            tuple(cars),
+            (float(rng.uniform(0, 2 * np.pi)), float(rng.uniform(0, 2 * np.pi))),
+        )
 
     def changed(self, seed: int = 1) -> Site:
         """The site at another time (Exp. II): cars moved, gone or new; vegetation altered; a small house gone."""
@@ -304,7 +346,7 @@ class Site:
 
     def objects(self) -> list[tuple[int, House | Tree | Car]]:
         """(kind, object) for everything standing on the ground."""
-        return ([(h.kind, h) for h in self.houses] + [(TREE, t) for t in self.trees] + [(CAR, c) for c in self.cars])
+        return [(h.kind, h) for h in self.houses] + [(TREE, t) for t in self.trees] + [(CAR, c) for c in self.cars]
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(distance, kind, unit surface normal) of the first hit of each ray; distance is inf on a miss.
@@ -404,13 +446,15 @@ def laser_scan(site: Site, points: int | None = None, config: LaserConfig = Lase
             raise ValueError(f"points must be positive, got {points}")
         pilot = _laser(site, config, np.random.default_rng(seed))
         factor = np.sqrt(len(pilot.xyz_m) / points)
-        config = replace(config, line_spacing_m=config.line_spacing_m * factor,
-                         angle_step_deg=config.angle_step_deg * factor)
+        config = replace(
+            config, line_spacing_m=config.line_spacing_m * factor, angle_step_deg=config.angle_step_deg * factor
+        )
     return _laser(site, config, np.random.default_rng(seed))
 
 
-def vision_cloud(site: Site, points: int | None = None, config: VisionConfig = VisionConfig(),
-                 seed: int = 0) -> SiteScan:
+def vision_cloud(
+    site: Site, points: int | None = None, config: VisionConfig = VisionConfig(), seed: int = 0
+) -> SiteScan:
     """The fixed-wing camera's sparse, noisy cloud over `config.area_fraction` (`points` overrides the density)."""
     rng = np.random.default_rng(seed)
     area = _area(site, config.area_fraction)
@@ -443,9 +487,14 @@ def _laser(site: Site, config: LaserConfig, rng: np.random.Generator) -> SiteSca
         roll = wobble * np.sin(2 * np.pi * along / 37.0 + phase[0])
         pitch = wobble * np.sin(2 * np.pi * along / 53.0 + phase[1])
         theta = angles[None, :] + roll[:, None]  # across-track angle from nadir, in the scan plane
-        d = np.stack([np.broadcast_to(np.sin(pitch)[:, None], theta.shape),
-                      np.sin(theta) * np.cos(pitch)[:, None],
-                      -np.cos(theta) * np.cos(pitch)[:, None]], axis=-1).reshape(-1, 3)
+        d = np.stack(
+            [
+                np.broadcast_to(np.sin(pitch)[:, None], theta.shape),
+                np.sin(theta) * np.cos(pitch)[:, None],
+                -np.cos(theta) * np.cos(pitch)[:, None],
+            ],
+            axis=-1,
+        ).reshape(-1, 3)
         ground = site.height(along, np.full_like(along, strip_y))
         o = np.column_stack([along, np.full_like(along, strip_y), ground + config.altitude_m])
         origins.append(np.repeat(o, len(angles), axis=0))
@@ -476,8 +525,13 @@ def _vision_batch(site: Site, config: VisionConfig, area: Area, n: int, rng: np.
     # Track lines run north–south; a point is seen from one of the two nearest, fore or aft of it.
     lane = (gx - x0) / config.track_spacing_m
     track_x = x0 + config.track_spacing_m * (np.floor(lane) + rng.integers(0, 2, n))
-    camera = np.column_stack([track_x, gy + rng.uniform(-config.along_track_m, config.along_track_m, n),
-                              np.full(n, site.height(np.mean([x0, x1]), np.mean([y0, y1])) + config.altitude_m)])
+    camera = np.column_stack(
+        [
+            track_x,
+            gy + rng.uniform(-config.along_track_m, config.along_track_m, n),
+            np.full(n, site.height(np.mean([x0, x1]), np.mean([y0, y1])) + config.altitude_m),
+        ]
+    )
     directions = aim - camera
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     distance, kind, _ = site.cast(camera, directions)
@@ -522,10 +576,22 @@ def _box_mesh(length: float, width: float, z0: float, z1: float) -> tuple[np.nda
     """An axis-aligned box centred on the z axis, `length` along x."""
     hl, hw = length / 2, width / 2
     vertices = np.array([[x, y, z] for z in (z0, z1) for x, y in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw))])
-    triangles = np.array([
-        [0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7],  # bottom, top
-        [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
-    ])
+    triangles = np.array(
+        [
+            [0, 2, 1],
+            [0, 3, 2],
+            [4, 5, 6],
+            [4, 6, 7],  # bottom, top
+            [0, 1, 5],
+            [0, 5, 4],
+            [1, 2, 6],
+            [1, 6, 5],
+            [2, 3, 7],
+            [2, 7, 6],
+            [3, 0, 4],
+            [3, 4, 7],
+        ]
+    )
     return vertices, triangles
 
 
@@ -548,5 +614,7 @@ def _place(vertices: np.ndarray, centre: tuple[float, float], heading_rad: float
 def _as_tensors(vertices: np.ndarray, triangles: np.ndarray):
     import open3d as o3d
 
-    return (o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+    return (
+        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
+    )

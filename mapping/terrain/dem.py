@@ -94,8 +94,10 @@ class DEMConfig(BaseModel):
 
     fill_holes: bool = Field(True, description="fill empty cells from a Delaunay TIN of the observed ones")
     max_fill_distance_cells: float | None = Field(
-        3.0, gt=0, description="fill only empty cells within this many cells of an observed cell; farther ones stay "
-        "unknown (NaN); None, with max_fill_distance_m None too: no limit"
+        3.0,
+        gt=0,
+        description="fill only empty cells within this many cells of an observed cell; farther ones stay "
+        "unknown (NaN); None, with max_fill_distance_m None too: no limit",
     )
     max_fill_distance_m: float | None = Field(
         None, gt=0, description="the same limit in metres; when set it replaces max_fill_distance_cells"
@@ -491,7 +493,11 @@ def _fill_from_tin(
 
 
 def _rasterise(
-    lattice: np.ndarray, simplices: np.ndarray, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int],
+    lattice: np.ndarray,
+    simplices: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    shape: tuple[int, int],
     chunk_cells: int = 4_000_000,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The triangle holding each query cell (-1 if none) and its barycentric coordinates, exactly.

@@ -138,8 +138,14 @@ def write_mesh(path: os.PathLike | str, dem: DEM, frame: MetricFrame | None = No
     )
     with replaced_atomically(path) as tmp:
         ok = o3d.io.write_triangle_mesh(
-            str(tmp), mesh, write_ascii=False, compressed=False, write_vertex_normals=False,
-            write_vertex_colors=False, write_triangle_uvs=False, print_progress=False,
+            str(tmp),
+            mesh,
+            write_ascii=False,
+            compressed=False,
+            write_vertex_normals=False,
+            write_vertex_colors=False,
+            write_triangle_uvs=False,
+            print_progress=False,
         )
         if not ok:
             raise OSError(f"Open3D could not write the mesh to {tmp}")
@@ -202,4 +208,3 @@ def _unit_name(crs: pyproj.CRS, vertical: bool) -> str:
     axes = crs.axis_info
     wanted = [a for a in axes if a.direction in ("up", "down")] if vertical else []
     return (wanted or axes)[0].unit_name if axes else "metre"
-

@@ -426,6 +426,4 @@ _CLASSIFY_CHUNK_POINTS = 2_000_000
 
 def _gradient(dem: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
     """dz/dy and dz/dx (central differences); zero along an axis only one cell long."""
-    return tuple(
-        np.gradient(dem, cell_m, axis=axis) if dem.shape[axis] > 1 else np.zeros_like(dem) for axis in (0, 1)
-    )
+    return tuple(np.gradient(dem, cell_m, axis=axis) if dem.shape[axis] > 1 else np.zeros_like(dem) for axis in (0, 1))

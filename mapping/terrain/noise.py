@@ -40,7 +40,7 @@ def estimate_point_sigma(xyz_m: np.ndarray, points_per_cell: int = 16, min_point
     if n < min_points:
         return np.full(n, MIN_SIGMA_M)
     lo = xyz[:, :2].min(axis=0)
-    occupied = np.unique(np.floor((xyz[:, :2] - lo)).astype(np.int64) @ np.array([1, 1 << 31]))
+    occupied = np.unique(np.floor(xyz[:, :2] - lo).astype(np.int64) @ np.array([1, 1 << 31]))
     density = n / max(len(occupied), 1)  # points per m² where there are points
     cell_m = float(np.clip(np.sqrt(points_per_cell / density), 0.25, 10.0))
     ij = np.floor((xyz[:, :2] - lo) / cell_m).astype(np.int64)

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy import ndimage
 from pydantic import BaseModel, Field
+from scipy import ndimage
 
 from mapping.cloud import GROUND_CLASS, CloudError, PointCloud
 from mapping.frame import MetricFrame
@@ -271,7 +271,9 @@ def check_geographic(xyz: np.ndarray, crs) -> None:
         )
 
 
-def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progress: Progress | None = None) -> TerrainResult:
+def build_terrain(
+    cloud: PointCloud, config: TerrainConfig | None = None, progress: Progress | None = None
+) -> TerrainResult:
     """Filter, segment, grid and score one cloud; see the module docstring for the steps."""
     config = config or TerrainConfig()
     progress = progress or (lambda step: None)
@@ -316,15 +318,25 @@ def build_terrain(cloud: PointCloud, config: TerrainConfig | None = None, progre
         other_xyz = xyz[~kept_ground]
         ground_xyz, ground_variance = packed_rows(xyz, kept_ground), packed_rows(sigmas, kept_ground)
         del xyz, sigmas
-        dem = build_dem(ground_xyz, config.resolution_m, np.square(ground_variance, out=ground_variance),
-                        config.dem, progress=progress)
+        dem = build_dem(
+            ground_xyz,
+            config.resolution_m,
+            np.square(ground_variance, out=ground_variance),
+            config.dem,
+            progress=progress,
+        )
         del ground_xyz, ground_variance
 
     progress("scoring traversability")
     with stopwatch.stage("traversability"):
         objects = object_cells(
-            dem, other_xyz, config.object_height_m, config.object_min_points, config.object_support_points,
-            config.object_claim_m, config.object_span_m,
+            dem,
+            other_xyz,
+            config.object_height_m,
+            config.object_min_points,
+            config.object_support_points,
+            config.object_claim_m,
+            config.object_span_m,
         )
         score = traversability(
             dem.elevation, config.resolution_m, config.traversability, variance=dem.variance, object_mask=objects
