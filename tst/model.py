@@ -15,7 +15,7 @@ say which executor commands it accepts.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union
 from uuid import UUID, uuid4
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, model_validator
@@ -273,7 +273,7 @@ _NODE_TYPES = (
     ScanMapNode,
     ScanMapSingleNode,
 )
-Node = Annotated[_NODE_TYPES, Field(discriminator="kind")]  # type: ignore[valid-type]
+Node = Annotated[Union[_NODE_TYPES], Field(discriminator="kind")]  # type: ignore[valid-type]  # noqa: UP007 (a tuple of types: no | form)
 
 NODE_CLASSES: dict[str, type[_NodeBase]] = {cls.model_fields["kind"].default: cls for cls in _NODE_TYPES}
 
