@@ -110,3 +110,18 @@ def log_tail(path: Path, n: int = 40) -> str:
         return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
     except OSError:
         return "(no log)"
+
+
+def skyfuse() -> str:
+    """The installed `skyfuse` console script; the test is skipped when this venv lacks it."""
+    import pytest
+
+    exe = executable("skyfuse")
+    if exe is None:
+        pytest.skip("the skyfuse console script is not installed in this venv")
+    return exe
+
+
+def sitl_command(port: int, home: str, *options: str) -> list[str]:
+    """`skyfuse sitl` at `home` ("lat,lon,alt"), sending to udpout:127.0.0.1:`port` at speed-up 10, plus `options`."""
+    return [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--home", home, *options]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from mavlink_peers import executable, free_udp_port, log_tail, peer_process, wait_until
+from mavlink_peers import free_udp_port, log_tail, peer_process, sitl_command, skyfuse, wait_until
 
 HOME = "58.5,15.0,100"
 
@@ -40,13 +40,6 @@ def leaf(path=((15.0003, 58.5002, 25.0), (15.0015, 58.5002, 25.0)), kind="scan-m
     }
 
 
-def skyfuse() -> str:
-    exe = executable("skyfuse")
-    if exe is None:
-        pytest.skip("the skyfuse console script is not installed in this venv")
-    return exe
-
-
 def run_fly(args, timeout=90):
     import subprocess
 
@@ -64,16 +57,7 @@ def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_p
     leaf_file.write_text(json.dumps(leaf()))
     port = free_udp_port()
     out = tmp_path / "out"
-    sitl = [
-        skyfuse(),
-        "sitl",
-        "--connect",
-        f"udpout:127.0.0.1:{port}",
-        "--speedup",
-        "10",
-        "--home",
-        HOME,
-    ]
+    sitl = sitl_command(port, HOME)
     log = tmp_path / "sitl.log"
     with peer_process(sitl, log):
         done = run_fly(
@@ -195,8 +179,7 @@ def test_fly_with_pose_source_ins_names_the_raw_messages_a_vehicle_does_not_send
     leaf_file = tmp_path / "leaf.json"
     leaf_file.write_text(json.dumps(leaf()))
     port = free_udp_port()
-    sitl = [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--home", HOME,
-            "--no-raw-sensors"]  # fmt: skip
+    sitl = sitl_command(port, HOME, "--no-raw-sensors")
     with peer_process(sitl, tmp_path / "sitl.log"):
         done = run_fly([leaf_file, "--mavlink", f"udpin:127.0.0.1:{port}", "--pose-source", "ins",
                         "--out", tmp_path / "out", "--timeout", "60"])  # fmt: skip

@@ -27,7 +27,7 @@ import shapely
 from pymavlink import mavutil
 
 sys.path.insert(0, str(Path(__file__).parent))
-from mavlink_peers import executable, free_udp_port, log_tail, peer_process, wait_until
+from mavlink_peers import free_udp_port, log_tail, peer_process, sitl_command, skyfuse, wait_until
 
 from agents.mavlink import MavlinkBridge
 from agents.mavlink.mission import plan_mission as mavlink_mission
@@ -210,13 +210,6 @@ def test_a_plan_written_before_the_way_home_was_kept_still_loads_and_flies_strai
 # --- against `skyfuse sitl` -----------------------------------------------------------------------------------
 
 
-def skyfuse() -> str:
-    exe = executable("skyfuse")
-    if exe is None:
-        pytest.skip("the skyfuse console script is not installed in this venv")
-    return exe
-
-
 def read_back_mission(port: int, attempts: int = 3) -> list:
     """The vehicle's mission, with pymavlink: MISSION_REQUEST_LIST → MISSION_COUNT → one MISSION_ITEM_INT per seq."""
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=245)
@@ -251,17 +244,7 @@ def test_the_example_leafs_mission_read_back_from_the_vehicle_keeps_the_margin_o
     goal, fleet, result = zone_on_the_way_home
     leaf, start = leaves(result.plan)["rmax0"], fleet.get("rmax0").start
     port = free_udp_port()
-    sitl = [
-        skyfuse(),
-        "sitl",
-        "--connect",
-        f"udpout:127.0.0.1:{port}",
-        "--speedup",
-        "10",
-        "--no-raw-sensors",
-        "--home",
-        f"{start.lat},{start.lon},100",
-    ]
+    sitl = sitl_command(port, f"{start.lat},{start.lon},100", "--no-raw-sensors")
     log = tmp_path / "sitl.log"
     with peer_process(sitl, log):
         with MavlinkBridge(f"udpin:127.0.0.1:{port}") as bridge:
@@ -326,17 +309,8 @@ def test_skyfuse_fly_flies_the_way_home_under_the_mission_captures_only_the_surv
     assert p.homing and closest_approach([(p.path[-1].lon, p.path[-1].lat), home], result.crs, zones) == 0.0
     (tmp_path / "leaf.json").write_text(dumps(leaf, "json"))
     port, out, log = free_udp_port(), tmp_path / "out", tmp_path / "sitl.log"
-    sitl = [
-        skyfuse(),
-        "sitl",
-        "--connect",
-        f"udpout:127.0.0.1:{port}",
-        "--speedup",
-        "10",
-        "--no-raw-sensors",
-        "--home",
-        f"{HOME[0]},{HOME[1]},100",
-    ]  # no IMU/GNSS streams: fewer datagrams for a busy reader to lose
+    # no IMU/GNSS streams: fewer datagrams for a busy reader to lose
+    sitl = sitl_command(port, f"{HOME[0]},{HOME[1]},100", "--no-raw-sensors")
     with peer_process(sitl, log):
         done = subprocess.run(
             [
