@@ -12,6 +12,7 @@ thousand points with it.
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import pyproj
@@ -21,6 +22,22 @@ from pyproj.database import query_utm_crs_info
 from pyproj.enums import TransformDirection
 
 WGS84 = pyproj.CRS.from_epsg(4326)  # lon/lat, always_xy order below
+
+
+class LonLat(NamedTuple):
+    """A WGS84 position in degrees, longitude first as in GeoJSON; named so the order cannot be confused."""
+
+    lon: float
+    lat: float
+
+
+class LonLatAlt(NamedTuple):
+    """A WGS84 position in degrees with its altitude in metres (AMSL unless the name of the field says otherwise)."""
+
+    lon: float
+    lat: float
+    alt_m: float
+
 
 # A zero-area area of interest (one point) makes pyproj's zone query return nothing;
 # widen it to a tiny box instead.
