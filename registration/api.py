@@ -25,6 +25,7 @@ from mapping.cloud import PointCloud
 from mapping.frame import MetricFrame
 from registration.metrics import check_transform
 from registration.result import IterationRecord, RegistrationResult
+from services.common import describe
 
 METHODS = ("icp", "icp-plane", "gicp", "ndt", "ipda")
 
@@ -149,11 +150,7 @@ def _method_config(method: str, config: BaseModel | dict | None) -> BaseModel:
         try:
             return model.model_validate(config)
         except ValidationError as exc:
-            problems = "; ".join(
-                f"{'.'.join(str(p) for p in error['loc']) or '(top level)'}: {error['msg']}"
-                for error in exc.errors(include_url=False)
-            )
-            raise RegistrationError(f"{method} config: {problems}") from None
+            raise RegistrationError(f"{method} config: {describe(exc)}") from None
     if type(config) is not model:
         raise RegistrationError(
             f"{method} takes a {model.__name__} or a dict of its fields, got a {type(config).__name__}"

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import typer
 
+from services.common import console, describe, fail
+
 app = typer.Typer(
     name="skyfuse",
     help="Multi-agent mission and delegation service for heterogeneous UAVs.",
@@ -31,14 +33,6 @@ from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the comma
 app.command("sitl")(sitl_command)
 
 
-def _fail(message: str, code: int = 1) -> None:
-    from rich.console import Console
-    from rich.markup import escape
-
-    Console(stderr=True, highlight=False).print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)
-    raise typer.Exit(code)
-
-
 def _read_tst(path: Path):
     from services.inputs import InputError, read_tst
     from tst.validate import TSTValidationError
@@ -46,7 +40,7 @@ def _read_tst(path: Path):
     try:
         return read_tst(path)
     except (InputError, TSTValidationError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
 
 
 @app.command()
@@ -66,7 +60,6 @@ def plan(
     Example: skyfuse plan examples/motala/goal.json --fleet examples/motala/fleet.yaml --out out/plan
     """
     from rich import box
-    from rich.console import Console
     from rich.table import Table
 
     from delegation.plan import PlanConfig, plan_mission
@@ -82,22 +75,22 @@ def plan(
         fleet_model = read_model(fleet, Fleet)
         plan_config = read_model(config, PlanConfig) if config else PlanConfig()
     except InputError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     mission_start = _parse_start(start) if start else None
     try:
         check_output_folder(out)
     except OSError as exc:
-        _fail(f"--out {exc}")
+        fail(f"--out {exc}")
     if problem := reach_problem(goal_tst, fleet_model):
-        _fail(f"the goal cannot be satisfied: {problem}", code=2)
+        fail(f"the goal cannot be satisfied: {problem}", code=2)
 
-    console = Console() if sys.stdout.isatty() else Console(width=120)  # pipes and logs get whole lines
-    with Console(stderr=True).status(f"delegating {goal_tst.label} over {len(fleet_model.agents)} agents…"):
+    out_console = console()
+    with console(stderr=True).status(f"delegating {goal_tst.label} over {len(fleet_model.agents)} agents…"):
         result = plan_mission(goal_tst, fleet_model, mission_start, plan_config)
     if not result.ok:
-        _fail(f"the goal cannot be satisfied: {result.reason}", code=2)
+        fail(f"the goal cannot be satisfied: {result.reason}", code=2)
 
-    console.print(render_tree(result.plan), highlight=False, markup=False)
+    out_console.print(render_tree(result.plan), markup=False)
     table = Table(
         title=f"plan for {goal_tst.label}, mission start {result.mission_start.isoformat()}", box=box.SIMPLE_HEAD
     )
@@ -130,23 +123,23 @@ def plan(
             f"{row.keep_out_m:g}",
             f"{row.kept_out_m2 / 1e4:.2f}",
         )
-    console.print(table)
+    out_console.print(table)
     for partition in result.partitions:
-        console.print(
+        out_console.print(
             f"partition: {len(partition.parts)} parts, worst area error {partition.max_area_error:.2%}, "
             f"compactness (Polsby–Popper) min {partition.compactness.min():.2f}"
         )
     if result.kept_out_m2 > 0.0:
         outside = result.kept_out_m2 + sum(row.area_m2 for row in result.agents)
-        console.print(
+        out_console.print(
             f"keep-out: {result.kept_out_m2 / 1e4:.2f} ha beside the no-fly zones lost to the margin "
             f"({result.kept_out_m2 / outside:.1%} of the ground outside them)"
         )
     try:
         written = write_plan(goal_tst, result, fleet_model, out)
     except OSError as exc:  # disk full, permissions: nothing was written
-        _fail(f"cannot write the plan into {out}: {exc}")
-    console.print("wrote " + ", ".join(str(p) for p in written))
+        fail(f"cannot write the plan into {out}: {exc}")
+    out_console.print("wrote " + ", ".join(str(p) for p in written))
 
 
 @app.command()
@@ -171,8 +164,6 @@ def terrain(
 
     Example: skyfuse terrain ../shared/data/lidar/autzen_trim.laz --out out/autzen --resolution 1
     """
-    from rich.console import Console
-
     from mapping.cloud import CloudError
     from mapping.io import CloudFileError, read_cloud
     from mapping.terrain.dem import GridSizeError
@@ -183,30 +174,30 @@ def terrain(
     try:
         terrain_config = read_model(config, TerrainConfig) if config else TerrainConfig()
     except InputError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     overrides = {"resolution_m": resolution, "ground": ground}
     try:
         terrain_config = TerrainConfig.model_validate(
             {**terrain_config.model_dump(), **{k: v for k, v in overrides.items() if v is not None}}
         )
     except ValueError as exc:
-        _fail(f"--resolution/--ground: {_first_error(exc)}")
+        fail(f"--resolution/--ground: {_first_error(exc)}")
     crs_override = _parse_crs(crs) if crs else None
 
-    console = Console() if sys.stdout.isatty() else Console(width=120)
-    status = Console(stderr=True).status(f"reading {cloud_file}…")
+    out_console = console()
+    status = console(stderr=True).status(f"reading {cloud_file}…")
     try:
         with status:
             cloud = read_cloud(cloud_file, crs=crs_override)
             if cloud.crs is None:
-                _fail(
+                fail(
                     f"{cloud_file}: the file carries no CRS, and a georeferenced DEM needs one; pass --crs, e.g. --crs EPSG:32633"
                 )
             result = build_terrain(cloud, terrain_config, progress=lambda step: status.update(f"{step}…"))
             status.update("writing files…")
             written = write_terrain(result, out)
     except (CloudFileError, CloudError, GridSizeError) as exc:
-        _fail(f"{cloud_file}: {exc}" if str(cloud_file) not in str(exc) else str(exc))
+        fail(f"{cloud_file}: {exc}" if str(cloud_file) not in str(exc) else str(exc))
 
     from rich import box
     from rich.table import Table
@@ -217,8 +208,8 @@ def terrain(
     for name, value in result.summary().items():
         table.add_row(name, f"{value:,}")
     table.add_row("resolution", f"{terrain_config.resolution_m:g} m")
-    console.print(table)
-    console.print("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in result.seconds.items()))
+    out_console.print(table)
+    out_console.print("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in result.seconds.items()))
     ground_share = result.ground.sum() / len(result.ground)
     if ground_share < 0.1:
         hint = (
@@ -226,8 +217,8 @@ def terrain(
             if terrain_config.ground == "dbscan"
             else "check the cloud's CRS units and the SMRF settings"
         )
-        Console(stderr=True).print(f"[yellow]warning:[/] only {ground_share:.1%} of the points are ground; {hint}")
-    console.print("wrote " + ", ".join(str(p) for p in written))
+        console(stderr=True).print(f"[yellow]warning:[/] only {ground_share:.1%} of the points are ground; {hint}")
+    out_console.print("wrote " + ", ".join(str(p) for p in written))
 
 
 @app.command()
@@ -264,25 +255,25 @@ def register(
     from services.register_files import write_registration
 
     if method not in METHODS:
-        _fail(f"--method {method!r} is not one of {', '.join(METHODS)}")
+        fail(f"--method {method!r} is not one of {', '.join(METHODS)}")
     model = config_model(method)
     params = _parse_params(param)
     if unknown := sorted(set(params) - set(model.model_fields)):
-        _fail(f"{method} has no parameter {', '.join(unknown)}; it has {', '.join(model.model_fields)}")
+        fail(f"{method} has no parameter {', '.join(unknown)}; it has {', '.join(model.model_fields)}")
     try:
         base = read_model(config, model).model_dump() if config else {}
         method_config = model.model_validate({**base, **params})
     except InputError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     except ValueError as exc:
-        _fail(f"{method} parameters: {_first_error(exc)}")
+        fail(f"{method} parameters: {_first_error(exc)}")
     crs_override = _parse_crs(crs) if crs else None
     try:
         check_outputs([out, save_transform, plot])
     except (OSError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
 
-    status = _stderr_console().status(f"reading {source.name} and {target.name}…")
+    status = console(stderr=True).status(f"reading {source.name} and {target.name}…")
     try:
         with status:
             init_matrix = read_transform(init) if init else None
@@ -302,9 +293,9 @@ def register(
                 initial=init_matrix,
             )
     except (CloudFileError, CloudError, TransformFileError, RegistrationError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     except OSError as exc:  # disk full, permissions: nothing was written
-        _fail(f"cannot write the outputs: {exc}")
+        fail(f"cannot write the outputs: {exc}")
 
     with np.printoptions(precision=6, suppress=True):
         typer.echo(
@@ -320,19 +311,13 @@ def register(
     typer.echo("wrote " + ", ".join(str(p) for p in (out, save_transform, plot) if p))
 
 
-def _stderr_console():
-    from rich.console import Console
-
-    return Console(stderr=True)
-
-
 def _parse_params(pairs: list[str]) -> dict[str, str]:
     """KEY=VALUE flags as a dict; pydantic converts the values to the config's types."""
     params = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            _fail(f"-p {pair!r}: expected KEY=VALUE, e.g. -p r_kd=5")
+            fail(f"-p {pair!r}: expected KEY=VALUE, e.g. -p r_kd=5")
         params[key.strip()] = value.strip()
     return params
 
@@ -343,25 +328,22 @@ def _parse_crs(text: str):
     try:
         return pyproj.CRS.from_user_input(text)
     except pyproj.exceptions.CRSError:
-        _fail(f"--crs {text!r} is not a CRS pyproj knows, e.g. EPSG:32633")
+        fail(f"--crs {text!r} is not a CRS pyproj knows, e.g. EPSG:32633")
 
 
 def _first_error(exc: Exception) -> str:
     from pydantic import ValidationError
 
-    if isinstance(exc, ValidationError):
-        error = exc.errors()[0]
-        return f"{'.'.join(str(p) for p in error['loc'])}: {error['msg']}"
-    return str(exc)
+    return describe(exc, first_only=True) if isinstance(exc, ValidationError) else str(exc)
 
 
 def _parse_start(text: str) -> datetime:
     try:
         value = datetime.fromisoformat(text.replace("Z", "+00:00"))
     except ValueError:
-        _fail(f"--start {text!r} is not an ISO 8601 time, e.g. 2026-06-12T13:00:00+02:00")
+        fail(f"--start {text!r} is not an ISO 8601 time, e.g. 2026-06-12T13:00:00+02:00")
     if value.tzinfo is None:
-        _fail("--start needs a timezone, e.g. 2026-06-12T13:00:00+02:00")
+        fail("--start needs a timezone, e.g. 2026-06-12T13:00:00+02:00")
     return value
 
 

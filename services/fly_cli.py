@@ -20,6 +20,8 @@ from pathlib import Path
 
 import typer
 
+from services.common import console, fail
+
 POSE_SOURCES = ("autopilot", "ins")
 
 
@@ -29,14 +31,6 @@ class OnComplete(str, enum.Enum):
     rtl = "rtl"
     land = "land"
     hold = "hold"
-
-
-def _fail(message: str, code: int = 1) -> None:
-    from rich.console import Console
-    from rich.markup import escape
-
-    Console(stderr=True, highlight=False).print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)
-    raise typer.Exit(code)
 
 
 def fly_command(
@@ -96,18 +90,18 @@ def fly_command(
 
     # Everything the user gave is checked before a socket is opened or a file written.
     if sensor not in SENSOR_KINDS:
-        _fail(f"--sensor {sensor!r} is not one of {', '.join(SENSOR_KINDS)}")
+        fail(f"--sensor {sensor!r} is not one of {', '.join(SENSOR_KINDS)}")
     if pose_source not in POSE_SOURCES:
-        _fail(f"--pose-source {pose_source!r} is not one of {', '.join(POSE_SOURCES)}")
+        fail(f"--pose-source {pose_source!r} is not one of {', '.join(POSE_SOURCES)}")
     if not chunk_s > 0:
-        _fail(f"--chunk must be a positive number of seconds, got {chunk_s}")
+        fail(f"--chunk must be a positive number of seconds, got {chunk_s}")
     try:
         leaf = load_leaf(leaf_file, ref=leaf_ref)
         parse_connection(mavlink)
     except (AgentError, LinkError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if out.exists() and not out.is_dir():
-        _fail(f"--out {out} exists and is not a directory")
+        fail(f"--out {out} exists and is not a directory")
     try:
         summary = _fly(
             leaf,
@@ -123,21 +117,19 @@ def fly_command(
             on_complete.value,
         )
     except (AgentError, LinkError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     except KeyboardInterrupt:
-        _fail(
+        fail(
             "interrupted: the flight was aborted (RTL) and nothing was written",
             code=130,
         )
-    from rich.console import Console
-
-    Console(highlight=False).print(
+    console().print(
         f"leaf {summary['leaf']}: {summary['items_reached']}/{summary['items_total']} items, "
         f"{summary['points']} points in {summary['chunks']} chunks → {out}"
     )
     done = summary["on_complete"]
     if done["result"] not in ("accepted", None):  # the data is written; say the vehicle did not take the order
-        Console(stderr=True, highlight=False).print(
+        console(stderr=True).print(
             f"[bold yellow]warning:[/] --on-complete {done['action']}: the vehicle answered {done['result']}; "
             "it holds where the mission ended"
         )
@@ -160,7 +152,6 @@ def _fly(
     import shutil
     import tempfile
 
-    from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -202,14 +193,13 @@ def _fly(
         stage = Path(tempfile.mkdtemp(prefix=f".{out.name or 'fly'}.", dir=parent if parent.is_dir() else None))
         try:
             chunks, poses = [], []
-            console = Console(stderr=True)
             with Progress(
                 TextColumn(f"[bold]sysid {info.system_id}[/] {{task.description}}"),
                 BarColumn(),
                 MofNCompleteColumn(),
                 TextColumn("items · {task.fields[points]} points in {task.fields[chunks]} chunks"),
                 TimeElapsedColumn(),
-                console=console,
+                console=console(stderr=True),
                 transient=False,
             ) as progress:
                 task = progress.add_task(

@@ -9,6 +9,7 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from services.common import problems
 from tst.model import Node
 from tst.serialization import format_for, loads
 from tst.validate import TSTValidationError
@@ -50,10 +51,7 @@ def read_model(path: Path, model: type[M]) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        lines = [
-            f"  - {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {_clean(e['msg'])}"
-            for e in exc.errors(include_url=False)
-        ]
+        lines = [f"  - {problem}" for problem in problems(exc, skip=())]
         raise InputError(f"{path}: invalid {model.__name__.lower()}:\n" + "\n".join(lines)) from None
 
 
@@ -66,7 +64,3 @@ def _decode(path: Path, text: str) -> Any:
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
         raise InputError(f"{path}: cannot parse: {exc}") from None
     raise InputError(f"{path}: expected a .json, .yaml or .yml file")
-
-
-def _clean(msg: str) -> str:
-    return msg.removeprefix("Value error, ")

@@ -8,10 +8,11 @@ commands so that `skyfuse --help` stays instant.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import typer
+
+from services.common import console, fail
 
 radar_app = typer.Typer(
     help="FMCW radar: UART recordings and DCA1000 captures to point clouds, and the raw-ADC simulator.",
@@ -24,25 +25,13 @@ IQ_CHOICES = ("iq", "qi")
 DOPPLER_WINDOW_CHOICES = ("hann", "hamming", "blackman", "rect")
 
 
-def _fail(message: str) -> None:
-    from services.cli import _fail as fail  # services.cli imports this module: import it when needed
-
-    fail(message)
-
-
-def _console():
-    from rich.console import Console
-
-    return Console() if sys.stdout.isatty() else Console(width=120)  # pipes and logs get whole lines
-
-
 def _read_cfg(path: Path):
     from agents.radar.config import RadarConfigError, read_cfg
 
     try:
         return read_cfg(path)
     except RadarConfigError as exc:
-        _fail(str(exc))
+        fail(str(exc))
 
 
 def _check_cloud_out(out: Path) -> None:
@@ -50,16 +39,16 @@ def _check_cloud_out(out: Path) -> None:
     from mapping.io import supported_suffixes
 
     if out.suffix.lower() not in supported_suffixes():
-        _fail(
+        fail(
             f"--out {out}: unknown cloud format {out.suffix or '(no suffix)'!r}; use one of {', '.join(supported_suffixes())}"
         )
     if not out.parent.is_dir():
-        _fail(f"--out {out}: the folder {out.parent} does not exist")
+        fail(f"--out {out}: the folder {out.parent} does not exist")
 
 
 def _choice(value: str, choices: tuple[str, ...], option: str) -> str:
     if value not in choices:
-        _fail(f"{option} {value!r} is not one of {', '.join(choices)}")
+        fail(f"{option} {value!r} is not one of {', '.join(choices)}")
     return value
 
 
@@ -67,11 +56,11 @@ def _write_cloud(detections, out: Path) -> None:
     from mapping.io import CloudFileError, write_cloud
 
     if len(detections) == 0:
-        _fail(f"no points were detected, so {out} was not written")
+        fail(f"no points were detected, so {out} was not written")
     try:
         write_cloud(detections.to_point_cloud(), out)
     except CloudFileError as exc:
-        _fail(str(exc))
+        fail(str(exc))
 
 
 def _points_summary(counts) -> str:
@@ -107,11 +96,11 @@ def uart(
     try:
         recording_data = read_uart_file(recording, config)
     except UartError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     summary = recording_data.summary
     frames = recording_data.frames
     if not frames:
-        _fail(
+        fail(
             f"{recording}: no TI UART packet found ({summary.skipped_bytes + summary.leading_bytes} bytes, "
             f"no magic word 02 01 04 03 06 05 08 07 followed by a valid packet)"
         )
@@ -119,7 +108,7 @@ def uart(
     from rich import box
     from rich.table import Table
 
-    console = _console()
+    screen = console()
     counts = [len(frame.detections) for frame in frames]
     shown = frames if verbose else frames[:first]
     if shown:
@@ -129,16 +118,16 @@ def uart(
         for frame in shown:
             tlvs = " ".join(f"{kind}×{n}" if n > 1 else str(kind) for kind, n in sorted(frame.tlv_counts.items()))
             table.add_row(str(frame.frame_number), str(len(frame.detections)), tlvs)
-        console.print(table)
+        screen.print(table)
         if len(shown) < len(frames):
-            console.print(f"… {len(frames) - len(shown)} more frames (--verbose lists them all)")
-    console.print(f"{recording.name}: {summary.frames} frames, {summary.points} points; {_points_summary(counts)}")
-    console.print(
+            screen.print(f"… {len(frames) - len(shown)} more frames (--verbose lists them all)")
+    screen.print(f"{recording.name}: {summary.frames} frames, {summary.points} points; {_points_summary(counts)}")
+    screen.print(
         f"skipped bytes {summary.skipped_bytes} (dropped packets {summary.dropped_packets}); "
         f"{summary.leading_bytes} bytes before the first magic word"
     )
     _write_cloud(recording_data.detections, out)
-    console.print(f"wrote {out}")
+    screen.print(f"wrote {out}")
 
 
 @radar_app.command("raw")
@@ -185,38 +174,31 @@ def raw(
     try:
         chain = RawChainConfig.from_radar_config(config, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as exc:
-        _fail(f"{cfg}: the chain cannot run this config: {exc}")
+        fail(f"{cfg}: the chain cannot run this config: {exc}")
     try:
         frames = read_dca1000(capture, config, layout=layout, iq_order=iq_order)
     except DCA1000Error as exc:
-        _fail(str(exc))
+        fail(str(exc))
 
     parts = []
     columns = (TextColumn("frames"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=_stderr_console(), transient=True) as progress:
+    with Progress(*columns, console=console(stderr=True), transient=True) as progress:
         for i in progress.track(range(len(frames)), total=len(frames)):
             parts.append(process_frame(frames[i], config, chain, frame_number=i))
     detections = RadarDetections.concatenate(parts)
 
-    console = _console()
-    console.print(
+    screen = console()
+    screen.print(
         f"{capture.name}: {len(frames)} frames, {len(detections)} points; {_points_summary([len(p) for p in parts])}"
     )
-    console.print(
+    screen.print(
         f"chain: {chain.cfar_kind} CFAR ({chain.cfar_dimensions}) at {chain.offset_db:g} dB, "
         f"Doppler window {chain.doppler_window}, peak grouping {'on' if chain.peak_grouping else 'off'}, "
         f"MOBF {'on' if chain.mobf else 'off'}, "
         f"angles {'az-el map' if chain.azel else 'azimuth FFT + elevation phase'}"
     )
     _write_cloud(detections, out)
-    console.print(f"wrote {out}")
-
-
-def _stderr_console():
-    # services.cli imports this module: import it when needed
-    from services.cli import _stderr_console as stderr_console
-
-    return stderr_console()
+    screen.print(f"wrote {out}")
 
 
 @radar_app.command("simulate")
@@ -244,7 +226,7 @@ def simulate(
     layout = _choice(layout, LAYOUT_CHOICES, "--layout")
     iq_order = _choice(iq_order, IQ_CHOICES, "--iq-order")
     if not out.parent.is_dir():
-        _fail(f"--out {out}: the folder {out.parent} does not exist")
+        fail(f"--out {out}: the folder {out.parent} does not exist")
     config = _read_cfg(cfg)
 
     from agents.radar.dca1000 import DCA1000Error, write_dca1000
@@ -254,25 +236,25 @@ def simulate(
     try:
         scene = read_targets(targets)
     except TargetsFileError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if not scene:
-        _fail(f"{targets}: the list of targets is empty")
+        fail(f"{targets}: the list of targets is empty")
     beyond = [i for i, t in enumerate(scene) if t.range_m > config.max_range_m]
     cube = simulate_frames(config, scene, snr_db, frames, seed, adc_scale=adc_scale)
     try:
         with replaced_atomically(out) as tmp:
             written = write_dca1000(tmp, cube, config, layout=layout, iq_order=iq_order)
     except (DCA1000Error, OSError) as exc:
-        _fail(f"{out}: {exc}")
+        fail(f"{out}: {exc}")
 
-    console = _console()
-    console.print(
+    screen = console()
+    screen.print(
         f"{len(scene)} targets, {frames} frames of {config.num_chirps_per_frame} chirps × {config.num_rx} rx × "
         f"{config.num_samples} samples, SNR {snr_db:g} dB per sample, seed {seed}"
     )
     if beyond:
-        console.print(
+        screen.print(
             f"[yellow]warning:[/] targets {', '.join(map(str, beyond))} lie beyond the maximum range "
             f"{config.max_range_m:.2f} m and alias"
         )
-    console.print(f"wrote {out} ({written:,} bytes, {layout}, {iq_order})")
+    screen.print(f"wrote {out} ({written:,} bytes, {layout}, {iq_order})")

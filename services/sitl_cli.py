@@ -13,16 +13,10 @@ import sys
 
 import typer
 
+from services.common import fail
+
 PLATFORMS = ("rmax", "techpod", "quad")
 AUTOPILOTS = ("px4", "ardupilot")
-
-
-def _fail(message: str) -> None:
-    from services.cli import (
-        _fail as fail,  # services.cli imports this module: import it when needed
-    )
-
-    fail(message)
 
 
 def _floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ...]:
@@ -34,7 +28,7 @@ def _floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ..
     except ValueError:
         values = ()
     if len(values) != count or not all(math.isfinite(v) for v in values):
-        _fail(f"{option} {text!r} must be {meaning} ({count} numbers separated by commas)")
+        fail(f"{option} {text!r} must be {meaning} ({count} numbers separated by commas)")
     return values
 
 
@@ -77,9 +71,9 @@ def sitl_command(
     from agents.sitl.vehicle import SimulatedVehicle, SitlConfig, SitlError
 
     if platform not in PLATFORMS:
-        _fail(f"--platform {platform!r} is not one of {', '.join(PLATFORMS)}")
+        fail(f"--platform {platform!r} is not one of {', '.join(PLATFORMS)}")
     if autopilot not in AUTOPILOTS:
-        _fail(f"--autopilot {autopilot!r} is not one of {', '.join(AUTOPILOTS)}")
+        fail(f"--autopilot {autopilot!r} is not one of {', '.join(AUTOPILOTS)}")
     fields: dict = {
         "platform": platform, "sysid": sysid, "connect": connect, "speedup": speedup, "autopilot": autopilot,
         "telemetry_rate_hz": telemetry_rate, "raw_sensors": raw_sensors, "signing_key_hex": signing_key,
@@ -87,24 +81,24 @@ def sitl_command(
     if home is not None:
         fields["home_lat"], fields["home_lon"], fields["home_alt_m"] = _floats(home, 3, "--home", "LAT,LON,ALT")
     if perfect and gnss_bias is not None:
-        _fail("--perfect and --gnss-bias contradict each other; give one")
+        fail("--perfect and --gnss-bias contradict each other; give one")
     if perfect:
         fields["errors"] = ErrorModel.perfect()
     elif gnss_bias is not None:
         if not 1 <= sysid <= 255:
-            _fail(f"--sysid {sysid} is not in 1..255")
+            fail(f"--sysid {sysid} is not in 1..255")
         bias = _floats(gnss_bias, 3, "--gnss-bias", "N,E,D metres")
         fields["errors"] = ErrorModel.per_vehicle(sysid).model_copy(update={"gnss_bias_m": bias})
     try:
         config = SitlConfig.make(**fields)
         vehicle = SimulatedVehicle(config, on_event=lambda line: print(line, flush=True))
     except SitlError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     signal.signal(signal.SIGTERM, lambda *_: vehicle.stop())
     try:
         vehicle.run()
     except SitlError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     except KeyboardInterrupt:
         pass
     finally:

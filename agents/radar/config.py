@@ -39,6 +39,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from services.common import describe
+
 SPEED_OF_LIGHT = 299_792_458.0  # m/s
 
 # IWR1443 BOOST antenna geometry in λ/2 units (azimuth, elevation): Rx0..3 at azimuth 0..3; the
@@ -616,12 +618,6 @@ def _number(token: str) -> int | float:
     return int(value) if value.is_integer() and "." not in token and "e" not in token.lower() else value
 
 
-def _first_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    where = ".".join(str(p) for p in err["loc"])
-    return f"{where}: {err['msg']}" if where else err["msg"]
-
-
 def parse_cfg(text: str, source: str = "<cfg>") -> RadarConfig:
     """Parse the text of a TI demo .cfg into a RadarConfig.
 
@@ -656,7 +652,7 @@ def parse_cfg(text: str, source: str = "<cfg>") -> RadarConfig:
             try:
                 item = _MODELS[command].model_validate(values)
             except ValidationError as exc:
-                raise RadarConfigError(f"{where}: {_first_error(exc)}") from None
+                raise RadarConfigError(f"{where}: {describe(exc, first_only=True)}") from None
         if found.get(command) and command not in _REPEATABLE:
             raise RadarConfigError(f"{where}: {command} was already given on line {found[command][0][0]}")
         found.setdefault(command, []).append((number, item))

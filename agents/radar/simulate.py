@@ -57,6 +57,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from agents.radar.config import SPEED_OF_LIGHT, RadarConfig
 from agents.radar.processing import window
+from services.common import describe
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
 
@@ -241,7 +242,5 @@ def read_targets(path: str | Path) -> list[Target]:
         try:
             targets.append(Target.model_validate(item))
         except ValidationError as exc:
-            err = exc.errors()[0]
-            field = ".".join(str(p) for p in err["loc"]) or "target"
-            raise TargetsFileError(f"{path}: target {i}, {field}: {err['msg']}") from None
+            raise TargetsFileError(f"{path}: target {i}, {describe(exc, first_only=True)}") from None
     return targets
