@@ -1,5 +1,8 @@
 """Files that appear whole or not at all: write under a temporary name beside the target, then rename.
 
+Libraries write one file with `replaced_atomically`; commands write their
+outputs, one file or a set, with `replaced_together` or `staged_folder`.
+
 Every file is created with mode 0o666 less the umask, as `open()` would, so
 outputs get the permissions the user asked for (tempfile's 0o600 would not).
 """
@@ -11,7 +14,7 @@ import shutil
 import tempfile
 import uuid
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 
@@ -37,31 +40,45 @@ def replaced_atomically(path: os.PathLike | str) -> Iterator[Path]:
 
 
 @contextmanager
+def staged_folder(folder: os.PathLike | str) -> Iterator[Path]:
+    """An empty hidden folder whose files move into `folder` when the block completes: all of them, or none.
+
+    The one way a command writes its outputs. The staging folder lies inside
+    `folder` when that exists, else in its nearest existing ancestor, so the
+    moves are renames on one file system and files a writer puts beside its
+    own, such as a cloud's `.prj`, move too. `folder` (and its missing
+    parents) is made only at the end; on failure the staging folder goes, and
+    `folder` is as it was, or still absent.
+    """
+    folder = Path(folder)
+    check_output_folder(folder)
+    anchor = next(p for p in (folder, *folder.parents) if p.is_dir())
+    stage = Path(tempfile.mkdtemp(dir=anchor, prefix=f".{folder.absolute().name or 'out'}.staging-"))
+    try:
+        yield stage
+        folder.mkdir(parents=True, exist_ok=True)
+        for staged in sorted(stage.iterdir()):
+            os.replace(staged, folder / staged.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+@contextmanager
 def replaced_together(paths: Sequence[os.PathLike | str]) -> Iterator[list[Path]]:
     """Stand-ins for `paths`, moved onto them only when the block completes: all of them are written, or none.
 
-    Each stand-in has its target's name, inside a hidden staging folder in the
-    target's folder (same file system, so the moves are renames), so files a
-    writer puts beside it, such as a cloud's `.prj`, move with it. The targets
-    are checked before anything is written; on failure the staging folders go
-    and every target is untouched.
+    Each stand-in has its target's name, in a `staged_folder` of the target's
+    folder, so what a writer puts beside it moves with it. The targets are
+    checked before anything is written; missing folders are made at the end.
     """
     targets = [Path(p) for p in paths]
     check_outputs(targets)
-    for target in targets:
-        if not target.parent.is_dir():
-            raise FileNotFoundError(f"{target}: the folder {target.parent} does not exist")
-    staging: dict[Path, Path] = {}
-    try:
-        for folder in dict.fromkeys(t.parent.absolute() for t in targets):
-            staging[folder] = Path(tempfile.mkdtemp(dir=folder, prefix=".staging-"))
-        yield [staging[t.parent.absolute()] / t.name for t in targets]
-        for folder, stage in staging.items():
-            for staged in sorted(stage.iterdir()):
-                os.replace(staged, folder / staged.name)
-    finally:
-        for stage in staging.values():
-            shutil.rmtree(stage, ignore_errors=True)
+    with ExitStack() as stack:
+        stages = {
+            folder: stack.enter_context(staged_folder(folder))
+            for folder in dict.fromkeys(t.parent.absolute() for t in targets)
+        }
+        yield [stages[t.parent.absolute()] / t.name for t in targets]
 
 
 def check_outputs(paths: Sequence[os.PathLike | str | None]) -> None:

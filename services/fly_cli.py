@@ -8,8 +8,8 @@ filter's at the IMU rate) and flight.json (a summary). The mission is the leaf's
 bends (params.homing, routed round the no-fly zones; not captured, as the take-off and transit are not). Once
 the last item is reached the vehicle is told `--on-complete` (rtl by default, or land, or hold: through the
 bridge's BridgeConfig.after_mission), so it does not hover at the last waypoint until its battery fails; after
-the way home, RTL's straight leg is the routed one's last. Everything is written to a staging
-directory and moved into DIR at the end, so a failed run leaves nothing.
+the way home, RTL's straight leg is the routed one's last. Everything is written to a
+`mapping.atomic.staged_folder` and moved into DIR at the end, so a failed run leaves nothing.
 Heavy modules are imported inside the command, so `skyfuse --help` is instant.
 """
 
@@ -149,8 +149,6 @@ def _fly(
     on_complete="rtl",
 ) -> dict:
     import json
-    import shutil
-    import tempfile
 
     from rich.progress import (
         BarColumn,
@@ -163,6 +161,7 @@ def _fly(
     from agents.agent import Agent, AgentConfig, AgentError, world_for_leaf
     from agents.mavlink.bridge import BridgeConfig, BridgeError, MavlinkBridge
     from delegation.profiles import AgentProfile
+    from mapping.atomic import staged_folder
     from mapping.cloud import PointCloud
     from mapping.io import CloudFileError, write_cloud
 
@@ -189,9 +188,7 @@ def _fly(
             raise AgentError(f"{exc} (is `skyfuse sitl --connect ...` running and sending to {mavlink}?)") from None
         world = world_for_leaf(leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=seed)
         agent = Agent(profile, config=config, world=world)
-        parent = out.resolve().parent
-        stage = Path(tempfile.mkdtemp(prefix=f".{out.name or 'fly'}.", dir=parent if parent.is_dir() else None))
-        try:
+        with staged_folder(out) as stage:
             chunks, poses = [], []
             with Progress(
                 TextColumn(f"[bold]sysid {info.system_id}[/] {{task.description}}"),
@@ -263,12 +260,7 @@ def _fly(
                 "chunk_times_s": [[c.t0, c.t1] for c in poses],
             }
             (stage / "flight.json").write_text(json.dumps(summary, indent=2))
-            out.mkdir(parents=True, exist_ok=True)
-            for path in sorted(stage.iterdir()):
-                shutil.move(str(path), out / path.name)
-            return summary
-        finally:
-            shutil.rmtree(stage, ignore_errors=True)
+        return summary
 
 
 def _write_poses(path: Path, chunks) -> None:

@@ -30,7 +30,6 @@ def write_plan(goal: Node, result: PlanResult, fleet: Fleet, out_dir: Path) -> l
         "plan.png": plan_png(goal, result, fleet),
     }
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     written = [out_dir / name for name in contents]
     with replaced_together(written) as stand_ins:
         for stand_in, data in zip(stand_ins, contents.values()):

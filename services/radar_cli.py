@@ -231,7 +231,7 @@ def simulate(
 
     from agents.radar.dca1000 import DCA1000Error, write_dca1000
     from agents.radar.simulate import TargetsFileError, read_targets, simulate_frames
-    from mapping.atomic import replaced_atomically
+    from mapping.atomic import replaced_together
 
     try:
         scene = read_targets(targets)
@@ -242,8 +242,8 @@ def simulate(
     beyond = [i for i, t in enumerate(scene) if t.range_m > config.max_range_m]
     cube = simulate_frames(config, scene, snr_db, frames, seed, adc_scale=adc_scale)
     try:
-        with replaced_atomically(out) as tmp:
-            written = write_dca1000(tmp, cube, config, layout=layout, iq_order=iq_order)
+        with replaced_together([out]) as (stand_in,):
+            written = write_dca1000(stand_in, cube, config, layout=layout, iq_order=iq_order)
     except (DCA1000Error, OSError) as exc:
         fail(f"{out}: {exc}")
 

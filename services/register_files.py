@@ -33,8 +33,6 @@ def write_registration(
 
     plot = convergence_png(result, truth, initial) if plot_path else None  # rendered before anything is written
     targets = [Path(p) for p in (out, transform_path, plot_path) if p]
-    for target in targets:
-        target.parent.mkdir(parents=True, exist_ok=True)
     with replaced_together(targets) as stand_ins:
         staged = iter(stand_ins)
         try:

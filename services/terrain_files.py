@@ -1,8 +1,8 @@
 """What `skyfuse terrain` writes: dem.tif, mesh.ply, ground.laz and terrain.png.
 
-All four are written into a hidden staging folder inside the output folder
-and renamed into place only when every one succeeded, so a failure never
-leaves a partial set behind. ground.laz, the slow one (LAZ compression of
+All four are written into a `mapping.atomic.staged_folder` and renamed into
+place only when every one succeeded, so a failure never leaves a partial set
+behind. ground.laz, the slow one (LAZ compression of
 most of the cloud), is written on a thread while the others are made: lazrs
 releases the GIL while it compresses.
 """
@@ -10,14 +10,12 @@ releases the GIL while it compresses.
 from __future__ import annotations
 
 import io
-import os
-import shutil
-import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from mapping.atomic import staged_folder
 from mapping.cloud import GROUND_CLASS, PointCloud
 from mapping.terrain.pipeline import TerrainResult
 
@@ -32,9 +30,7 @@ def write_terrain(result: TerrainResult, out_dir: Path) -> list[Path]:
     from mapping.terrain.export import write_geotiff, write_mesh
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=out_dir, prefix=".terrain-"))
-    try:
+    with staged_folder(out_dir) as staging:
         with ThreadPoolExecutor(max_workers=1) as background:
             ground_laz = background.submit(write_ground_cloud, result, staging / "ground.laz")
             dem = result.dem
@@ -49,16 +45,8 @@ def write_terrain(result: TerrainResult, out_dir: Path) -> list[Path]:
             write_mesh(staging / "mesh.ply", dem, result.frame)
             (staging / "terrain.png").write_bytes(terrain_png(result))
             ground_laz.result()
-            written = []
-            for name in OUTPUT_NAMES:
-                os.replace(staging / name, out_dir / name)
-                written.append(out_dir / name)
-            for sidecar in staging.iterdir():  # e.g. mesh.ply.prj
-                os.replace(sidecar, out_dir / sidecar.name)
-                written.append(out_dir / sidecar.name)
-            return written
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        sidecars = sorted(p.name for p in staging.iterdir() if p.name not in OUTPUT_NAMES)  # e.g. mesh.ply.prj
+    return [out_dir / name for name in (*OUTPUT_NAMES, *sidecars)]
 
 
 def write_ground_cloud(result: TerrainResult, path: Path) -> None:
