@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from mavlink_peers import free_udp_port, log_tail, peer_process, sitl_command, skyfuse, wait_until
 
 from agents.mavlink import MavlinkBridge
-from agents.mavlink.mission import plan_mission as mavlink_mission
+from agents.mavlink.mission import survey_mission
 from delegation.cando import can_do
 from delegation.context import DelegationContext
 from delegation.plan import plan_mission
@@ -124,7 +124,7 @@ def test_every_leaf_carries_its_way_home_round_a_zone_and_its_mission_keeps_the_
         assert straight < p.keep_out_m, (agent_id, straight)  # RTL from the path's end would cut the margin
         assert p.homing and {w.alt for w in p.homing} == {p.altitude_m}
         # the mission as the bridge plans it for the leaf, and RTL's leg home from its last item
-        items = mavlink_mission(
+        items = survey_mission(
             list(p.path),
             homing=list(p.homing),
             home=(home[1], home[0], 0.0),
@@ -203,7 +203,7 @@ def test_a_plan_written_before_the_way_home_was_kept_still_loads_and_flies_strai
     leaf_params = json_schema()["$defs"]["ScanMapSingleParams"]["properties"]
     assert leaf_params["homing"]["items"] == {"$ref": "#/$defs/Waypoint"}
     rmax = leaves(old)["rmax0"]
-    items = mavlink_mission(list(rmax.params.path), homing=list(rmax.params.homing)).items
+    items = survey_mission(list(rmax.params.path), homing=list(rmax.params.homing)).items
     assert [i.kind for i in items] == ["takeoff"] + ["waypoint"] * len(rmax.params.path)
 
 

@@ -271,7 +271,7 @@ STARTS = {"rmax0": (X0 - 1000, Y0 + 150), "fw0": (X0 - 1000, Y0 + 450)}
 
 
 def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the_margin():
-    from agents.mavlink.mission import plan_mission as mavlink_mission
+    from agents.mavlink.mission import survey_mission
 
     goal = node_from_dict(
         {
@@ -304,7 +304,7 @@ def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the
         # the straight line the vehicle flew before, from take-off to the entry, crosses the wall
         assert shapely.LineString([home, path.waypoints[0]]).intersects(wall)
         # the mission as uploaded: take-off at home, then the leaf's waypoints
-        items = mavlink_mission(
+        items = survey_mission(
             list(leaf.params.path),
             home=(agent.start.lat, agent.start.lon, 0.0),
             fixed_wing=agent.platform == "fixed-wing",

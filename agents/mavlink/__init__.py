@@ -32,7 +32,7 @@ from agents.mavlink.mission import (
     MissionItem,
     MissionPlan,
     MissionTransferError,
-    plan_mission,
+    survey_mission,
 )
 from agents.mavlink.modes import ModeError
 from agents.mavlink.telemetry import (
@@ -69,6 +69,6 @@ __all__ = [
     "StartResult",
     "VehicleInfo",
     "parse_connection",
-    "plan_mission",
+    "survey_mission",
     "samples_to_trajectory",
 ]

@@ -3,7 +3,7 @@
 `MavlinkBridge.fly_waypoints` reads like the procedure a ground station follows:
 
     wait_heartbeat                    autopilot dialect from HEARTBEAT.autopilot (PX4, ArduPilot, generic)
-    plan_mission + upload_mission     take-off item first, speed item if asked, one NAV_WAYPOINT per waypoint,
+    survey_mission + upload_mission   take-off item first, speed item if asked, one NAV_WAYPOINT per waypoint,
                                       then one per bend of the way home (routed round the no-fly zones)
     PX4 / generic:                    arm → NAV_TAKEOFF (param7 AMSL) → climb → DO_SET_MODE AUTO.MISSION → MISSION_START
     ArduPilot Copter:                 DO_SET_MODE GUIDED → arm → NAV_TAKEOFF (param7 above home) → climb → AUTO → MISSION_START
@@ -64,7 +64,7 @@ from agents.mavlink.mission import (
     MissionItem,
     MissionPlan,
     download_mission,
-    plan_mission,
+    survey_mission,
     upload_mission,
 )
 from agents.mavlink.modes import (
@@ -564,7 +564,7 @@ class MavlinkBridge:
     ) -> MissionPlan:
         v = self._require_vehicle()
         home = self.home
-        return plan_mission(
+        return survey_mission(
             waypoints,
             dialect=v.autopilot,
             home_item=v.autopilot == "ardupilot" and self.config.ardupilot_home_item,

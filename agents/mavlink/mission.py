@@ -101,7 +101,7 @@ def _e7(deg: float) -> int:
     return round(deg * 1e7)
 
 
-def plan_mission(
+def survey_mission(
     waypoints: list[Waypoint],
     *,
     dialect: str = "px4",
