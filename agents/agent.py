@@ -59,6 +59,8 @@ import pyproj
 from pydantic import BaseModel, ConfigDict, Field
 
 from agents.estimation import EstimationError, InsGnssConfig, InsGnssStream
+from agents.mavlink.link import mavlink
+from agents.mavlink.mission import NO_MISSION_ITEM
 from agents.platforms import euler_from_quat_ned
 from delegation.messages import Bid, CallForProposals, DelegateReply, DelegateRequest
 from delegation.module import DelegationModule
@@ -405,13 +407,14 @@ def capture_chunk(
     return cloud, returns
 
 
-_HIGHRES_MAG_BITS = 0x1C0  # HIGHRES_IMU fields_updated: xmag, ymag, zmag (bits 6–8)
+_HIGHRES_MAG_BITS = (
+    mavlink.HIGHRES_IMU_UPDATED_XMAG | mavlink.HIGHRES_IMU_UPDATED_YMAG | mavlink.HIGHRES_IMU_UPDATED_ZMAG
+)
 
-# MAV_CMD_SET_MESSAGE_INTERVAL (511) and the raw streams' message ids. Interval 0 asks for a stream at its default
+# The raw streams' message ids, for MAV_CMD_SET_MESSAGE_INTERVAL. Interval 0 asks for a stream at its default
 # rate (pose_source="ins" reads them); −1 stops it: an onboard-pose agent does not read them, and at a high
 # --speedup they are most of the link's traffic.
-_SET_MESSAGE_INTERVAL = 511
-_RAW_STREAMS = {"HIGHRES_IMU": 105, "GPS_RAW_INT": 24}
+_RAW_STREAMS = {"HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT}
 
 
 class InsPoses:
@@ -474,7 +477,7 @@ class InsPoses:
             self._imu_in.append(
                 (msg.time_usec * 1e-6, (msg.xgyro, msg.ygyro, msg.zgyro), (msg.xacc, msg.yacc, msg.zacc), mag)
             )
-        elif kind == "GPS_RAW_INT" and msg.fix_type >= 3:
+        elif kind == "GPS_RAW_INT" and msg.fix_type >= mavlink.GPS_FIX_TYPE_3D_FIX:
             h_acc, v_acc = getattr(msg, "h_acc", 0), getattr(msg, "v_acc", 0)
             sigma = (h_acc / 1000.0, h_acc / 1000.0, v_acc / 1000.0) if h_acc > 0 and v_acc > 0 else None
             self._gnss_in.append((msg.time_usec * 1e-6, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, sigma))
@@ -802,7 +805,7 @@ def _past(msg, survey_end: int) -> bool:
     """A MISSION_ITEM_REACHED or MISSION_CURRENT that says the vehicle is done with item `survey_end`."""
     if msg.get_type() == "MISSION_ITEM_REACHED":
         return msg.seq >= survey_end
-    return survey_end < msg.seq < 0xFFFF  # MISSION_CURRENT: the item now flown to (0xFFFF: none)
+    return survey_end < msg.seq < NO_MISSION_ITEM  # MISSION_CURRENT: the item now flown to
 
 
 def _flight_state(capture_from, capture_to) -> str:
@@ -820,7 +823,7 @@ _CANCEL_JOIN_S = 15.0
 def _set_raw_streams(bridge, interval: float) -> None:
     """MAV_CMD_SET_MESSAGE_INTERVAL for both raw streams: 0 their default rate, −1 off. Best effort: refusals are logged."""
     for name, msg_id in _RAW_STREAMS.items():
-        result = bridge.command(_SET_MESSAGE_INTERVAL, float(msg_id), interval, timeout_s=0.5, retries=1)
+        result = bridge.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval, timeout_s=0.5, retries=1)
         if not result.accepted:
             log.info("setting %s's interval to %g: %s", name, interval, result.result)
 

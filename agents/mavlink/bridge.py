@@ -60,6 +60,7 @@ from agents.mavlink.link import (
     mavlink,
 )
 from agents.mavlink.mission import (
+    NO_MISSION_ITEM,
     MissionError,
     MissionItem,
     MissionPlan,
@@ -240,15 +241,12 @@ _RESULTS = {
     mavlink.MAV_RESULT_UNSUPPORTED: "unsupported",
     mavlink.MAV_RESULT_FAILED: "failed",
     mavlink.MAV_RESULT_IN_PROGRESS: "in_progress",
-    6: "cancelled",  # MAV_RESULT_CANCELLED
+    6: "cancelled",  # MAV_RESULT_CANCELLED (MAVLink 2023+; pymavlink 2.4.x's dialect has no name for it)
 }
 
 
 class _Cancelled(Exception):
     """fly_waypoints' cancel event was set (internal: turned into an aborted report)."""
-
-
-_MISSION_STATE_COMPLETE = 5  # MISSION_STATE_COMPLETE (MISSION_CURRENT.mission_state, a MAVLink 2 extension)
 
 
 @dataclass
@@ -726,12 +724,12 @@ class MavlinkBridge:
                     elif msg is not None:  # MISSION_CURRENT
                         state = getattr(msg, "mission_state", 0)
                         has_state = has_state or state != 0
-                        if state == _MISSION_STATE_COMPLETE and self._plausible_total(
+                        if state == mavlink.MISSION_STATE_COMPLETE and self._plausible_total(
                             getattr(msg, "total", 0), report, flown
                         ):
                             mark(last, True, including=True)
                             report.completed_by = "mission_state"
-                        elif msg.seq > last and msg.seq < 0xFFFF:
+                        elif last < msg.seq < NO_MISSION_ITEM:
                             mark(last, True, including=True)
                             report.completed_by = "mission_current"
                         else:

@@ -37,6 +37,9 @@ if TYPE_CHECKING:
 
 mavlink = mavutil.mavlink
 
+# MISSION_CURRENT.seq when the vehicle flies no item (UINT16_MAX).
+NO_MISSION_ITEM = 0xFFFF
+
 ItemKind = Literal["home", "takeoff", "speed", "waypoint", "homing"]
 
 

@@ -51,6 +51,8 @@ from mapping.pose import (
     quat_normalize,
 )
 
+_HDG_UNKNOWN = 65535  # GLOBAL_POSITION_INT.hdg: UINT16_MAX when the heading is not known
+
 AttitudeSource = Literal["quaternion", "euler", "heading", "none"]
 
 
@@ -168,8 +170,9 @@ class PoseTracker:
         q, source = self._q_ned_frd, self._attitude_source
         if q is None or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
             # No attitude stream: the heading (cdeg from north, UINT16_MAX if unknown) gives yaw only.
-            yaw = math.radians(msg.hdg / 100.0) if msg.hdg != 65535 else 0.0
-            q, source = quat_from_euler_ned(0.0, 0.0, yaw), ("heading" if msg.hdg != 65535 else "none")
+            known = msg.hdg != _HDG_UNKNOWN
+            yaw = math.radians(msg.hdg / 100.0) if known else 0.0
+            q, source = quat_from_euler_ned(0.0, 0.0, yaw), ("heading" if known else "none")
         return PoseSample(
             time_s=msg.time_boot_ms / 1000.0,
             received_s=time.monotonic(),
