@@ -21,7 +21,7 @@ delegation module beside the platform's executor. Here:
   the autopilot's estimate (GLOBAL_POSITION_INT + ATTITUDE_QUATERNION). "ins"
   runs the agent's own INS/GNSS filter (`agents.estimation`, the paper's 50 Hz
   predict / 20 Hz update) on the vehicle's raw HIGHRES_IMU and GPS_RAW_INT,
-  recorded from the bridge's link during the flight: the pose for
+  as the bridge decodes them (agents.mavlink.samples) during the flight: the pose for
   georeferencing when the autopilot provides none (see `InsPoses`).
 - **Output.** `CloudChunk`s: a `mapping.cloud.PointCloud` in the mission's
   UTM CRS (the world's) with per-point time and sensor attributes, the
@@ -59,15 +59,14 @@ import pyproj
 from pydantic import BaseModel, ConfigDict, Field
 
 from agents.estimation import EstimationError, InsGnssConfig, InsGnssStream
-from agents.mavlink.link import mavlink
 from agents.mavlink.mission import NO_MISSION_ITEM
-from agents.platforms import euler_from_quat_ned
+from agents.mavlink.samples import ImuSample, MissionProgress
 from delegation.messages import Bid, CallForProposals, DelegateReply, DelegateRequest
 from delegation.module import DelegationModule
 from delegation.profiles import AgentProfile
 from mapping.cloud import PointCloud
 from mapping.integrate import integrate_points
-from mapping.pose import Pose, Trajectory, quat_enu_flu_to_ned_frd
+from mapping.pose import Pose, Trajectory
 from tst.model import ScanMapSingleNode, node_from_dict
 
 log = logging.getLogger(__name__)
@@ -407,27 +406,16 @@ def capture_chunk(
     return cloud, returns
 
 
-_HIGHRES_MAG_BITS = (
-    mavlink.HIGHRES_IMU_UPDATED_XMAG | mavlink.HIGHRES_IMU_UPDATED_YMAG | mavlink.HIGHRES_IMU_UPDATED_ZMAG
-)
-
-# The raw streams' message ids, for MAV_CMD_SET_MESSAGE_INTERVAL. Interval 0 asks for a stream at its default
-# rate (pose_source="ins" reads them); −1 stops it: an onboard-pose agent does not read them, and at a high
-# --speedup they are most of the link's traffic.
-_RAW_STREAMS = {"HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT}
-
-
 class InsPoses:
-    """The agent's own INS/GNSS poses: the vehicle's raw IMU and GNSS, recorded from the link, filtered as they come.
+    """The agent's own INS/GNSS poses: the vehicle's raw IMU and GNSS, from the bridge, filtered as they come.
 
-    - **In.** HIGHRES_IMU (xgyro/ygyro/zgyro rad/s, xacc/yacc/zacc m/s², body
-      FRD, time_usec) and GPS_RAW_INT (lat/lon degE7, alt mm AMSL, h_acc/v_acc
-      mm as the fix's σ when given, time_usec; fixes below 3D are skipped) are
-      taken from `bridge.link.subscribe` on the link's reader thread, which only
-      appends them; the fixes become local NED metres about the bridge's home
-      (`mapping.geo.geodetic2enu`, batched) on the caller's thread.
+    - **In.** The bridge's `raw_sensors()` queue: `ImuSample`s (HIGHRES_IMU,
+      body FLU) and `GnssFix`es (GPS_RAW_INT, WGS84, σ when given; fixes below
+      3D are skipped), decoded on the link's reader thread and drained here, on
+      the caller's thread, into `agents.estimation.InsGnssStream` about the
+      bridge's home.
     - **Streams.** Both are asked for at the vehicle's default rate
-      (MAV_CMD_SET_MESSAGE_INTERVAL with interval 0), so a stream that an
+      (`bridge.set_raw_sensor_streams(0)`), so a stream that an
       earlier autopilot-pose flight stopped comes back; on the skyfuse SITL that
       is 50 Hz and 20 Hz. A vehicle that sends neither within `raw_wait_s`
       fails with an AgentError naming what is missing.
@@ -435,7 +423,7 @@ class InsPoses:
       over `ins_align_s` of IMU data with the vehicle at rest (roll, pitch and
       gyro bias from the IMU, position from the fixes). Heading is not
       observable from a static IMU without a magnetometer; it is taken from the
-      autopilot's attitude at that moment (its ATTITUDE_QUATERNION yaw: on the
+      autopilot's `Attitude` at that moment (its ATTITUDE_QUATERNION yaw: on the
       SITL the true heading plus the vehicle's ~0.01 rad attitude bias, within
       the filter's `initial_yaw_sigma_rad`), not from GNSS course, which needs
       the vehicle to move.
@@ -457,50 +445,32 @@ class InsPoses:
     the bias, as its autopilot cloud is.
     """
 
-    MESSAGES = tuple(_RAW_STREAMS)
+    MESSAGES = ("HIGHRES_IMU", "GPS_RAW_INT")
 
     def __init__(self, bridge, config: AgentConfig, to_local: Callable[[np.ndarray], np.ndarray]):
         self.bridge, self.config, self.to_local = bridge, config, to_local
-        self.stream = InsGnssStream(config.ins, hold_back_s=0.2)
-        self.home = None
-        self._imu_in: list = []
-        self._gnss_in: list = []
+        self.stream: InsGnssStream | None = None  # made in align(), about the vehicle's home once it is known
         self._seen: set[str] = set()
-        self._unsubscribe = bridge.link.subscribe(self._on_message, self.MESSAGES)
-
-    def _on_message(self, msg) -> None:  # the link's reader thread: append only (list.append is atomic)
-        kind = msg.get_type()
-        self._seen.add(kind)
-        if kind == "HIGHRES_IMU":
-            updated = getattr(msg, "fields_updated", 0)
-            mag = (msg.xmag, msg.ymag, msg.zmag) if updated & _HIGHRES_MAG_BITS == _HIGHRES_MAG_BITS else None
-            self._imu_in.append(
-                (msg.time_usec * 1e-6, (msg.xgyro, msg.ygyro, msg.zgyro), (msg.xacc, msg.yacc, msg.zacc), mag)
-            )
-        elif kind == "GPS_RAW_INT" and msg.fix_type >= mavlink.GPS_FIX_TYPE_3D_FIX:
-            h_acc, v_acc = getattr(msg, "h_acc", 0), getattr(msg, "v_acc", 0)
-            sigma = (h_acc / 1000.0, h_acc / 1000.0, v_acc / 1000.0) if h_acc > 0 and v_acc > 0 else None
-            self._gnss_in.append((msg.time_usec * 1e-6, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, sigma))
+        self._sensors = bridge.raw_sensors()  # ImuSample and GnssFix, queued on the link's reader thread
 
     def close(self) -> None:
-        self._unsubscribe()
+        self._sensors.close()
 
     def request_streams(self) -> None:
-        _set_raw_streams(self.bridge, 0.0)  # the vehicle may send them anyway; missing ones fail in align()
+        self.bridge.set_raw_sensor_streams(0.0)  # the vehicle may send them anyway; missing ones fail in align()
 
     def _drain(self) -> None:
-        """Hand what the reader thread recorded to the filter's buffers (fixes as NED about home)."""
-        from mapping.geo import geodetic2enu
-
-        imu, self._imu_in = self._imu_in, []
-        gnss, self._gnss_in = self._gnss_in, []
-        for t, gyro, accel, mag in imu:
-            self.stream.add_imu(t, gyro, accel, mag)
-        if gnss and self.home is not None:
-            lat, lon, alt = (np.array([g[i] for g in gnss]) for i in (1, 2, 3))
-            e, n, u = geodetic2enu(lon, lat, alt, self.home.lon_deg, self.home.lat_deg, self.home.alt_amsl_m)
-            for g, ned in zip(gnss, np.column_stack([n, e, -u])):
-                self.stream.add_gnss(g[0], ned, g[4])
+        """Hand what the reader thread queued to the filter's buffers (fixes below 3D are skipped)."""
+        fixes = []
+        for sample in self._sensors.drain():
+            if isinstance(sample, ImuSample):
+                self._seen.add("HIGHRES_IMU")
+                self.stream.add_imu(sample)
+            else:
+                self._seen.add("GPS_RAW_INT")
+                if sample.is_3d:
+                    fixes.append(sample)
+        self.stream.add_gnss(fixes)
 
     def align(self) -> None:
         """Wait (wall `raw_wait_s`) for the raw streams and `ins_align_s` of them, then align on the ground."""
@@ -509,9 +479,10 @@ class InsPoses:
             pose = bridge.wait_position(c.raw_wait_s)
         except Exception as exc:  # noqa: BLE001  BridgeError: no position, so no home either
             raise AgentError(f"pose_source='ins': {exc}") from None
-        self.home = bridge.home
-        if self.home is None:
+        home = bridge.home
+        if home is None:
             raise AgentError("pose_source='ins': the vehicle's home (the NED origin of its GNSS fixes) is unknown")
+        self.stream = InsGnssStream(home.lonlatalt, c.ins, hold_back_s=0.2)
         speed = float(np.linalg.norm(pose.velocity_enu_mps))
         if speed > 0.5:
             raise AgentError(
@@ -538,15 +509,14 @@ class InsPoses:
                     f"the alignment needs {c.ins_align_s:g} s"
                 )
             time.sleep(0.01)
-        first = min(s[0] for s in self.stream._imu)
+        first = self.stream.buffered_imu_start
         if abs(first - pose.time_s) > 60.0:
             raise AgentError(
                 f"HIGHRES_IMU time_usec ({first:.1f} s) is not on the vehicle's boot clock "
                 f"(time_boot_ms {pose.time_s:.1f} s): the INS poses could not be matched to the returns"
             )
-        _, _, yaw = euler_from_quat_ned(quat_enu_flu_to_ned_frd(np.asarray(pose.quaternion_enu_flu)))
         try:
-            self.stream.align(yaw, duration_s=c.ins_align_s)
+            self.stream.align(pose.attitude, duration_s=c.ins_align_s)  # its heading: the autopilot's, at rest
         except EstimationError as exc:
             raise AgentError(f"the INS alignment failed: {exc}") from None
 
@@ -575,7 +545,7 @@ class InsPoses:
         if traj is None:
             return None
         e, n, u = traj.translations.T
-        lon, lat, h = enu2geodetic(e, n, u, self.home.lon_deg, self.home.lat_deg, self.home.alt_amsl_m)
+        lon, lat, h = enu2geodetic(e, n, u, *self.stream.origin)
         return Trajectory(traj.times, traj.rotations_wxyz, self.to_local(np.column_stack([lon, lat, h])))
 
 
@@ -655,7 +625,9 @@ class LeafFlight:
                 self.ins.request_streams()
                 self.ins.align()  # on the ground, before the worker arms and takes off
             else:
-                _set_raw_streams(bridge, -1.0)  # best effort: an autopilot that refuses keeps sending; nothing breaks
+                bridge.set_raw_sensor_streams(
+                    -1.0
+                )  # best effort: an autopilot that refuses keeps sending; nothing breaks
         except BaseException:
             if self.ins is not None:
                 self.ins.close()
@@ -677,7 +649,7 @@ class LeafFlight:
         # The link's reader thread hands out mission progress and poses in the order they came, the worker's
         # events may lag both: this inbox tells when the survey has ended before the worker's event says at what
         # time, so no chunk runs on into the way home meanwhile.
-        progress = bridge.link.inbox(["MISSION_ITEM_REACHED", "MISSION_CURRENT"])
+        progress = bridge.mission_progress()
         self._worker.start()
         reached, total, survey_end = 0, None, None
         capture_from = None if not c.capture_during_transit else -np.inf
@@ -801,11 +773,11 @@ class LeafFlight:
             self._worker.join(timeout_s)
 
 
-def _past(msg, survey_end: int) -> bool:
-    """A MISSION_ITEM_REACHED or MISSION_CURRENT that says the vehicle is done with item `survey_end`."""
-    if msg.get_type() == "MISSION_ITEM_REACHED":
-        return msg.seq >= survey_end
-    return survey_end < msg.seq < NO_MISSION_ITEM  # MISSION_CURRENT: the item now flown to
+def _past(progress: MissionProgress, survey_end: int) -> bool:
+    """Mission progress that says the vehicle is done with item `survey_end`."""
+    if progress.event == "reached":
+        return progress.seq >= survey_end
+    return survey_end < progress.seq < NO_MISSION_ITEM  # the item now flown to
 
 
 def _flight_state(capture_from, capture_to) -> str:
@@ -818,14 +790,6 @@ def _flight_state(capture_from, capture_to) -> str:
 # Wall seconds to wait for fly_waypoints to honour its cancel event (it polls it every ~0.1 s; a set-up step in
 # flight, e.g. a mission upload with its retries, finishes its own timeout first).
 _CANCEL_JOIN_S = 15.0
-
-
-def _set_raw_streams(bridge, interval: float) -> None:
-    """MAV_CMD_SET_MESSAGE_INTERVAL for both raw streams: 0 their default rate, −1 off. Best effort: refusals are logged."""
-    for name, msg_id in _RAW_STREAMS.items():
-        result = bridge.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval, timeout_s=0.5, retries=1)
-        if not result.accepted:
-            log.info("setting %s's interval to %g: %s", name, interval, result.result)
 
 
 def _latest_time(stream) -> float | None:

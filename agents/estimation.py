@@ -75,6 +75,12 @@ Time: every timestamp is seconds on the *measurements'* clock; for the
 simulated vehicle that is its simulated time (MAVLink time_boot_ms / 1000 or
 time_usec / 1e6). The filter never reads a wall clock.
 
+Input in flight: `InsGnssStream` takes the bridge's typed samples
+(`agents.mavlink.samples`: IMU in body FLU, fixes in WGS84) and changes their
+basis into the mechanisation frame at its edge (FLU → FRD: y and z negated;
+fixes → NED about the stream's origin): sign flips and a swap, exact, so the
+filter's arithmetic is that of NED/FRD input.
+
 Output: `InsGnssResult.trajectory()` is a `mapping.pose.Trajectory` in local
 ENU / FLU about the same origin, converted once here (`ned2enu`,
 `quat_ned_frd_to_enu_flu`), for `mapping.integrate` when the autopilot
@@ -85,24 +91,32 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from agents.platforms import (
+    euler_from_quat_ned,
     quat_from_euler_ned,  # also for callers: n(NED)-from-b(FRD) of ZYX Euler angles
 )
+from mapping.geo import LonLatAlt, geodetic2enu
 from mapping.pose import (
     Trajectory,
+    flu_to_frd,
     ned2enu,
+    quat_enu_flu_to_ned_frd,
     quat_from_rotvec,
     quat_multiply,
     quat_ned_frd_to_enu_flu,
     quat_normalize,
     quat_to_matrix,
 )
+
+if TYPE_CHECKING:
+    from agents.mavlink.samples import Attitude, GnssFix, ImuSample
 
 STATE_SIZE = 15
 _P, _V, _TH, _BG, _BA = (
@@ -343,6 +357,11 @@ class InitialState:
         object.__setattr__(self, "q_ned_frd", quat_normalize(q))
 
 
+def yaw_ned(q_enu_flu: np.ndarray) -> float:
+    """The heading (rad from north, clockwise: the filter's NED yaw) of an ENU-from-FLU attitude."""
+    return euler_from_quat_ned(quat_enu_flu_to_ned_frd(np.asarray(q_enu_flu)))[2]
+
+
 def align_static(
     imu: ImuSamples,
     gnss: GnssFixes,
@@ -438,6 +457,11 @@ class InsGnssFilter:
     def time_s(self) -> float:
         self._require()
         return self._time
+
+    @property
+    def has_imu_sample(self) -> bool:
+        """An IMU sample is held: the state can be propagated (to a fix's time, or over a gap)."""
+        return self._time is not None and self._held is not None
 
     @property
     def position_ned(self) -> np.ndarray:
@@ -762,7 +786,7 @@ def run_ins_gnss(
     for j, k in enumerate(range(start, len(imu.times))):
         t = imu.times[k]
         while fix < len(gnss) and gnss.times[fix] <= t:
-            if filt._held is not None or gnss.times[fix] <= filt.time_s:  # else nothing to propagate with
+            if filt.has_imu_sample or gnss.times[fix] <= filt.time_s:  # else nothing to propagate with
                 filt.update_gnss(
                     gnss.times[fix],
                     gnss.position_ned[fix],
@@ -774,8 +798,8 @@ def run_ins_gnss(
         filt.predict_imu(t, imu.gyro_frd[k], imu.accel_frd[k])
         if imu.mag_frd is not None:
             filt.update_mag(t, imu.mag_frd[k])
-        out["p"][j], out["v"][j], out["q"][j] = filt._p, filt._v, filt._q
-        out["bg"][j], out["ba"][j] = filt._bg, filt._ba
+        out["p"][j], out["v"][j], out["q"][j] = filt.position_ned, filt.velocity_ned, filt.q_ned_frd
+        out["bg"][j], out["ba"][j] = filt.gyro_bias, filt.accel_bias
         out["sp"][j], out["sa"][j] = filt.position_sigma_m(), filt.attitude_sigma_rad()
     return InsGnssResult(
         imu.times[start:].copy(),
@@ -800,8 +824,14 @@ def run_ins_gnss(
 class InsGnssStream:
     """The filter fed in real time: measurements arrive in bursts (a MAVLink link), possibly a little out of order.
 
-    `add_imu` / `add_gnss` buffer samples; `align` runs `align_static` on what
-    is buffered (the vehicle at rest) and starts the filter there; `process`
+    `add_imu` / `add_gnss` buffer the bridge's samples (`agents.mavlink.samples`:
+    `ImuSample` in body FLU, `GnssFix` in WGS84), which enter the filter's
+    mechanisation frame here: body FLU → FRD (`flu_to_frd`, y and z negated),
+    fixes → local NED about `origin` (`mapping.geo.geodetic2enu`, batched, then
+    the axis swap), both exact changes of basis that leave the filter's
+    arithmetic as it was. `align` runs `align_static` on what is buffered (the
+    vehicle at rest), its heading from the autopilot's `Attitude`, and starts
+    the filter there; `process`
     then feeds the filter, in time order, every buffered sample older than the
     newest IMU time minus `hold_back_s` (so a fix that arrives just after the
     IMU sample of the same instant is still applied in order). IMU samples
@@ -812,13 +842,14 @@ class InsGnssStream:
 
     The output is the filter's state after every IMU sample (the paper's
     50 Hz pose stream): `trajectory(t0, t1)` as a `mapping.pose.Trajectory`
-    in local ENU / FLU about the fixes' NED origin. Single-threaded: the
-    caller hands samples over from its reader thread.
+    in local ENU / FLU about `origin`. Single-threaded: the caller hands
+    samples over from its reader thread.
     """
 
-    def __init__(self, config: InsGnssConfig | None = None, *, hold_back_s: float = 0.2):
+    def __init__(self, origin: LonLatAlt, config: InsGnssConfig | None = None, *, hold_back_s: float = 0.2):
         if not hold_back_s >= 0:
             raise EstimationError(f"hold_back_s must be ≥ 0, got {hold_back_s!r}")
+        self.origin = LonLatAlt(*(float(v) for v in origin))
         self.config = config or InsGnssConfig()
         self.hold_back_s = float(hold_back_s)
         self.filter: InsGnssFilter | None = None
@@ -838,35 +869,48 @@ class InsGnssStream:
 
     # --- in ---------------------------------------------------------------
 
-    def add_imu(self, time_s: float, gyro_frd, accel_frd, mag_frd=None) -> None:
-        """An IMU sample; `mag_frd` (gauss, FRD), the magnetometer reading of the same instant, if there is one."""
-        t = float(time_s)
-        gyro = np.asarray(gyro_frd, dtype=np.float64).reshape(3)
-        accel = np.asarray(accel_frd, dtype=np.float64).reshape(3)
+    def add_imu(self, sample: ImuSample) -> None:
+        """An IMU sample (body FLU), with the magnetometer reading of the same instant if it has one."""
+        t = float(sample.time_s)
+        gyro = flu_to_frd(np.asarray(sample.gyro_flu, dtype=np.float64).reshape(3))
+        accel = flu_to_frd(np.asarray(sample.accel_flu, dtype=np.float64).reshape(3))
         if not (math.isfinite(t) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
             self.dropped_imu += 1
             return
-        mag = None if mag_frd is None else np.asarray(mag_frd, dtype=np.float64).reshape(3)
+        mag = None if sample.mag_flu is None else flu_to_frd(np.asarray(sample.mag_flu, dtype=np.float64).reshape(3))
         if mag is not None and not np.all(np.isfinite(mag)):
             mag = None
         self._imu.append((t, gyro, accel, mag))
         self._newest_imu = max(self._newest_imu, t)
         self.imu_received += 1
 
-    def add_gnss(self, time_s: float, position_ned, sigma_m=None) -> None:
-        t = float(time_s)
-        p = np.asarray(position_ned, dtype=np.float64).reshape(3)
-        if not (math.isfinite(t) and np.all(np.isfinite(p))):
+    def add_gnss(self, fixes: Sequence[GnssFix]) -> None:
+        """GNSS fixes (WGS84, with their σ along east, north, up if known), as local NED about `origin`, batched."""
+        fixes = list(fixes)
+        if not fixes:
             return
-        s = None if sigma_m is None else np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), (3,)).copy()
-        self._gnss.append((t, p, s))
-        self.fixes_received += 1
+        lon, lat, alt = (np.array([f.position[i] for f in fixes], dtype=np.float64) for i in range(3))
+        e, n, u = geodetic2enu(lon, lat, alt, *self.origin)
+        for fix, p in zip(fixes, np.column_stack([n, e, -u])):
+            t = float(fix.time_s)
+            if not (math.isfinite(t) and np.all(np.isfinite(p))):
+                continue
+            s = (
+                None if fix.sigma_enu_m is None else np.array(fix.sigma_enu_m, dtype=np.float64)[[1, 0, 2]]
+            )  # σ: N, E, D
+            self._gnss.append((t, p, s))
+            self.fixes_received += 1
 
     # --- alignment --------------------------------------------------------
 
     @property
     def aligned(self) -> bool:
         return self.filter is not None
+
+    @property
+    def buffered_imu_start(self) -> float | None:
+        """The oldest IMU time waiting (measurement clock); before alignment, where `align` would start."""
+        return min(s[0] for s in self._imu) if self._imu else None
 
     def buffered_span_s(self) -> float:
         """Seconds (measurement clock) of IMU data waiting; before alignment, what `align` would use."""
@@ -875,8 +919,11 @@ class InsGnssStream:
         times = [s[0] for s in self._imu]
         return max(times) - min(times)
 
-    def align(self, yaw_rad: float, *, duration_s: float = 1.0) -> InitialState:
-        """Static coarse alignment (`align_static`) on the buffered samples; the filter starts from it."""
+    def align(self, heading: Attitude, *, duration_s: float = 1.0) -> InitialState:
+        """Static coarse alignment (`align_static`) on the buffered samples, yaw from `heading`; the filter starts there.
+
+        `heading` is the autopilot's attitude (ENU-from-FLU): only its yaw is used, the rest the IMU gives.
+        """
         if self.filter is not None:
             raise EstimationError("the stream is aligned already")
         imu = sorted(self._imu, key=lambda s: s[0])
@@ -890,7 +937,7 @@ class InsGnssStream:
         initial = align_static(
             ImuSamples(np.array([s[0] for s in imu]), np.array([s[1] for s in imu]), np.array([s[2] for s in imu])),
             GnssFixes(np.array([s[0] for s in gnss]), np.array([s[1] for s in gnss])),
-            yaw_rad,
+            yaw_ned(heading.quaternion_enu_flu),
             duration_s=duration_s,
             gravity_mps2=self.config.gravity_mps2,
         )
@@ -927,8 +974,8 @@ class InsGnssStream:
                 filt, ready_gnss, fix, lambda tf, t=t: tf <= t
             )  # a fix at the sample's own time: after it
             self._times.append(t)
-            self._p.append(filt._p.copy())
-            self._q.append(filt._q.copy())
+            self._p.append(filt.position_ned)
+            self._q.append(filt.q_ned_frd)
             used += 1
         return used
 
@@ -936,7 +983,7 @@ class InsGnssStream:
         while i < len(fixes) and due(fixes[i][0]):
             tf, p, s = fixes[i]
             i += 1
-            if tf < filt.time_s - 1e-9 or filt._held is None and tf > filt.time_s:
+            if tf < filt.time_s - 1e-9 or not filt.has_imu_sample and tf > filt.time_s:
                 self.late_fixes += 1  # older than the state, or nothing to propagate to it with yet
                 continue
             self._bridge(filt, tf)
@@ -946,7 +993,7 @@ class InsGnssStream:
     def _bridge(self, filt: InsGnssFilter, t: float) -> None:
         """Coast over lost IMU samples (a link drops packets): a gap beyond max_imu_gap_s up to `t`."""
         gap = t - filt.time_s
-        if gap > self.config.max_imu_gap_s and filt._held is not None:
+        if gap > self.config.max_imu_gap_s and filt.has_imu_sample:
             filt.coast(t)
             self.imu_gaps += 1
             self.imu_gap_s += gap

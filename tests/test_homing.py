@@ -35,7 +35,7 @@ from delegation.cando import can_do
 from delegation.context import DelegationContext
 from delegation.plan import plan_mission
 from delegation.profiles import Fleet, LonLat
-from mapping.geo import geometry_lonlat2utm, geometry_utm2lonlat, utm_crs_for_bounds
+from mapping.geo import LonLatAlt, geometry_lonlat2utm, geometry_utm2lonlat, utm_crs_for_bounds
 from services.inputs import read_model, read_tst
 from tst.model import node_from_dict
 from tst.serialization import dumps, json_schema, loads
@@ -127,7 +127,7 @@ def test_every_leaf_carries_its_way_home_round_a_zone_and_its_mission_keeps_the_
         items = survey_mission(
             list(p.path),
             homing=list(p.homing),
-            home=(home[1], home[0], 0.0),
+            home=LonLatAlt(lon=home[0], lat=home[1], alt_m=0.0),
             speed_mps=p.speed_mps,
             fixed_wing=agent.platform == "fixed-wing",
         ).items

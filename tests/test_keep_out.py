@@ -19,7 +19,7 @@ from delegation.coverage import plan_coverage
 from delegation.keep_out import effective_keep_out, margin_shares, platform_keep_out
 from delegation.plan import plan_mission
 from delegation.profiles import AgentProfile, Fleet, LonLat
-from mapping.geo import geometry_lonlat2utm, geometry_utm2lonlat, utm_crs_for_bounds
+from mapping.geo import LonLatAlt, geometry_lonlat2utm, geometry_utm2lonlat, utm_crs_for_bounds
 from services.inputs import read_model, read_tst
 from tst.model import node_from_dict
 
@@ -306,7 +306,7 @@ def test_the_transit_from_a_start_beyond_a_zone_is_routed_round_it_and_keeps_the
         # the mission as uploaded: take-off at home, then the leaf's waypoints
         items = survey_mission(
             list(leaf.params.path),
-            home=(agent.start.lat, agent.start.lon, 0.0),
+            home=LonLatAlt(lon=agent.start.lon, lat=agent.start.lat, alt_m=0.0),
             fixed_wing=agent.platform == "fixed-wing",
         ).items
         lonlat_flown = [(i.y / 1e7, i.x / 1e7) for i in items if i.kind in ("takeoff", "waypoint")]

@@ -55,7 +55,7 @@ from mavsdk.plugins.telemetry_server.telemetry_server import (
     VelocityNed,
 )
 
-HOME = Home(lat_deg=58.5, lon_deg=15.0, alt_amsl_m=90.0)
+HOME = Home(lon_deg=15.0, lat_deg=58.5, alt_amsl_m=90.0)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -147,7 +147,7 @@ class MavsdkAutopilot:
             if item.command == NAV_TAKEOFF:
                 return np.array([self.enu[0], self.enu[1], item.z])
             if item.command == NAV_WAYPOINT:
-                return enu_about(HOME, item.x / 1e7, item.y / 1e7, HOME.alt_amsl_m + item.z)
+                return enu_about(HOME, lon_deg=item.y / 1e7, lat_deg=item.x / 1e7, alt_amsl_m=HOME.alt_amsl_m + item.z)
             return self.enu.copy()  # DO_ items: done where it is
         if self.taking_off and self.items:
             return np.array([self.enu[0], self.enu[1], self.items[0].z])
@@ -259,7 +259,9 @@ def test_bridge_flies_a_mission_against_mavsdk_and_follows_every_item_reached(au
         np.testing.assert_allclose(nose, [0.0, 1.0, 0.0], atol=1e-3)
         left = quat_rotate(s.quaternion_enu_flu, np.array([0.0, 1.0, 0.0]))
         np.testing.assert_allclose(left, [-1.0, 0.0, 0.0], atol=1e-3)  # FLU's y is left: west when facing north
-    last = enu_about(HOME, waypoints[-1].lat, waypoints[-1].lon, HOME.alt_amsl_m + waypoints[-1].alt)
+    last = enu_about(
+        HOME, lon_deg=waypoints[-1].lon, lat_deg=waypoints[-1].lat, alt_amsl_m=HOME.alt_amsl_m + waypoints[-1].alt
+    )
     assert np.linalg.norm(samples[-1].position_enu_m - last) < 1.0
     # Vehicle time: the samples are on MAVSDK's boot clock, increasing.
     times = np.array([s.time_s for s in samples])
@@ -313,7 +315,9 @@ def test_without_mission_state_a_lost_last_item_is_concluded_from_the_position()
     assert report.completed and not report.aborted and report.completed_by == "position"
     assert report.reached_seqs == [0, 1, 2] and report.inferred_seqs == [2]
     # concluded once the vehicle had been within the acceptance radius for the grace period (vehicle time)
-    goal = enu_about(HOME, waypoints[-1].lat, waypoints[-1].lon, HOME.alt_amsl_m + waypoints[-1].alt)
+    goal = enu_about(
+        HOME, lon_deg=waypoints[-1].lon, lat_deg=waypoints[-1].lat, alt_amsl_m=HOME.alt_amsl_m + waypoints[-1].alt
+    )
     arrived = min(
         s.time_s for s in samples if np.linalg.norm(s.position_enu_m[:2] - goal[:2]) <= FAST.acceptance_radius_m
     )

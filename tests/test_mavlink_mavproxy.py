@@ -24,7 +24,7 @@ from mapping.geo import enu2geodetic
 from tst.geojson import GeoPolygon
 from tst.model import ScanMapSingleNode, ScanMapSingleParams, Waypoint
 
-HOME = Home(lat_deg=58.5, lon_deg=15.0, alt_amsl_m=100.0)
+HOME = Home(lon_deg=15.0, lat_deg=58.5, alt_amsl_m=100.0)
 SYSID = 7
 
 
@@ -154,7 +154,7 @@ def test_bridge_flies_a_leaf_on_the_sitl_through_mavproxy(stack):
 
     # Truth ends at the last waypoint (ENU about home, z up); the estimate is near it, off by the error model.
     last = leaf.params.path[-1]
-    goal = enu_about(HOME, last.lat, last.lon, HOME.alt_amsl_m + last.alt)
+    goal = enu_about(HOME, lon_deg=last.lon, lat_deg=last.lat, alt_amsl_m=HOME.alt_amsl_m + last.alt)
     end_truth = truth.samples[-1].position_enu_m
     assert np.linalg.norm(end_truth[:2] - goal[:2]) < 2 * bridge.config.acceptance_radius_m + 1.0
     assert end_truth[2] == pytest.approx(last.alt, abs=1.5)

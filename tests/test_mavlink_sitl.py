@@ -24,7 +24,7 @@ from agents.sitl import ErrorModel, Mode, SimulatedVehicle, SitlConfig
 from mapping.geo import enu2geodetic
 from tst.model import Waypoint
 
-HOME = Home(lat_deg=58.5, lon_deg=15.0, alt_amsl_m=100.0)
+HOME = Home(lon_deg=15.0, lat_deg=58.5, alt_amsl_m=100.0)
 SYSID = 3
 SAFETY_TIMEOUT_S = 120.0  # wall seconds: only a bridge that waits for the lost message gets here
 

@@ -2,6 +2,7 @@
 
 - `link`: connection strings, the reader thread, liveness and reconnection, target_system filtering, signing.
 - `telemetry`: PoseSample and the NED/FRD → ENU/FLU conversion, done once, here.
+- `samples`: ImuSample, GnssFix, Attitude, MissionProgress: the raw sensors and progress, ENU/FLU, typed.
 - `mission`: waypoints → MISSION_ITEM_INT, the upload/download protocol.
 - `modes`: PX4 and ArduPilot custom modes (the one mode table: the SITL encodes and decodes with it too).
 - `bridge`: MavlinkBridge, which flies a leaf's waypoints and reports progress.
@@ -35,6 +36,7 @@ from agents.mavlink.mission import (
     survey_mission,
 )
 from agents.mavlink.modes import ModeError
+from agents.mavlink.samples import Attitude, GnssFix, ImuSample, MissionProgress, SampleQueue
 from agents.mavlink.telemetry import (
     Home,
     PoseSample,
@@ -44,6 +46,11 @@ from agents.mavlink.telemetry import (
 )
 
 __all__ = [
+    "Attitude",
+    "GnssFix",
+    "ImuSample",
+    "MissionProgress",
+    "SampleQueue",
     "BridgeConfig",
     "BridgeError",
     "CommandError",

@@ -78,6 +78,16 @@ from agents.mavlink.modes import (
     mode_name,
     set_mode_params,
 )
+from agents.mavlink.samples import (
+    Attitude,
+    GnssFix,
+    ImuSample,
+    MissionProgress,
+    SampleQueue,
+    gnss_fix,
+    imu_sample,
+    mission_progress,
+)
 from agents.mavlink.telemetry import (
     Home,
     PoseSample,
@@ -245,6 +255,13 @@ _RESULTS = {
 }
 
 
+# The raw sensor streams, by name: what `raw_sensors` hands out.
+_RAW_SENSOR_MESSAGES = {
+    "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+    "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+}
+
+
 class _Cancelled(Exception):
     """fly_waypoints' cancel event was set (internal: turned into an aborted report)."""
 
@@ -290,6 +307,8 @@ class MavlinkBridge:
         self._lock = threading.Lock()
         self._streams: list[PoseStream] = []
         self._truth_streams: list[PoseStream] = []
+        self._progress_queues: list[SampleQueue[MissionProgress]] = []
+        self._sensor_queues: list[SampleQueue[ImuSample | GnssFix]] = []
         self._latest: PoseSample | None = None
         self._latest_truth: PoseSample | None = None
         self._cancel: threading.Event | None = None  # fly_waypoints' cancel event, while it runs
@@ -302,6 +321,8 @@ class MavlinkBridge:
         self._unsubscribe()
         for stream in self._streams + self._truth_streams:
             stream.close()
+        self._progress_queues.clear()
+        self._sensor_queues.clear()
         self.link.close()
 
     def __enter__(self) -> MavlinkBridge:
@@ -320,14 +341,23 @@ class MavlinkBridge:
                     self._request_home(msg.get_srcSystem(), msg.get_srcComponent())
                 self._state.heartbeat = msg
             return
-        if kind == "MISSION_ITEM_REACHED":
-            self._state.reached_at[msg.seq] = self._tracker.vehicle_time_s
+        if kind == "MISSION_ITEM_REACHED" or kind == "MISSION_CURRENT":
+            if kind == "MISSION_ITEM_REACHED":
+                self._state.reached_at[msg.seq] = self._tracker.vehicle_time_s
+            else:
+                if msg.seq != self._state.mission_current:
+                    self._state.mission_current_changes += 1
+                    self._state.current_from.setdefault(msg.seq, self._tracker.vehicle_time_s)
+                self._state.mission_current = msg.seq
+            for queue in list(self._progress_queues):
+                queue.put(mission_progress(msg, self._tracker.vehicle_time_s))
             return
-        if kind == "MISSION_CURRENT":
-            if msg.seq != self._state.mission_current:
-                self._state.mission_current_changes += 1
-                self._state.current_from.setdefault(msg.seq, self._tracker.vehicle_time_s)
-            self._state.mission_current = msg.seq
+        if kind == "HIGHRES_IMU" or kind == "GPS_RAW_INT":
+            queues = list(self._sensor_queues)
+            if queues:  # decoded only while someone listens: at a high --speedup they are most of the traffic
+                sample = imu_sample(msg) if kind == "HIGHRES_IMU" else gnss_fix(msg)
+                for queue in queues:
+                    queue.put(sample)
             return
         out = self._tracker.feed(msg)
         if out is None:
@@ -405,6 +435,11 @@ class MavlinkBridge:
         return self._latest
 
     @property
+    def latest_attitude(self) -> Attitude | None:
+        """The autopilot's latest attitude (ATTITUDE_QUATERNION or ATTITUDE), ENU-from-FLU, vehicle time."""
+        return self._tracker.attitude
+
+    @property
     def counters(self) -> LinkCounters:
         return self.link.counters
 
@@ -428,7 +463,35 @@ class MavlinkBridge:
             return None
         return stream
 
-    def _drop(self, streams: list[PoseStream], stream: PoseStream) -> None:
+    def mission_progress(self) -> SampleQueue[MissionProgress]:
+        """A queue of every MISSION_ITEM_REACHED and MISSION_CURRENT from now on, in the order they came."""
+        queue: SampleQueue[MissionProgress] = SampleQueue(
+            2048, on_close=lambda: self._drop(self._progress_queues, queue)
+        )
+        with self._lock:
+            self._progress_queues.append(queue)
+        return queue
+
+    def raw_sensors(self) -> SampleQueue[ImuSample | GnssFix]:
+        """A queue of the vehicle's raw IMU (HIGHRES_IMU) and GNSS (GPS_RAW_INT) samples from now on, in body FLU."""
+        queue: SampleQueue[ImuSample | GnssFix] = SampleQueue(on_close=lambda: self._drop(self._sensor_queues, queue))
+        with self._lock:
+            self._sensor_queues.append(queue)
+        return queue
+
+    def set_raw_sensor_streams(self, interval: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for HIGHRES_IMU and GPS_RAW_INT: 0 their default rate, −1 off.
+
+        Best effort: refusals are logged (a vehicle that refuses keeps sending, or sends nothing, as before).
+        """
+        for name, msg_id in _RAW_SENSOR_MESSAGES.items():
+            result = self.command(
+                mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval, timeout_s=0.5, retries=1
+            )
+            if not result.accepted:
+                log.info("setting %s's interval to %g: %s", name, interval, result.result)
+
+    def _drop(self, streams: list, stream) -> None:
         with self._lock:
             if stream in streams:
                 streams.remove(stream)
@@ -569,7 +632,7 @@ class MavlinkBridge:
             takeoff_alt_m=takeoff_alt_m,
             speed_mps=speed_mps,
             fixed_wing=v.fixed_wing,
-            home=(home.lat_deg, home.lon_deg, home.alt_amsl_m) if home is not None else None,
+            home=home.lonlatalt if home is not None else None,
             acceptance_radius_m=self.config.acceptance_radius_m,
             homing=homing,
         )
@@ -802,7 +865,7 @@ class MavlinkBridge:
             return None
         if current != item.seq and not (current is None and all(seq in seen for seq in flown[:-1])):
             return None
-        goal = enu_about(home, item.lat_deg, item.lon_deg, home.alt_amsl_m + item.z)
+        goal = enu_about(home, lon_deg=item.lon_deg, lat_deg=item.lat_deg, alt_amsl_m=home.alt_amsl_m + item.z)
         radius = max(item.param2, self.config.acceptance_radius_m)
         horizontal = math.dist(pose.position_enu_m[:2], goal[:2])
         if horizontal > radius or abs(pose.position_enu_m[2] - goal[2]) > max(radius, 1.5):

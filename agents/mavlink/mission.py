@@ -31,6 +31,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
 
+from mapping.geo import LonLatAlt
+
 if TYPE_CHECKING:
     from agents.mavlink.link import MavlinkLink
     from tst.model import Waypoint
@@ -112,14 +114,14 @@ def survey_mission(
     takeoff_alt_m: float | None = None,
     speed_mps: float | None = None,
     fixed_wing: bool = False,
-    home: tuple[float, float, float] | None = None,
+    home: LonLatAlt | None = None,
     acceptance_radius_m: float = 2.0,
     homing: list[Waypoint] = (),
 ) -> MissionPlan:
     """The mission for `waypoints` (lon, lat, alt above take-off), then the way home's bends `homing`.
 
     home_item: put home at seq 0 (default: for the "ardupilot" dialect), as ArduPilot expects.
-    home: (lat, lon, alt AMSL) of the take-off point; the take-off item is placed
+    home: the take-off point (lon, lat, alt AMSL); the take-off item is placed
     there (else at the first waypoint's horizontal position). takeoff_alt_m defaults
     to the first waypoint's altitude. speed_mps adds a DO_CHANGE_SPEED (ground speed
     for rotorcraft, airspeed for fixed-wing) after the take-off. homing: the way home's bends, flown
@@ -137,14 +139,20 @@ def survey_mission(
     if acceptance_radius_m <= 0:
         raise MissionError(f"acceptance_radius_m must be positive, got {acceptance_radius_m}")
     rel = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-    to_lat, to_lon = (home[0], home[1]) if home is not None else (waypoints[0].lat, waypoints[0].lon)
+    to_lat, to_lon = (home.lat, home.lon) if home is not None else (waypoints[0].lat, waypoints[0].lon)
     items: list[MissionItem] = []
     with_home = dialect == "ardupilot" if home_item is None else home_item
     if with_home:
-        h = home or (to_lat, to_lon, 0.0)
+        h = home or LonLatAlt(lon=to_lon, lat=to_lat, alt_m=0.0)
         items.append(
             MissionItem(
-                0, mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_GLOBAL_INT, _e7(h[0]), _e7(h[1]), h[2], kind="home"
+                0,
+                mavlink.MAV_CMD_NAV_WAYPOINT,
+                mavlink.MAV_FRAME_GLOBAL_INT,
+                _e7(h.lat),
+                _e7(h.lon),
+                h.alt_m,
+                kind="home",
             )
         )
     # NAV_TAKEOFF: param1 pitch (fixed-wing), param4 yaw (NaN: keep).

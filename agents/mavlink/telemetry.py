@@ -1,4 +1,6 @@
-"""Telemetry → poses: the one place where MAVLink's NED/FRD becomes skyfuse's ENU/FLU (DESIGN.md, Poses).
+"""Telemetry → poses: where MAVLink's NED/FRD poses become skyfuse's ENU/FLU (DESIGN.md, Poses), once.
+
+The raw sensors (HIGHRES_IMU, GPS_RAW_INT) become typed samples in `agents.mavlink.samples`.
 
 MAVLink reports position as WGS84 (GLOBAL_POSITION_INT: lat/lon degE7, alt mm AMSL,
 relative_alt mm above home, velocity cm/s NED) and attitude as the rotation from
@@ -41,8 +43,9 @@ from typing import Literal
 
 import numpy as np
 
+from agents.mavlink.samples import Attitude, AttitudeSource
 from agents.platforms import quat_from_euler_ned
-from mapping.geo import geodetic2enu
+from mapping.geo import LonLatAlt, geodetic2enu
 from mapping.pose import (
     Pose,
     Trajectory,
@@ -53,16 +56,18 @@ from mapping.pose import (
 
 _HDG_UNKNOWN = 65535  # GLOBAL_POSITION_INT.hdg: UINT16_MAX when the heading is not known
 
-AttitudeSource = Literal["quaternion", "euler", "heading", "none"]
 
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Home:
-    """The ENU origin: WGS84 lon/lat (degrees) and altitude (m AMSL)."""
+    """The ENU origin: WGS84 lon/lat (degrees) and altitude (m AMSL); keyword-only, so the order cannot be confused."""
 
-    lat_deg: float
     lon_deg: float
+    lat_deg: float
     alt_amsl_m: float
+
+    @property
+    def lonlatalt(self) -> LonLatAlt:
+        return LonLatAlt(lon=self.lon_deg, lat=self.lat_deg, alt_m=self.alt_amsl_m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,13 +93,22 @@ class PoseSample:
     def pose(self) -> Pose:
         return Pose(self.quaternion_enu_flu, self.position_enu_m)
 
+    @property
+    def position(self) -> LonLatAlt:
+        return LonLatAlt(lon=self.lon_deg, lat=self.lat_deg, alt_m=self.alt_amsl_m)
+
+    @property
+    def attitude(self) -> Attitude:
+        """The attitude this sample carries (the latest the autopilot sent, at this sample's time)."""
+        return Attitude(self.time_s, self.quaternion_enu_flu, self.attitude_source)
+
 
 # ---------------------------------------------------------------------------
 # Conversions (vectorised over leading axes)
 
 
-def enu_about(home: Home, lat_deg, lon_deg, alt_amsl_m) -> np.ndarray:
-    """WGS84 positions as ENU metres about `home`, (..., 3)."""
+def enu_about(home: Home, *, lon_deg, lat_deg, alt_amsl_m) -> np.ndarray:
+    """WGS84 positions (keyword-only: the order cannot be confused) as ENU metres about `home`, (..., 3)."""
     e, n, u = geodetic2enu(lon_deg, lat_deg, alt_amsl_m, home.lon_deg, home.lat_deg, home.alt_amsl_m)
     return np.stack([e, n, u], axis=-1)
 
@@ -130,6 +144,7 @@ class PoseTracker:
         self._first_fix_at: float | None = None
         self._q_ned_frd: np.ndarray | None = None
         self._attitude_source: AttitudeSource = "none"
+        self._attitude_time_s: float | None = None
         self._last_time_s: float | None = None
 
     @property
@@ -137,20 +152,28 @@ class PoseTracker:
         """time_boot_ms / 1000 of the latest timestamped message from the vehicle."""
         return self._last_time_s
 
+    @property
+    def attitude(self) -> Attitude | None:
+        """The latest ATTITUDE_QUATERNION (or ATTITUDE) as ENU-from-FLU; converted when asked, not per message."""
+        q, t = self._q_ned_frd, self._attitude_time_s
+        if q is None or t is None:
+            return None
+        return Attitude(t, quat_ned_frd_to_enu_flu(quat_normalize(q)), self._attitude_source)
+
     def feed(self, msg) -> tuple[Literal["estimate", "truth"], PoseSample] | None:
         kind = msg.get_type()
         boot_ms = getattr(msg, "time_boot_ms", None)
         if boot_ms is not None:
             self._last_time_s = boot_ms / 1000.0
         if kind == "HOME_POSITION" and self.home is None:
-            self.home = Home(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+            self.home = Home(lon_deg=msg.longitude / 1e7, lat_deg=msg.latitude / 1e7, alt_amsl_m=msg.altitude / 1000.0)
             self.home_source = "home_position"
         elif kind == "ATTITUDE_QUATERNION":
             self._q_ned_frd = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            self._attitude_source = "quaternion"
+            self._attitude_source, self._attitude_time_s = "quaternion", self._last_time_s
         elif kind == "ATTITUDE" and self._attitude_source != "quaternion":
             self._q_ned_frd = quat_from_euler_ned(msg.roll, msg.pitch, msg.yaw)
-            self._attitude_source = "euler"
+            self._attitude_source, self._attitude_time_s = "euler", self._last_time_s
         elif kind == "GLOBAL_POSITION_INT":
             sample = self._estimate(msg)
             return None if sample is None else ("estimate", sample)
@@ -166,7 +189,7 @@ class PoseTracker:
             self._first_fix_at = self._first_fix_at or now
             if now - self._first_fix_at < self.home_grace_s:
                 return None  # still hoping for HOME_POSITION
-            self.home, self.home_source = Home(lat, lon, alt - rel), "first_fix"
+            self.home, self.home_source = Home(lon_deg=lon, lat_deg=lat, alt_amsl_m=alt - rel), "first_fix"
         q, source = self._q_ned_frd, self._attitude_source
         if q is None or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
             # No attitude stream: the heading (cdeg from north, UINT16_MAX if unknown) gives yaw only.
@@ -180,7 +203,7 @@ class PoseTracker:
             lon_deg=lon,
             alt_amsl_m=alt,
             rel_alt_m=rel,
-            position_enu_m=enu_about(self.home, lat, lon, alt),
+            position_enu_m=enu_about(self.home, lon_deg=lon, lat_deg=lat, alt_amsl_m=alt),
             quaternion_enu_flu=quat_ned_frd_to_enu_flu(quat_normalize(q)),
             velocity_enu_mps=ned2enu(np.array([msg.vx, msg.vy, msg.vz]) / 100.0),
             attitude_source=source,
@@ -197,7 +220,7 @@ class PoseTracker:
             lon_deg=lon,
             alt_amsl_m=alt,
             rel_alt_m=alt - self.home.alt_amsl_m,
-            position_enu_m=enu_about(self.home, lat, lon, alt),
+            position_enu_m=enu_about(self.home, lon_deg=lon, lat_deg=lat, alt_amsl_m=alt),
             quaternion_enu_flu=quat_ned_frd_to_enu_flu(np.array([msg.q1, msg.q2, msg.q3, msg.q4])),
             velocity_enu_mps=ned2enu(np.array([msg.vn, msg.ve, msg.vd])),
             attitude_source="quaternion",
