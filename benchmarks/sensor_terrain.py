@@ -3,10 +3,10 @@
 The Motala goal is planned for examples/motala/fleet-radar.yaml (three leaves:
 rmax0 with the LiDAR at 48 m, fw0 with the camera at 100 m, radar0 with the
 FMCW radar at 10 m). Each leaf is flown in-process over its simulated world
-(`agents.agent.world_for_leaf`, seed 0): the planned path, kinematically
+(`agents.sensors.world_for_leaf`, seed 0): the planned path, kinematically
 (`agents.sim.flights.path_trajectory`, the true pose, no navigation error: a
 GNSS bias is registration's to remove, not terrain's), captured by the leaf's
-sensor in 2 s chunks (`agents.agent.capture_chunk`, as `skyfuse fly` does) and
+sensor in 2 s chunks (`agents.georeference.capture_chunk`, as `skyfuse fly` does) and
 written as cloud.laz, with the sensor's per-point "sigma" extra dimension.
 
 Then, on the same cloud file, each method runs in its own process (wall time
@@ -82,13 +82,15 @@ def planned_leaves() -> list:
 
 def fly_leaf(leaf, start, seconds: float | None, out: Path) -> tuple[object, Path, int]:
     """Fly `leaf` over its world with its sensor; cloud.laz in `out`. Returns (world, cloud path, points)."""
-    from agents.agent import capture_chunk, make_sensor, world_for_leaf
+    from agents.georeference import capture_chunk
+    from agents.sensors import make_sensor, world_for_leaf
     from agents.sim.flights import path_trajectory
     from mapping.cloud import PointCloud
+    from mapping.geo import LonLatAlt
     from mapping.io import write_cloud
 
     params = leaf.params
-    world = world_for_leaf(leaf, (start.lon, start.lat, HOME_ALT_M))
+    world = world_for_leaf(leaf, LonLatAlt(lon=start.lon, lat=start.lat, alt_m=HOME_ALT_M))
     lla = np.array([[w.lon, w.lat, HOME_ALT_M + w.alt] for w in params.path])
     truth = path_trajectory(world.lonlatalt_to_local(lla), params.speed_mps, bank=leaf.agent.startswith("fw"))
     end = truth.end if seconds is None else min(truth.end, truth.start + seconds)
@@ -289,14 +291,16 @@ def score(layers: dict, truth: dict) -> dict:
 
 def scale_cloud(points: int, out: Path) -> Path:
     """A LiDAR cloud of `points` points: the rmax0 flight at 100 Hz, 1/6°, tiled side by side until it is that big."""
-    from agents.agent import capture_chunk, world_for_leaf
+    from agents.georeference import capture_chunk
+    from agents.sensors import world_for_leaf
     from agents.sim.flights import path_trajectory
     from agents.sim.lidar import LidarConfig, LineScanLidar
     from mapping.cloud import PointCloud
+    from mapping.geo import LonLatAlt
     from mapping.io import write_cloud
 
     leaf, start = next((leaf, start) for leaf, start in planned_leaves() if leaf.agent == "rmax0")
-    world = world_for_leaf(leaf, (start.lon, start.lat, HOME_ALT_M))
+    world = world_for_leaf(leaf, LonLatAlt(lon=start.lon, lat=start.lat, alt_m=HOME_ALT_M))
     lla = np.array([[w.lon, w.lat, HOME_ALT_M + w.alt] for w in leaf.params.path])
     truth = path_trajectory(world.lonlatalt_to_local(lla), leaf.params.speed_mps, bank=False)
     sensor = LineScanLidar(LidarConfig(scan_rate_hz=100.0, angular_resolution_deg=1 / 6))

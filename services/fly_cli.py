@@ -91,8 +91,10 @@ def fly_command(
     import os
 
     os.environ.setdefault("MAVLINK20", "1")
-    from agents.agent import SENSOR_KINDS, AgentError, load_leaf
+    from agents.errors import AgentError
+    from agents.leaf import load_leaf
     from agents.mavlink.link import LinkError, parse_connection
+    from agents.sensors import SENSOR_KINDS
 
     # Everything the user gave is checked before a socket is opened or a file written.
     if sensor not in SENSOR_KINDS:
@@ -169,8 +171,10 @@ def _fly(
         TimeElapsedColumn,
     )
 
-    from agents.agent import Agent, AgentConfig, AgentError, world_for_leaf
+    from agents.agent import Agent, AgentConfig
+    from agents.errors import AgentError
     from agents.mavlink.bridge import BridgeConfig, BridgeError, MavlinkBridge
+    from agents.sensors import world_for_leaf
     from delegation.profiles import AgentProfile
     from mapping.cloud import PointCloud
     from mapping.io import CloudFileError, write_cloud

@@ -1,4 +1,5 @@
-"""The agent (agents.agent): leaves, georeferencing with true and biased poses, and a flight against `skyfuse sitl`.
+"""The agent (agents.agent, .leaf, .sensors, .georeference, .executor): leaves, georeferencing with true and
+biased poses, and a flight against `skyfuse sitl`.
 
 The georeferencing fixture is small and visible: a 100 × 80 m flat field with
 two gable-roofed houses and a barn, scanned by the SICK-like line LiDAR from
@@ -15,18 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.agent import (
-    Agent,
-    AgentConfig,
-    AgentError,
-    LeafError,
-    georeference,
-    load_leaf,
-)
+from agents.agent import Agent, AgentConfig
+from agents.errors import AgentError, LeafError
+from agents.georeference import georeference
+from agents.leaf import load_leaf
 from agents.sim.lidar import LidarConfig, LineScanLidar
 from agents.sim.world import World
 from agents.sitl.errors import ErrorModel, ErrorState, estimated_pose
 from delegation.profiles import AgentProfile
+from mapping.geo import LonLatAlt
 from mapping.pose import (
     Trajectory,
     enu2ned,
@@ -272,8 +270,8 @@ def sitl(tmp_path):
 def test_the_agent_flies_a_leaf_against_skyfuse_sitl_and_yields_georeferenced_chunks(
     sitl,
 ):
-    from agents.agent import world_for_leaf
     from agents.mavlink.bridge import MavlinkBridge
+    from agents.sensors import world_for_leaf
 
     port, proc, log = sitl
     profile = AgentProfile(
@@ -284,7 +282,7 @@ def test_the_agent_flies_a_leaf_against_skyfuse_sitl_and_yields_georeferenced_ch
         start={"lon": HOME[1], "lat": HOME[0]},
     )
     leaf = load_leaf(small_leaf())
-    world = world_for_leaf(leaf, (HOME[1], HOME[0], HOME[2]))
+    world = world_for_leaf(leaf, LonLatAlt(lon=HOME[1], lat=HOME[0], alt_m=HOME[2]))
     agent = Agent(
         profile,
         world=world,
@@ -349,12 +347,12 @@ def rmax_agent(world, **config) -> Agent:
 
 
 def test_with_pose_source_ins_the_agent_georeferences_with_its_own_filter_offset_by_the_gnss_bias(fast_sitl):
-    from agents.agent import world_for_leaf
     from agents.mavlink.bridge import MavlinkBridge
+    from agents.sensors import world_for_leaf
 
     port, proc, log = fast_sitl
     leaf = load_leaf(small_leaf())
-    world = world_for_leaf(leaf, (HOME[1], HOME[0], HOME[2]))
+    world = world_for_leaf(leaf, LonLatAlt(lon=HOME[1], lat=HOME[0], alt_m=HOME[2]))
     agent = rmax_agent(world, pose_source="ins")
     with MavlinkBridge(f"udpin:127.0.0.1:{port}") as bridge:
         bridge.wait_heartbeat(15.0)
@@ -406,8 +404,8 @@ def test_with_pose_source_ins_the_agent_georeferences_with_its_own_filter_offset
 
 
 def test_pose_source_ins_fails_clearly_when_the_vehicle_sends_no_raw_imu_or_gnss(tmp_path):
-    from agents.agent import world_for_leaf
     from agents.mavlink.bridge import MavlinkBridge
+    from agents.sensors import world_for_leaf
 
     skyfuse = executable("skyfuse")
     if skyfuse is None:
@@ -416,7 +414,7 @@ def test_pose_source_ins_fails_clearly_when_the_vehicle_sends_no_raw_imu_or_gnss
     args = [skyfuse, "sitl", "--sysid", str(SYSID), "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10",
             "--home", ",".join(map(str, HOME)), "--no-raw-sensors"]  # fmt: skip
     leaf = load_leaf(small_leaf())
-    world = world_for_leaf(leaf, (HOME[1], HOME[0], HOME[2]))
+    world = world_for_leaf(leaf, LonLatAlt(lon=HOME[1], lat=HOME[0], alt_m=HOME[2]))
     with peer_process(args, tmp_path / "sitl.log"), MavlinkBridge(f"udpin:127.0.0.1:{port}") as bridge:
         bridge.wait_heartbeat(15.0)
         flight = rmax_agent(world, pose_source="ins", raw_wait_s=1.5).fly(leaf, bridge)
@@ -428,13 +426,13 @@ def test_pose_source_ins_fails_clearly_when_the_vehicle_sends_no_raw_imu_or_gnss
 def test_closing_a_flight_early_cancels_it_promptly_and_leaves_no_thread(fast_sitl):
     import threading
 
-    from agents.agent import world_for_leaf
     from agents.mavlink.bridge import MavlinkBridge
+    from agents.sensors import world_for_leaf
 
     port, proc, log = fast_sitl
     before = set(threading.enumerate())
     leaf = load_leaf(small_leaf())
-    world = world_for_leaf(leaf, (HOME[1], HOME[0], HOME[2]))
+    world = world_for_leaf(leaf, LonLatAlt(lon=HOME[1], lat=HOME[0], alt_m=HOME[2]))
     with MavlinkBridge(f"udpin:127.0.0.1:{port}") as bridge:
         bridge.wait_heartbeat(15.0)
         flight = rmax_agent(world, flight_timeout_s=600.0).fly(leaf, bridge)
@@ -518,7 +516,8 @@ def test_the_filters_poses_georeference_lidar_returns_closer_to_the_truth_than_r
 
 
 def test_the_agents_camera_capture_gives_a_plausible_sparse_cloud_on_the_true_surface(field_world):
-    from agents.agent import capture_chunk, make_sensor
+    from agents.georeference import capture_chunk
+    from agents.sensors import make_sensor
     from agents.sim.camera import CameraConfig
 
     truth, (t0, t1) = survey_truth()
@@ -547,8 +546,9 @@ def test_the_agents_camera_capture_gives_a_plausible_sparse_cloud_on_the_true_su
 
 
 def test_the_agents_radar_capture_from_a_low_quad_puts_points_on_the_ground_within_range_resolution(field_world):
-    from agents.agent import capture_chunk, make_sensor
+    from agents.georeference import capture_chunk
     from agents.platforms import PlatformModel
+    from agents.sensors import make_sensor
 
     quad = PlatformModel.quad()
     height = 6.0

@@ -26,7 +26,7 @@ def format_for(filename: str) -> Format:
 
 def loads(text: str, fmt: Format) -> Node:
     """Parse a TST document from text; every problem is a TSTValidationError."""
-    return parse_tst(_decode(text, fmt))
+    return parse_tst(decode(text, fmt))
 
 
 def dumps(node: Node, fmt: Format = "json") -> str:
@@ -66,7 +66,8 @@ def json_schema() -> dict[str, Any]:
     }
 
 
-def _decode(text: str, fmt: Format) -> Any:
+def decode(text: str, fmt: Format) -> Any:
+    """The plain data of a JSON or YAML text, not yet checked as a TST; a syntax error is a TSTValidationError."""
     try:
         if fmt == "json":
             return json.loads(text)

@@ -1,0 +1,61 @@
+"""The simulated sensors an agent captures with (`make_sensor`), and the simulated world under a leaf they capture."""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+import numpy as np
+import pydantic
+from pydantic import BaseModel
+
+from agents.errors import AgentError
+from mapping.geo import LonLatAlt
+from services.common import describe
+from tst.model import ScanMapSingleNode
+
+SensorKind = Literal["lidar", "camera", "radar"]
+SENSOR_KINDS: tuple[str, ...] = get_args(SensorKind)
+
+
+def make_sensor(kind: str, config: BaseModel | dict | None = None):
+    """The simulated sensor of `kind` (agents.sim): `capture(world, trajectory, t0, t1, rng) -> SensorReturns`."""
+    if kind == "lidar":
+        from agents.sim.lidar import LidarConfig as Config
+        from agents.sim.lidar import LineScanLidar as Sensor
+    elif kind == "camera":
+        from agents.sim.camera import CameraConfig as Config
+        from agents.sim.camera import PhotogrammetryCamera as Sensor
+    elif kind == "radar":
+        from agents.sim.radar import FmcwRadar as Sensor
+        from agents.sim.radar import RadarSensorConfig as Config
+    else:
+        raise AgentError(f"unknown sensor {kind!r}; choose one of {', '.join(SENSOR_KINDS)}")
+    if isinstance(config, dict):
+        try:
+            config = Config(**config)
+        except pydantic.ValidationError as exc:
+            raise AgentError(f"bad {kind} config: {describe(exc, first_only=True)}") from None
+    return Sensor(config)
+
+
+def world_for_leaf(leaf: ScanMapSingleNode, home: LonLatAlt, *, seed: int = 0, margin_m: float = 80.0):
+    """A simulated world (agents.sim.World.generate) under a leaf: its path and home, plus `margin_m` of swath.
+
+    The origin is the south-west corner in the home's UTM zone, at the home's
+    altitude (so the vehicle takes off from about the world's ground).
+    """
+    from agents.sim.world import World
+    from mapping.geo import geodetic2utm, utm2lonlat, utm_crs_for_bounds
+
+    lon0, lat0, alt0 = (float(v) for v in home)
+    crs = utm_crs_for_bounds(lon0, lat0, lon0, lat0)
+    lon = np.array([w.lon for w in leaf.params.path] + [lon0])
+    lat = np.array([w.lat for w in leaf.params.path] + [lat0])
+    x, y, _ = geodetic2utm(lon, lat, np.zeros_like(lon), crs)
+    x0, y0 = float(np.min(x)) - margin_m, float(np.min(y)) - margin_m
+    size = (
+        max(float(np.max(x)) + margin_m - x0, 240.0),
+        max(float(np.max(y)) + margin_m - y0, 160.0),
+    )
+    corner_lon, corner_lat = utm2lonlat(x0, y0, crs)
+    return World.generate(seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=alt0)
