@@ -254,11 +254,12 @@ class SitlConfig(BaseModel):
         """Build a config, raising SitlError (a ValueError naming the field) instead of pydantic's ValidationError."""
         from pydantic import ValidationError
 
+        from services.common import describe
+
         try:
             return cls(**fields)
         except ValidationError as exc:
-            problems = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'config'}: {e['msg']}" for e in exc.errors())
-            raise SitlError(problems) from None
+            raise SitlError(describe(exc)) from None
 
 
 @dataclass(frozen=True)
