@@ -22,8 +22,9 @@ import pytest
 from mavlink_peers import free_udp_port, stop_group, wait_until
 from pymavlink import mavutil
 
+from agents.mavlink.mission import MissionItem
 from agents.sitl import ErrorModel, SimulatedVehicle, SitlConfig, SitlError
-from agents.sitl.vehicle import MissionItem
+from agents.sitl.vehicle import item_from_message
 
 HOME = (58.5, 15.0, 100.0)
 GCS_SYSID, GCS_COMPID = 255, 190
@@ -83,7 +84,7 @@ class Gcs:
         items = []
         for seq in range(count):
             self.conn.mav.mission_request_int_send(self.target, 1, seq, 0)
-            items.append(MissionItem.from_message(self.wait("MISSION_ITEM_INT", 5.0, lambda m, s=seq: m.seq == s)))
+            items.append(item_from_message(self.wait("MISSION_ITEM_INT", 5.0, lambda m, s=seq: m.seq == s)))
         self.conn.mav.mission_ack_send(self.target, 1, 0, 0)
         return items
 
@@ -92,7 +93,14 @@ def waypoint(seq, north_m, east_m, alt_m, frame=6, command=16, param2=0.0) -> Mi
     lat = HOME[0] + north_m / 111_195.0
     lon = HOME[1] + east_m / (111_195.0 * math.cos(math.radians(HOME[0])))
     return MissionItem(
-        seq, frame, command, 0, 1, 0.0, param2, 0.0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_m
+        seq=seq,
+        command=command,
+        frame=frame,
+        x=round(lat * 1e7),
+        y=round(lon * 1e7),
+        z=alt_m,
+        param2=param2,
+        param4=float("nan"),
     )
 
 
@@ -237,7 +245,7 @@ def test_fixed_wing_reaches_every_item_within_its_turn_radius_and_never_stalls(l
         waypoint(2, 250, 250, 50),
         waypoint(3, 0, 250, 50),
     ]
-    mission[0] = MissionItem(0, 6, 22, 0, 1, 0.0, 0.0, 0.0, float("nan"), 0, 0, 40.0)  # take off here to 40 m
+    mission[0] = MissionItem(seq=0, command=22, frame=6, x=0, y=0, z=40.0, param4=float("nan"))  # take off here to 40 m
     assert gcs.upload(mission) == 0
     assert gcs.command(400, 1) == 0
     assert gcs.command(300) == 0

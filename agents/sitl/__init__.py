@@ -15,7 +15,6 @@ from agents.sitl.errors import (
     sample_truth_ned,
 )
 from agents.sitl.vehicle import (
-    MissionItem,
     Mode,
     SimulatedVehicle,
     SitlConfig,
@@ -23,6 +22,6 @@ from agents.sitl.vehicle import (
 )
 
 __all__ = [
-    "ErrorModel", "ErrorState", "MissionItem", "Mode", "SimulatedVehicle", "SitlConfig", "SitlError",
+    "ErrorModel", "ErrorState", "Mode", "SimulatedVehicle", "SitlConfig", "SitlError",
     "estimated_pose", "gnss_measurements", "imu_measurements", "sample_truth_ned",
 ]  # fmt: skip

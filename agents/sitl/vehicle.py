@@ -68,6 +68,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported anywhere through this module
 
 from agents.mavlink.link import mavlink, parse_connection
+from agents.mavlink.mission import MissionItem
 from agents.mavlink.modes import base_mode_of, custom_mode_of, mode_from_set_mode
 from agents.mavlink.protocol_version import send_protocol_version
 from agents.platforms import (
@@ -262,55 +263,39 @@ class SitlConfig(BaseModel):
             raise SitlError(describe(exc)) from None
 
 
-@dataclass(frozen=True)
-class MissionItem:
-    """One stored mission item, exactly as MISSION_ITEM_INT carries it (x, y: degE7 for global frames)."""
+def item_from_message(msg) -> MissionItem:
+    """A received MISSION_ITEM_INT (or the deprecated float MISSION_ITEM) as the stored item (x, y: degE7)."""
+    x, y = msg.x, msg.y
+    if msg.get_type() == "MISSION_ITEM":  # float degrees: the deprecated form
+        x, y = round(x * 1e7), round(y * 1e7)
+    return MissionItem(
+        seq=msg.seq, command=msg.command, frame=msg.frame, x=int(x), y=int(y), z=float(msg.z),
+        param1=msg.param1, param2=msg.param2, param3=msg.param3, param4=msg.param4,
+        current=msg.current, autocontinue=msg.autocontinue,
+    )  # fmt: skip
 
-    seq: int
-    frame: int
-    command: int
-    current: int
-    autocontinue: int
-    param1: float
-    param2: float
-    param3: float
-    param4: float
-    x: int
-    y: int
-    z: float
-    mission_type: int = MISSION_TYPE_MISSION
 
-    @classmethod
-    def from_message(cls, msg) -> MissionItem:
-        x, y = msg.x, msg.y
-        if msg.get_type() == "MISSION_ITEM":  # float degrees: the deprecated form
-            x, y = round(x * 1e7), round(y * 1e7)
-        return cls(
-            msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,
-            msg.param1, msg.param2, msg.param3, msg.param4, int(x), int(y), float(msg.z), getattr(msg, "mission_type", 0),
-        )  # fmt: skip
-
-    def check(self) -> int:
-        """MAV_MISSION_RESULT of storing this item: ACCEPTED, or why not."""
-        if self.command not in MISSION_COMMANDS:
-            return MISSION_UNSUPPORTED
-        positional = self.command in (CMD_NAV_WAYPOINT, CMD_NAV_TAKEOFF, CMD_NAV_LAND)
-        if positional and self.frame not in (
-            FRAME_GLOBAL,
-            FRAME_GLOBAL_RELATIVE_ALT,
-            FRAME_GLOBAL_INT,
-            FRAME_GLOBAL_RELATIVE_ALT_INT,
-        ):
-            return MISSION_UNSUPPORTED_FRAME
-        if positional and not -90e7 <= self.x <= 90e7:
-            return MISSION_INVALID_PARAM5_X
-        if positional and not -180e7 <= self.y <= 180e7:
-            return MISSION_INVALID_PARAM6_Y
-        if self.command == CMD_NAV_WAYPOINT and (self.x == 0 and self.y == 0):
-            return MISSION_INVALID_PARAM5_X
-        if positional and not math.isfinite(self.z):
-            return MISSION_ERROR
-        return MISSION_ACCEPTED
+def check_item(item: MissionItem) -> int:
+    """MAV_MISSION_RESULT of storing `item`: ACCEPTED, or why not."""
+    if item.command not in MISSION_COMMANDS:
+        return MISSION_UNSUPPORTED
+    positional = item.command in (CMD_NAV_WAYPOINT, CMD_NAV_TAKEOFF, CMD_NAV_LAND)
+    if positional and item.frame not in (
+        FRAME_GLOBAL,
+        FRAME_GLOBAL_RELATIVE_ALT,
+        FRAME_GLOBAL_INT,
+        FRAME_GLOBAL_RELATIVE_ALT_INT,
+    ):
+        return MISSION_UNSUPPORTED_FRAME
+    if positional and not -90e7 <= item.x <= 90e7:
+        return MISSION_INVALID_PARAM5_X
+    if positional and not -180e7 <= item.y <= 180e7:
+        return MISSION_INVALID_PARAM6_Y
+    if item.command == CMD_NAV_WAYPOINT and (item.x == 0 and item.y == 0):
+        return MISSION_INVALID_PARAM5_X
+    if positional and not math.isfinite(item.z):
+        return MISSION_ERROR
+    return MISSION_ACCEPTED
 
 
 @dataclass
@@ -674,8 +659,8 @@ class SimulatedVehicle:
     def _home_item(self, uploaded: MissionItem) -> MissionItem:
         """ArduPilot's seq 0: the vehicle's home (absolute altitude), whatever was uploaded there."""
         lat, lon, alt = self.home_lla
-        return MissionItem(0, FRAME_GLOBAL_INT, CMD_NAV_WAYPOINT, uploaded.current, 1, 0.0, 0.0, 0.0, 0.0,
-                           round(lat * 1e7), round(lon * 1e7), float(alt), uploaded.mission_type)  # fmt: skip
+        return MissionItem(seq=0, command=CMD_NAV_WAYPOINT, frame=FRAME_GLOBAL_INT, x=round(lat * 1e7),
+                           y=round(lon * 1e7), z=float(alt), current=uploaded.current)  # fmt: skip
 
     def _mission_target(self, s: VehicleState) -> tuple[np.ndarray | None, float | None]:
         if self._mission_done or not self._flyable():
@@ -1017,10 +1002,10 @@ class SimulatedVehicle:
         if msg.seq != t.next_seq:  # a duplicate or one from the future: ask again for the one we need
             self._request_next()
             return
-        item = MissionItem.from_message(msg)
+        item = item_from_message(msg)
         if msg.seq == 0 and self._home_offset():
             item = self._home_item(item)  # ArduPilot: seq 0 is home
-        check = item.check()
+        check = check_item(item)
         if check != MISSION_ACCEPTED:
             self._conn.mav.mission_ack_send(t.peer[0], t.peer[1], check, t.mission_type)
             self._event(f"mission upload refused at item {msg.seq} (MAV_MISSION_RESULT {check})")
@@ -1058,10 +1043,10 @@ class SimulatedVehicle:
         i = self._mission[msg.seq]
         if msg.get_type() == "MISSION_REQUEST":  # the deprecated float form
             self._conn.mav.mission_item_send(peer[0], peer[1], i.seq, i.frame, i.command, int(i.seq == self._current), i.autocontinue,
-                                             i.param1, i.param2, i.param3, i.param4, i.x * 1e-7, i.y * 1e-7, i.z, i.mission_type)  # fmt: skip
+                                             i.param1, i.param2, i.param3, i.param4, i.x * 1e-7, i.y * 1e-7, i.z, mission_type)  # fmt: skip
         else:
             self._conn.mav.mission_item_int_send(peer[0], peer[1], i.seq, i.frame, i.command, int(i.seq == self._current), i.autocontinue,
-                                                 i.param1, i.param2, i.param3, i.param4, i.x, i.y, i.z, i.mission_type)  # fmt: skip
+                                                 i.param1, i.param2, i.param3, i.param4, i.x, i.y, i.z, mission_type)  # fmt: skip
         if self._transfer is not None and self._transfer.kind == "download":
             self._transfer.next_seq = msg.seq + 1
             self._transfer.deadline = self._clock() + self.config.protocol_timeout_s
