@@ -70,6 +70,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported anywhere
 from agents.mavlink.link import mavlink, parse_connection
 from agents.mavlink.mission import MissionItem
 from agents.mavlink.modes import base_mode_of, custom_mode_of, mode_from_set_mode
+from agents.mavlink.protocol_version import MSG_ID as PROTOCOL_VERSION_MSG_ID
 from agents.mavlink.protocol_version import send_protocol_version
 from agents.platforms import (
     GRAVITY,
@@ -98,41 +99,37 @@ from mapping.pose import (
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
 
-# MAVLink numbers used here (common.xml), named once.
-CMD_NAV_WAYPOINT, CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 16, 20, 21, 22
-CMD_DO_SET_MODE, CMD_DO_CHANGE_SPEED, CMD_MISSION_START, CMD_ARM = 176, 178, 300, 400
-CMD_GET_HOME, CMD_SET_INTERVAL, CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES = 410, 511, 512, 520
-CMD_REQUEST_PROTOCOL_VERSION = mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION
-RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4
-MISSION_ACCEPTED, MISSION_ERROR, MISSION_UNSUPPORTED_FRAME, MISSION_UNSUPPORTED = 0, 1, 2, 3
-MISSION_INVALID_PARAM5_X, MISSION_INVALID_PARAM6_Y, MISSION_INVALID_SEQUENCE, MISSION_CANCELLED = 9, 10, 13, 15
-MISSION_TYPE_MISSION, MISSION_TYPE_ALL = 0, 255
-FRAME_GLOBAL, FRAME_GLOBAL_RELATIVE_ALT, FRAME_MISSION, FRAME_GLOBAL_INT, FRAME_GLOBAL_RELATIVE_ALT_INT = 0, 3, 2, 5, 6
-NAV_COMMANDS = (CMD_NAV_WAYPOINT, CMD_NAV_TAKEOFF, CMD_NAV_LAND, CMD_NAV_RTL)
-MISSION_COMMANDS = NAV_COMMANDS + (CMD_DO_CHANGE_SPEED,)
-MSG = {
-    "HEARTBEAT": 0, "SYS_STATUS": 1, "GPS_RAW_INT": 24, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31,
-    "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33, "MISSION_CURRENT": 42, "HIGHRES_IMU": 105,
-    "SIM_STATE": 108, "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "HOME_POSITION": 242,
-    "EXTENDED_SYS_STATE": 245, "VFR_HUD": 74, "PROTOCOL_VERSION": 300,
-}  # fmt: skip
+# Sent for a latitude / longitude out of range: MAV_MISSION_INVALID_PARAM4 and _PARAM5_X, one below the
+# PARAM5_X / PARAM6_Y the checks mean (kept as sent; see the commit that corrects them).
+_MISSION_BAD_LATITUDE, _MISSION_BAD_LONGITUDE = mavlink.MAV_MISSION_INVALID_PARAM4, mavlink.MAV_MISSION_INVALID_PARAM5_X
+_POSITIONAL = (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND)
+MISSION_COMMANDS = _POSITIONAL + (mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_DO_CHANGE_SPEED)
+_GLOBAL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_INT,
+                  mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)  # fmt: skip
+_AMSL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
 _ESTIMATE_MSGS = (
-    MSG["GLOBAL_POSITION_INT"],
-    MSG["LOCAL_POSITION_NED"],
-    MSG["ATTITUDE_QUATERNION"],
-    MSG["ATTITUDE"],
-    MSG["VFR_HUD"],
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD,
 )
 # The message each "request" command is answered with (after its COMMAND_ACK).
-_ANSWERS = {CMD_REQUEST_CAPABILITIES: MSG["AUTOPILOT_VERSION"], CMD_GET_HOME: MSG["HOME_POSITION"],
-            CMD_REQUEST_PROTOCOL_VERSION: MSG["PROTOCOL_VERSION"]}  # fmt: skip
-_PLATFORM_MAV_TYPE = {"rotary": 4, "fixed_wing": 1, "multicopter": 2}  # HELICOPTER, FIXED_WING, QUADROTOR
+_ANSWERS = {mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAV_CMD_GET_HOME_POSITION: mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+            mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: PROTOCOL_VERSION_MSG_ID}  # fmt: skip
+_PLATFORM_MAV_TYPE = {"rotary": mavlink.MAV_TYPE_HELICOPTER, "fixed_wing": mavlink.MAV_TYPE_FIXED_WING,
+                      "multicopter": mavlink.MAV_TYPE_QUADROTOR}  # fmt: skip
 _SENSORS = (
-    0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000
-)  # gyro acc mag baro gps angular attitude motors AHRS
-_SENSOR_BATTERY = 0x2000000
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_AHRS
+)  # fmt: skip
+_SENSOR_BATTERY = mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
 _PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK  # healthy when arming would be accepted: what MAVSDK's is_armable reads
-_FORCE_DISARM = 21196  # param2 magic of MAV_CMD_COMPONENT_ARM_DISARM
+_FORCE_DISARM = 21196  # param2 magic of MAV_CMD_COMPONENT_ARM_DISARM (no enum names it)
+_IN_MISSION_MODE, _MISSION_SUSPENDED = 1, 2  # MISSION_CURRENT.mission_mode (no enum names these either)
+_ALL_HIGHRES_FIELDS = 0x1FFF  # HIGHRES_IMU_UPDATED_ XACC ... TEMPERATURE: every field is fresh
 
 
 class Mode(str, enum.Enum):
@@ -278,24 +275,19 @@ def item_from_message(msg) -> MissionItem:
 def check_item(item: MissionItem) -> int:
     """MAV_MISSION_RESULT of storing `item`: ACCEPTED, or why not."""
     if item.command not in MISSION_COMMANDS:
-        return MISSION_UNSUPPORTED
-    positional = item.command in (CMD_NAV_WAYPOINT, CMD_NAV_TAKEOFF, CMD_NAV_LAND)
-    if positional and item.frame not in (
-        FRAME_GLOBAL,
-        FRAME_GLOBAL_RELATIVE_ALT,
-        FRAME_GLOBAL_INT,
-        FRAME_GLOBAL_RELATIVE_ALT_INT,
-    ):
-        return MISSION_UNSUPPORTED_FRAME
+        return mavlink.MAV_MISSION_UNSUPPORTED
+    positional = item.command in _POSITIONAL
+    if positional and item.frame not in _GLOBAL_FRAMES:
+        return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
     if positional and not -90e7 <= item.x <= 90e7:
-        return MISSION_INVALID_PARAM5_X
+        return _MISSION_BAD_LATITUDE
     if positional and not -180e7 <= item.y <= 180e7:
-        return MISSION_INVALID_PARAM6_Y
-    if item.command == CMD_NAV_WAYPOINT and (item.x == 0 and item.y == 0):
-        return MISSION_INVALID_PARAM5_X
+        return _MISSION_BAD_LONGITUDE
+    if item.command == mavlink.MAV_CMD_NAV_WAYPOINT and (item.x == 0 and item.y == 0):
+        return _MISSION_BAD_LATITUDE
     if positional and not math.isfinite(item.z):
-        return MISSION_ERROR
-    return MISSION_ACCEPTED
+        return mavlink.MAV_MISSION_ERROR
+    return mavlink.MAV_MISSION_ACCEPTED
 
 
 @dataclass
@@ -595,7 +587,11 @@ class SimulatedVehicle:
         return s.altitude_m >= -goal[2] - (5.0 if self._fixed_wing else 1.0)
 
     def _acceptance(self, item: MissionItem | None = None) -> float:
-        radius = item.param2 if item is not None and item.command == CMD_NAV_WAYPOINT and item.param2 > 0 else 0.0
+        radius = (
+            item.param2
+            if item is not None and item.command == mavlink.MAV_CMD_NAV_WAYPOINT and item.param2 > 0
+            else 0.0
+        )
         default = self.model.min_turn_radius_m if self._fixed_wing else self._param("acceptance")
         return max(radius, default)
 
@@ -637,7 +633,7 @@ class SimulatedVehicle:
     def _item_ned(self, item: MissionItem, s: VehicleState) -> np.ndarray:
         """An item's position in local NED; lat/lon 0 (take-off, land) means "here"."""
         altitude = float(item.z)
-        if item.frame in (FRAME_GLOBAL, FRAME_GLOBAL_INT):
+        if item.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
             altitude -= self.config.home_alt_m
         if item.x == 0 and item.y == 0:
             return np.array([s.position_ned_m[0], s.position_ned_m[1], -altitude])
@@ -659,34 +655,36 @@ class SimulatedVehicle:
     def _home_item(self, uploaded: MissionItem) -> MissionItem:
         """ArduPilot's seq 0: the vehicle's home (absolute altitude), whatever was uploaded there."""
         lat, lon, alt = self.home_lla
-        return MissionItem(seq=0, command=CMD_NAV_WAYPOINT, frame=FRAME_GLOBAL_INT, x=round(lat * 1e7),
+        return MissionItem(seq=0, command=mavlink.MAV_CMD_NAV_WAYPOINT, frame=mavlink.MAV_FRAME_GLOBAL_INT, x=round(lat * 1e7),
                            y=round(lon * 1e7), z=float(alt), current=uploaded.current)  # fmt: skip
 
     def _mission_target(self, s: VehicleState) -> tuple[np.ndarray | None, float | None]:
         if self._mission_done or not self._flyable():
             return self._hold(s), None
         item = self._mission[self._current]
-        if item.command == CMD_DO_CHANGE_SPEED:
+        if item.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             if item.param2 > 0:
                 speed = float(np.clip(item.param2, self.model.min_speed_mps, self.model.max_speed_mps))
                 self._state = replace(self._state, speed_setpoint_mps=speed)
             self._item_reached(s)
             return self._mission_target(self._state) if not self._mission_done else (self._hold(s), None)
-        goal = self._item_ned(item, s) if item.command != CMD_NAV_RTL else np.zeros(3)
+        goal = self._item_ned(item, s) if item.command != mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH else np.zeros(3)
         cmd = item.command
         # Take-off: an explicit NAV_TAKEOFF, or the climb PX4 inserts when a mission starts on the ground.
-        if self._item_phase == 0 and (cmd == CMD_NAV_TAKEOFF or (s.landed and cmd == CMD_NAV_WAYPOINT)):
-            altitude = -goal[2] if cmd == CMD_NAV_TAKEOFF else max(self._param("takeoff_alt"), -goal[2])
+        if self._item_phase == 0 and (
+            cmd == mavlink.MAV_CMD_NAV_TAKEOFF or (s.landed and cmd == mavlink.MAV_CMD_NAV_WAYPOINT)
+        ):
+            altitude = -goal[2] if cmd == mavlink.MAV_CMD_NAV_TAKEOFF else max(self._param("takeoff_alt"), -goal[2])
             self._takeoff_goal = self._climb_target(s, altitude)
             self._item_phase = -1
         if self._item_phase == -1:
             if not self._reached_altitude(s, self._takeoff_goal):
                 return self._takeoff_heading_target(s, self._takeoff_goal), None
-            if cmd == CMD_NAV_TAKEOFF:
+            if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
                 self._item_reached(s)
                 return (self._hold(s, self._takeoff_goal), None) if self._mission_done else self._mission_target(s)
             self._item_phase = 0
-        if item.command == CMD_NAV_WAYPOINT:
+        if item.command == mavlink.MAV_CMD_NAV_WAYPOINT:
             if self._item_phase == 0:
                 vertical_ok = abs(goal[2] - s.position_ned_m[2]) <= (5.0 if self._fixed_wing else 1.0)
                 if self._horizontal(s, goal) <= self._acceptance(item) and vertical_ok:
@@ -698,7 +696,7 @@ class SimulatedVehicle:
                 self._advance_item(s)
                 return (self._hold(s, goal), None) if self._mission_done else self._mission_target(s)
             return goal, None
-        if item.command == CMD_NAV_LAND:
+        if item.command == mavlink.MAV_CMD_NAV_LAND:
             if s.landed:
                 self._item_reached(s)
                 return None, None
@@ -727,7 +725,9 @@ class SimulatedVehicle:
         self._item_phase = 0
         if self._current + 1 >= len(self._mission):
             self._mission_done = True
-            self._hold_point = s.position_ned_m.copy() if item.command != CMD_NAV_WAYPOINT else self._item_ned(item, s)
+            self._hold_point = (
+                s.position_ned_m.copy() if item.command != mavlink.MAV_CMD_NAV_WAYPOINT else self._item_ned(item, s)
+            )
             self._event("mission complete")
             self._send_mission_current()
             return
@@ -747,7 +747,7 @@ class SimulatedVehicle:
         if self._on_event is not None:
             self._on_event(f"[t={self._state.time_s:9.2f} s] {text}")
         if self._conn is not None:
-            self._conn.mav.statustext_send(6, text[:50].encode())  # MAV_SEVERITY_INFO
+            self._conn.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, text[:50].encode())
 
     def _set_armed(self, armed: bool, why: str = "") -> None:
         if self._state.armed == armed:
@@ -834,12 +834,12 @@ class SimulatedVehicle:
     def _command(self, msg, command: int, p: list[float], frame: int | None) -> int:
         self.counters["commands"] += 1
         handler = self._COMMANDS.get(command)
-        result = handler(self, p, frame, msg) if handler is not None else RESULT_UNSUPPORTED
+        result = handler(self, p, frame, msg) if handler is not None else mavlink.MAV_RESULT_UNSUPPORTED
         sysid, compid = self._peer(msg)
         self._conn.mav.command_ack_send(command, result, 0, 0, sysid, compid)
-        if result == RESULT_ACCEPTED and command == CMD_REQUEST_MESSAGE:
+        if result == mavlink.MAV_RESULT_ACCEPTED and command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             self._send_requested(int(p[0]))
-        elif result == RESULT_ACCEPTED and command in _ANSWERS:
+        elif result == mavlink.MAV_RESULT_ACCEPTED and command in _ANSWERS:
             self._send_requested(_ANSWERS[command])
         return result
 
@@ -847,17 +847,17 @@ class SimulatedVehicle:
         s = self._state
         if p[0] >= 0.5:
             if s.armed:
-                return RESULT_ACCEPTED
+                return mavlink.MAV_RESULT_ACCEPTED
             if self._arm_refusal() is not None:
-                return RESULT_DENIED
+                return mavlink.MAV_RESULT_DENIED
             self._set_armed(True)
-            return RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if not s.armed:
-            return RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if not s.landed and round(p[1]) != _FORCE_DISARM:
-            return RESULT_DENIED  # no disarming in the air without the force magic
+            return mavlink.MAV_RESULT_DENIED  # no disarming in the air without the force magic
         self._set_armed(False, "commanded" if s.landed else "forced in flight")
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _arm_refusal(self) -> str | None:
         """Why arming would be DENIED now (the pre-arm checks: SYS_STATUS's PREARM_CHECK health), or None."""
@@ -870,93 +870,93 @@ class SimulatedVehicle:
     def _cmd_takeoff(self, p, frame, msg) -> int:
         s = self._state
         if not s.armed:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         if not s.landed:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         altitude = p[6]
         if not math.isfinite(altitude) or (self.config.autopilot == "px4" and frame is None and altitude <= 0):
             altitude_rel = self._param("takeoff_alt")
-        elif self.config.autopilot == "px4" and frame in (None, FRAME_GLOBAL, FRAME_GLOBAL_INT):
+        elif self.config.autopilot == "px4" and frame in (None, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
             altitude_rel = altitude - self.config.home_alt_m  # PX4: param7 is AMSL
         else:
             altitude_rel = altitude  # ArduPilot (and relative frames): above home
         if altitude_rel <= 0.5:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         goal = self._climb_target(s, altitude_rel)
         if self.config.autopilot == "ardupilot" and not self._fixed_wing:
             if self._mode != Mode.GUIDED:
-                return RESULT_FAILED  # ArduCopter takes off only in GUIDED
+                return mavlink.MAV_RESULT_FAILED  # ArduCopter takes off only in GUIDED
             self._guided_target = goal
-            return RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         self._set_mode(Mode.TAKEOFF)
         self._guided_target = goal
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_land(self, p, frame, msg) -> int:
         if self.config.autopilot == "ardupilot" and self._fixed_wing:
-            return RESULT_UNSUPPORTED  # ArduPlane lands through a mission's NAV_LAND
+            return mavlink.MAV_RESULT_UNSUPPORTED  # ArduPlane lands through a mission's NAV_LAND
         if not self._state.armed:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         self._set_mode(Mode.LAND)
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_rtl(self, p, frame, msg) -> int:
         if not self._state.armed:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         self._set_mode(Mode.RTL)
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_mission_start(self, p, frame, msg) -> int:
         if not self._flyable():
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         if not self._state.armed:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         first = max(int(p[0]) if math.isfinite(p[0]) else 0, self._first_item())  # ArduPilot: 0 is home, start at 1
         if not 0 <= first < len(self._mission):
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         if self.config.autopilot == "ardupilot" and self._mode == Mode.MISSION and not self._mission_done:
-            return RESULT_ACCEPTED  # ArduPilot starts or resumes: a mission already running in AUTO goes on
+            return mavlink.MAV_RESULT_ACCEPTED  # ArduPilot starts or resumes: a mission already running in AUTO goes on
         self._current, self._mission_done, self._item_phase = first, False, 0
         self._set_mode(Mode.MISSION)
         self._send_mission_current()
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_set_mode(self, p, frame, msg) -> int:
         name = mode_from_set_mode(self.config.autopilot, self._mav_type, p[0], p[1], p[2])
         mode = _SELECTABLE[self._table].get(name) if name is not None else None
         if mode is None:
-            return RESULT_UNSUPPORTED
+            return mavlink.MAV_RESULT_UNSUPPORTED
         if mode == Mode.MISSION and not self._flyable():
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         if mode == Mode.LAND and self.config.autopilot == "ardupilot" and self._fixed_wing:
-            return RESULT_UNSUPPORTED
+            return mavlink.MAV_RESULT_UNSUPPORTED
         if mode == Mode.TAKEOFF:
             self._guided_target = None
         self._set_mode(mode)
         if mode == Mode.MISSION:
             self._send_mission_current()
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_change_speed(self, p, frame, msg) -> int:
         speed = p[1]
         if not math.isfinite(speed) or speed <= 0:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         speed = float(np.clip(speed, self.model.min_speed_mps, self.model.max_speed_mps))
         with self._lock:
             self._state = replace(self._state, speed_setpoint_mps=speed)
         self._event(f"speed {speed:g} m/s")
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, p, frame, msg) -> int:
-        return RESULT_ACCEPTED if int(p[0]) in self._REQUESTABLE else RESULT_UNSUPPORTED
+        return mavlink.MAV_RESULT_ACCEPTED if int(p[0]) in self._REQUESTABLE else mavlink.MAV_RESULT_UNSUPPORTED
 
     def _cmd_ok(self, p, frame, msg) -> int:
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_set_interval(self, p, frame, msg) -> int:
         msgid, interval_us = int(p[0]), p[1]
-        if msgid not in self._intervals or msgid == MSG["HEARTBEAT"]:
-            return RESULT_UNSUPPORTED
+        if msgid not in self._intervals or msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return mavlink.MAV_RESULT_UNSUPPORTED
         if interval_us == -1:
             self._intervals[msgid] = None
         elif interval_us == 0:
@@ -964,28 +964,28 @@ class SimulatedVehicle:
         elif interval_us > 0:
             self._intervals[msgid] = interval_us * 1e-6
         else:
-            return RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         self._next_due[msgid] = self._state.time_s
-        return RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     _COMMANDS: ClassVar[dict[int, Callable]] = {
-        CMD_ARM: _cmd_arm, CMD_NAV_TAKEOFF: _cmd_takeoff, CMD_NAV_LAND: _cmd_land, CMD_NAV_RTL: _cmd_rtl,
-        CMD_MISSION_START: _cmd_mission_start, CMD_DO_SET_MODE: _cmd_set_mode, CMD_DO_CHANGE_SPEED: _cmd_change_speed,
-        CMD_REQUEST_MESSAGE: _cmd_request_message, CMD_REQUEST_CAPABILITIES: _cmd_ok, CMD_GET_HOME: _cmd_ok,
-        CMD_SET_INTERVAL: _cmd_set_interval, CMD_REQUEST_PROTOCOL_VERSION: _cmd_ok,
+        mavlink.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm, mavlink.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff, mavlink.MAV_CMD_NAV_LAND: _cmd_land, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
+        mavlink.MAV_CMD_MISSION_START: _cmd_mission_start, mavlink.MAV_CMD_DO_SET_MODE: _cmd_set_mode, mavlink.MAV_CMD_DO_CHANGE_SPEED: _cmd_change_speed,
+        mavlink.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_ok, mavlink.MAV_CMD_GET_HOME_POSITION: _cmd_ok,
+        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_interval, mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: _cmd_ok,
     }  # fmt: skip
 
     # --- mission protocol (vehicle side) ---------------------------------------------------------------
 
     def _on_mission_count(self, msg) -> None:
         peer, mission_type = self._peer(msg), getattr(msg, "mission_type", 0)
-        if mission_type != MISSION_TYPE_MISSION:  # no fence or rally storage: only an empty one is accepted
-            result = MISSION_ACCEPTED if msg.count == 0 else MISSION_UNSUPPORTED
+        if mission_type != mavlink.MAV_MISSION_TYPE_MISSION:  # no fence or rally storage: only an empty one is accepted
+            result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
             self._conn.mav.mission_ack_send(*peer, result, mission_type)
             return
         if msg.count == 0:
             self._clear_mission()
-            self._conn.mav.mission_ack_send(*peer, MISSION_ACCEPTED, mission_type)
+            self._conn.mav.mission_ack_send(*peer, mavlink.MAV_MISSION_ACCEPTED, mission_type)
             return
         self._transfer = _Transfer("upload", peer, mission_type, msg.count, items=[])
         self._request_next()
@@ -1006,7 +1006,7 @@ class SimulatedVehicle:
         if msg.seq == 0 and self._home_offset():
             item = self._home_item(item)  # ArduPilot: seq 0 is home
         check = check_item(item)
-        if check != MISSION_ACCEPTED:
+        if check != mavlink.MAV_MISSION_ACCEPTED:
             self._conn.mav.mission_ack_send(t.peer[0], t.peer[1], check, t.mission_type)
             self._event(f"mission upload refused at item {msg.seq} (MAV_MISSION_RESULT {check})")
             self._transfer = None
@@ -1021,14 +1021,14 @@ class SimulatedVehicle:
             self._mission = t.items
         self._current, self._mission_done, self._item_phase = self._first_item(), False, 0
         self._transfer = None
-        self._conn.mav.mission_ack_send(t.peer[0], t.peer[1], MISSION_ACCEPTED, t.mission_type)
+        self._conn.mav.mission_ack_send(t.peer[0], t.peer[1], mavlink.MAV_MISSION_ACCEPTED, t.mission_type)
         self._event(f"mission uploaded: {len(t.items)} items")
         if self._mode == Mode.MISSION:
             self._send_mission_current()
 
     def _on_mission_request_list(self, msg) -> None:
         peer, mission_type = self._peer(msg), getattr(msg, "mission_type", 0)
-        count = len(self._mission) if mission_type == MISSION_TYPE_MISSION else 0
+        count = len(self._mission) if mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0
         self._conn.mav.mission_count_send(peer[0], peer[1], count, mission_type)
         if count:
             self._transfer = _Transfer(
@@ -1037,8 +1037,8 @@ class SimulatedVehicle:
 
     def _on_mission_request(self, msg) -> None:
         peer, mission_type = self._peer(msg), getattr(msg, "mission_type", 0)
-        if mission_type != MISSION_TYPE_MISSION or not 0 <= msg.seq < len(self._mission):
-            self._conn.mav.mission_ack_send(peer[0], peer[1], MISSION_INVALID_SEQUENCE, mission_type)
+        if mission_type != mavlink.MAV_MISSION_TYPE_MISSION or not 0 <= msg.seq < len(self._mission):
+            self._conn.mav.mission_ack_send(peer[0], peer[1], mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)
             return
         i = self._mission[msg.seq]
         if msg.get_type() == "MISSION_REQUEST":  # the deprecated float form
@@ -1057,9 +1057,9 @@ class SimulatedVehicle:
 
     def _on_mission_clear_all(self, msg) -> None:
         peer, mission_type = self._peer(msg), getattr(msg, "mission_type", 0)
-        if mission_type in (MISSION_TYPE_MISSION, MISSION_TYPE_ALL):
+        if mission_type in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
             self._clear_mission()
-        self._conn.mav.mission_ack_send(peer[0], peer[1], MISSION_ACCEPTED, mission_type)
+        self._conn.mav.mission_ack_send(peer[0], peer[1], mavlink.MAV_MISSION_ACCEPTED, mission_type)
 
     def _on_mission_set_current(self, msg) -> None:
         if 0 <= msg.seq < len(self._mission):
@@ -1082,7 +1082,9 @@ class SimulatedVehicle:
             return
         if t.retries >= self.config.protocol_retries:
             if t.kind == "upload":
-                self._conn.mav.mission_ack_send(t.peer[0], t.peer[1], MISSION_CANCELLED, t.mission_type)
+                self._conn.mav.mission_ack_send(
+                    t.peer[0], t.peer[1], mavlink.MAV_MISSION_OPERATION_CANCELLED, t.mission_type
+                )
                 self._event(f"mission upload timed out at item {t.next_seq}")
             self._transfer = None
             return
@@ -1193,11 +1195,11 @@ class SimulatedVehicle:
         imu = 1.0 / self.errors.imu_rate_hz if self.config.raw_sensors else None
         gnss = 1.0 / self.errors.gnss_rate_hz if self.config.raw_sensors else None
         return {
-            MSG["HEARTBEAT"]: 1.0, MSG["SYS_STATUS"]: 1.0, MSG["BATTERY_STATUS"]: 1.0, MSG["EXTENDED_SYS_STATE"]: 1.0,
-            MSG["MISSION_CURRENT"]: 1.0, MSG["HOME_POSITION"]: 5.0, MSG["GLOBAL_POSITION_INT"]: telemetry,
-            MSG["LOCAL_POSITION_NED"]: telemetry, MSG["ATTITUDE_QUATERNION"]: telemetry, MSG["ATTITUDE"]: telemetry,
-            MSG["SIM_STATE"]: telemetry, MSG["HIGHRES_IMU"]: imu, MSG["GPS_RAW_INT"]: gnss,
-            MSG["VFR_HUD"]: 1.0 / self.config.vfr_hud_rate_hz,
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0, mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0, mavlink.MAVLINK_MSG_ID_HOME_POSITION: 5.0, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: telemetry,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: telemetry, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: telemetry, mavlink.MAVLINK_MSG_ID_ATTITUDE: telemetry,
+            mavlink.MAVLINK_MSG_ID_SIM_STATE: telemetry, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: imu, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: gnss,
+            mavlink.MAVLINK_MSG_ID_VFR_HUD: 1.0 / self.config.vfr_hud_rate_hz,
         }  # fmt: skip
 
     def _send_streams(self, force: bool = False) -> None:
@@ -1210,8 +1212,8 @@ class SimulatedVehicle:
                 due.append(msgid)
                 self._next_due[msgid] = max(self._next_due.get(msgid, t) + period, t + 0.5 * period)
         now = self._clock()
-        if MSG["HEARTBEAT"] not in due and now - self._last_heartbeat_wall >= 1.0:
-            due.append(MSG["HEARTBEAT"])  # at least 1 Hz of wall time, whatever the speed-up
+        if mavlink.MAVLINK_MSG_ID_HEARTBEAT not in due and now - self._last_heartbeat_wall >= 1.0:
+            due.append(mavlink.MAVLINK_MSG_ID_HEARTBEAT)  # at least 1 Hz of wall time, whatever the speed-up
         estimate = None
         for msgid in due:
             if msgid in _ESTIMATE_MSGS:
@@ -1231,10 +1233,10 @@ class SimulatedVehicle:
         s = self._state
         name = self._mode_name(self._mode)
         base = base_mode_of(self.config.autopilot, self._mav_type, name, s.armed)  # the autopilot's flags for the mode
-        autopilot = 12 if self.config.autopilot == "px4" else 3  # MAV_AUTOPILOT_PX4, _ARDUPILOTMEGA
-        status = 4 if s.armed else 3  # ACTIVE, STANDBY
+        autopilot = mavlink.MAV_AUTOPILOT_PX4 if self.config.autopilot == "px4" else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        status = mavlink.MAV_STATE_ACTIVE if s.armed else mavlink.MAV_STATE_STANDBY
         if s.armed and s.battery_fraction < self.model.reserve_fraction:
-            status = 5  # CRITICAL
+            status = mavlink.MAV_STATE_CRITICAL
         custom = custom_mode_of(self.config.autopilot, self._mav_type, name)
         self._conn.mav.heartbeat_send(self._mav_type, autopilot, base, custom, status)
         self._last_heartbeat_wall = self._clock()
@@ -1265,8 +1267,8 @@ class SimulatedVehicle:
         remaining = self.model.endurance_s(battery_fraction=s.battery_fraction) if s.armed else 0
         self._conn.mav.battery_status_send(
             0,
-            0,
-            3,
+            mavlink.MAV_BATTERY_FUNCTION_UNKNOWN,  # (sic: meant ALL; see the commit that corrects it)
+            mavlink.MAV_BATTERY_TYPE_LION,  # (sic: meant LIPO; idem)
             32767,
             cells,
             int(power / volts * 100),
@@ -1274,34 +1276,41 @@ class SimulatedVehicle:
             int(used_wh * 36),
             round(100 * s.battery_fraction),
             int(remaining),
-            1 if s.battery_fraction > self.model.reserve_fraction else 3,
-        )  # fmt: skip  (id, ALL, LIPO, no temperature, ..., charge state OK or CRITICAL)
+            mavlink.MAV_BATTERY_CHARGE_STATE_OK
+            if s.battery_fraction > self.model.reserve_fraction
+            else mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL,
+        )  # fmt: skip  (id, function, type, no temperature, ..., charge state)
 
     def _send_extended_sys_state(self) -> None:
         s = self._state
         if s.landed:
-            landed = 1  # ON_GROUND
+            landed = mavlink.MAV_LANDED_STATE_ON_GROUND
         elif self._mode == Mode.LAND or (self._mode == Mode.RTL and self._rtl_phase == 2 and not self._fixed_wing):
-            landed = 4  # LANDING
+            landed = mavlink.MAV_LANDED_STATE_LANDING
         elif self._mode == Mode.TAKEOFF:
-            landed = 3  # TAKEOFF
+            landed = mavlink.MAV_LANDED_STATE_TAKEOFF
         else:
-            landed = 2  # IN_AIR
-        self._conn.mav.extended_sys_state_send(0, landed)
+            landed = mavlink.MAV_LANDED_STATE_IN_AIR
+        self._conn.mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def _send_mission_current(self) -> None:
         """MISSION_CURRENT with its MAVLink 2 extensions: total (ArduPilot: home excluded; UINT16_MAX: no mission),
         mission_state (MISSION_STATE) and mission_mode (1: in mission mode, 2: suspended)."""
         total = len(self._mission) - self._home_offset()
         if not self._flyable():
-            total, state = 0xFFFF, 1  # NO_MISSION
+            total, state = 0xFFFF, mavlink.MISSION_STATE_NO_MISSION
         elif self._mission_done:
-            state = 5  # COMPLETE
+            state = mavlink.MISSION_STATE_COMPLETE
         elif self._mode == Mode.MISSION:
-            state = 3  # ACTIVE
+            state = mavlink.MISSION_STATE_ACTIVE
         else:
-            state = 2 if self._current == self._first_item() else 4  # NOT_STARTED, PAUSED
-        self._conn.mav.mission_current_send(self._current, total, state, 1 if self._mode == Mode.MISSION else 2)
+            state = (
+                mavlink.MISSION_STATE_NOT_STARTED
+                if self._current == self._first_item()
+                else mavlink.MISSION_STATE_PAUSED
+            )
+        mission_mode = _IN_MISSION_MODE if self._mode == Mode.MISSION else _MISSION_SUSPENDED
+        self._conn.mav.mission_current_send(self._current, total, state, mission_mode)
 
     def _send_home(self) -> None:
         lat, lon, alt = self.home_lla
@@ -1310,16 +1319,17 @@ class SimulatedVehicle:
 
     def _send_autopilot_version(self) -> None:
         capabilities = (
-            1 | 2 | 4 | 8 | 8192
-        )  # MAV_PROTOCOL_CAPABILITY_ MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT, MAVLINK2
+            mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        )  # fmt: skip
         capabilities |= (
             mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
             if self.config.autopilot == "px4"
             else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
         )  # how integer parameters travel
-        version = (
-            (1 << 24) | (14 << 16) | (0 << 8) | 255
-        )  # 1.14.0 "official" (PX4's encoding); a fake but sensible number
+        # 1.14.0 "official" (PX4's encoding); a fake but sensible number
+        version = (1 << 24) | (14 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
         uid = 0x5F5F000000000000 | self.config.sysid
         self._conn.mav.autopilot_version_send(
             capabilities, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x534B, 0x5349, uid
@@ -1335,18 +1345,18 @@ class SimulatedVehicle:
         s = self._state
         ms = int(s.time_s * 1000) & 0xFFFFFFFF
         rates = self._true_gyro  # the estimator's rates are bias-compensated
-        if msgid == MSG["GLOBAL_POSITION_INT"]:
+        if msgid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon, alt = self._ned_to_lla(position)
             heading = math.degrees(euler_from_quat_ned(q)[2]) % 360.0
             self._conn.mav.global_position_int_send(
                 ms, round(float(lat) * 1e7), round(float(lon) * 1e7), round(float(alt) * 1000),
                 round(-position[2] * 1000), *(round(v * 100) for v in velocity), round(heading * 100) % 36000,
             )  # fmt: skip
-        elif msgid == MSG["LOCAL_POSITION_NED"]:
+        elif msgid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             self._conn.mav.local_position_ned_send(ms, *(float(v) for v in position), *(float(v) for v in velocity))
-        elif msgid == MSG["ATTITUDE_QUATERNION"]:
+        elif msgid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             self._conn.mav.attitude_quaternion_send(ms, *(float(v) for v in q), *(float(v) for v in rates))
-        elif msgid == MSG["VFR_HUD"]:
+        elif msgid == mavlink.MAVLINK_MSG_ID_VFR_HUD:
             self._send_vfr_hud(position, q, velocity)
         else:
             self._conn.mav.attitude_send(ms, *euler_from_quat_ned(q), *(float(v) for v in rates))
@@ -1387,7 +1397,7 @@ class SimulatedVehicle:
         airspeed = s.speed_mps if self._fixed_wing else 0.0
         diff = 0.5 * 1.225 * airspeed**2 / 100.0  # hPa
         self._conn.mav.highres_imu_send(int(s.time_s * 1e6), *(float(v) for v in accel), *(float(v) for v in gyro),
-                                        *(float(v) for v in mag), pressure, diff, altitude, 15.0, 0x1FFF, 0)  # fmt: skip
+                                        *(float(v) for v in mag), pressure, diff, altitude, 15.0, _ALL_HIGHRES_FIELDS, 0)  # fmt: skip
 
     def _send_gps_raw(self) -> None:
         s = self._state
@@ -1397,17 +1407,17 @@ class SimulatedVehicle:
         ground_speed = float(np.hypot(*velocity[:2]))
         cog = (math.degrees(math.atan2(velocity[1], velocity[0])) % 360.0) if ground_speed > 0.2 else 0.0
         self._conn.mav.gps_raw_int_send(
-            int(s.time_s * 1e6), 3, round(float(lat) * 1e7), round(float(lon) * 1e7), round(float(alt) * 1000),
+            int(s.time_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, round(float(lat) * 1e7), round(float(lon) * 1e7), round(float(alt) * 1000),
             80, 120, round(ground_speed * 100), round(cog * 100) % 36000, 14, round(float(alt) * 1000),
             round(sigma[0] * 1000), round(sigma[2] * 1000), round(self.errors.velocity_noise_mps * 1000), 0,
         )  # fmt: skip
 
     _SENDERS: ClassVar[dict[int, Callable]] = {
-        MSG["HEARTBEAT"]: _send_heartbeat, MSG["SYS_STATUS"]: _send_sys_status, MSG["BATTERY_STATUS"]: _send_battery_status,
-        MSG["EXTENDED_SYS_STATE"]: _send_extended_sys_state, MSG["MISSION_CURRENT"]: _send_mission_current,
-        MSG["HOME_POSITION"]: _send_home, MSG["AUTOPILOT_VERSION"]: _send_autopilot_version,
-        MSG["SIM_STATE"]: _send_sim_state, MSG["HIGHRES_IMU"]: _send_highres_imu, MSG["GPS_RAW_INT"]: _send_gps_raw,
-        MSG["PROTOCOL_VERSION"]: _send_protocol_version,
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: _send_heartbeat, mavlink.MAVLINK_MSG_ID_SYS_STATUS: _send_sys_status, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _send_battery_status,
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _send_extended_sys_state, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: _send_mission_current,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION: _send_home, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _send_autopilot_version,
+        mavlink.MAVLINK_MSG_ID_SIM_STATE: _send_sim_state, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: _send_highres_imu, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _send_gps_raw,
+        PROTOCOL_VERSION_MSG_ID: _send_protocol_version,
     }  # fmt: skip
     _REQUESTABLE = set(_SENDERS) | set(_ESTIMATE_MSGS)
 
