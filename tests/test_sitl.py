@@ -24,7 +24,7 @@ from pymavlink import mavutil
 
 from agents.mavlink.mission import MissionItem
 from agents.sitl import ErrorModel, SimulatedVehicle, SitlConfig, SitlError
-from agents.sitl.vehicle import item_from_message
+from agents.sitl.mission_server import item_from_message
 
 HOME = (58.5, 15.0, 100.0)
 GCS_SYSID, GCS_COMPID = 255, 190
@@ -189,7 +189,8 @@ def test_px4_flight_upload_download_arm_takeoff_mission_rtl_disarm(link):
     reached = [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in SQUARE]
     assert reached == [0, 1, 2, 3]
     # each one was reached inside the acceptance radius (checked on the simulator's truth)
-    _times, lat, lon, alt = vehicle.truth_geodetic()
+    _times, track = vehicle.truth_geodetic()
+    lat, lon, alt = track.lat, track.lon, track.alt_m
     for item in SQUARE:
         north = (lat - item.x * 1e-7) * 111_195.0
         east = (lon - item.y * 1e-7) * 111_195.0 * math.cos(math.radians(HOME[0]))
@@ -231,7 +232,8 @@ def test_ardupilot_copter_takes_off_in_guided_and_flies_auto(link):
     assert [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in range(2)] == [1, 2]
     done = gcs.wait("MISSION_CURRENT", 10.0, lambda m: m.mission_state == 5)  # MISSION_STATE_COMPLETE
     assert (done.seq, done.total, done.mission_mode) == (2, 2, 1)
-    _, lat, lon, _ = vehicle.truth_geodetic()
+    _, track = vehicle.truth_geodetic()
+    lat, lon = track.lat, track.lon
     north = (lat - elsewhere.x * 1e-7) * 111_195.0
     east = (lon - elsewhere.y * 1e-7) * 111_195.0 * math.cos(math.radians(HOME[0]))
     assert np.hypot(north, east).min() > 50.0  # it never went to what was uploaded at seq 0
@@ -257,7 +259,8 @@ def test_fixed_wing_reaches_every_item_within_its_turn_radius_and_never_stalls(l
     assert min(speeds) >= vehicle.model.min_speed_mps - 0.01
     trajectory = vehicle.truth
     assert trajectory.translations[:, 2].max() > 39.0  # it climbed (ENU up)
-    _, lat, lon, _ = vehicle.truth_geodetic()
+    _, track = vehicle.truth_geodetic()
+    lat, lon = track.lat, track.lon
     for item in mission[1:]:  # each waypoint was passed within the turn radius (its acceptance radius)
         north = (lat - item.x * 1e-7) * 111_195.0
         east = (lon - item.y * 1e-7) * 111_195.0 * math.cos(math.radians(HOME[0]))
@@ -750,7 +753,8 @@ def test_the_truth_trajectory_samples_back_to_ned(link):
     gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 11_500)
     vehicle.stop()  # freeze the truth
     times, positions, quats = sample_truth_ned(vehicle.truth, 50.0)
-    t, lat, _lon, alt = vehicle.truth_geodetic()
+    t, track = vehicle.truth_geodetic()
+    lat, alt = track.lat, track.alt_m
     assert times[0] == 0.0 and np.allclose(np.diff(times), 0.02) and times[-1] == pytest.approx(t[-1], abs=0.02)
     # NED about home: down is minus the height above home, at the same times; it climbed straight up
     np.testing.assert_allclose(positions[:, 2], -(np.interp(times, t, alt) - HOME[2]), atol=1e-6)

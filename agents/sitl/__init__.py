@@ -6,6 +6,8 @@ caller; `skyfuse sitl` runs it as a process. `errors` owns the error model
 bridge's one table, `agents.mavlink.modes`.
 """
 
+from agents.sitl.autopilot import Mode
+from agents.sitl.config import SitlConfig, SitlError
 from agents.sitl.errors import (
     ErrorModel,
     ErrorState,
@@ -14,12 +16,7 @@ from agents.sitl.errors import (
     imu_measurements,
     sample_truth_ned,
 )
-from agents.sitl.vehicle import (
-    Mode,
-    SimulatedVehicle,
-    SitlConfig,
-    SitlError,
-)
+from agents.sitl.vehicle import SimulatedVehicle
 
 __all__ = [
     "ErrorModel", "ErrorState", "Mode", "SimulatedVehicle", "SitlConfig", "SitlError",
