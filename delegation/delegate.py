@@ -27,13 +27,12 @@ import numpy as np
 import shapely
 
 from delegation.broker import Broker
-from delegation.cando import no_fly_utm
 from delegation.context import Commitment, DelegationContext
 from delegation.keep_out import DEFAULT_KEEP_OUT_M, KeepOutError, clear_of_keep_out, effective_keep_out, margin_shares
 from delegation.messages import Bid, CallForProposals, DelegateRequest
 from delegation.partition import PartitionConfig, PartitionError, PartitionResult, partition_region
+from delegation.planning_frame import PlanningFrame
 from delegation.schedule import plan_network
-from mapping.geo import geometry_lonlat2utm, geometry_utm2lonlat, lonlat2utm, utm_crs_for_geometry
 from mapping.timing import Stopwatch
 from tst.constraints import TemporalConstraint
 from tst.geojson import GeoPolygon
@@ -63,6 +62,7 @@ class Outcome:
     durations: dict[UUID, float] = field(default_factory=dict)
     sequences: dict[str, list[Node]] = field(default_factory=dict)  # agent -> leaves in accepted order
     partitions: list[PartitionResult] = field(default_factory=list)
+    frame: PlanningFrame | None = None  # the first scan-map's, made when it was expanded
 
 
 class Delegator:
@@ -164,8 +164,7 @@ class Delegator:
     def _expand_scan_map(self, node: ScanMapNode, context: DelegationContext, invited: list[str] | None) -> Outcome:
         """scan-map → C(scan-map-single × n), trying fewer agents when n cannot make it."""
         with self.stopwatch.stage("expansion"):
-            crs = utm_crs_for_geometry(node.params.region.to_shapely())
-            region, no_fly = _areas_utm(node, crs)
+            frame = PlanningFrame.for_scan(node.params.region, node.params.no_fly)
             prototype = ScanMapSingleNode(
                 params=ScanMapSingleParams(
                     region=node.params.region,
@@ -193,12 +192,12 @@ class Delegator:
             margin = _team_keep_out(team, node)
             try:
                 with self.stopwatch.stage("partitioning"):
-                    free, lost = clear_of_keep_out(region, no_fly, margin, node.label)
-                    partition = self._partition(free, team, crs)
+                    free, lost = clear_of_keep_out(frame.region, frame.no_fly, margin, node.label)
+                    partition = self._partition(free, team, frame)
             except (KeepOutError, PartitionError) as exc:
                 return Outcome(False, node, context, f"cannot partition {node.label}: {exc}")
             with self.stopwatch.stage("expansion"):
-                parts = [GeoPolygon.from_shapely(geometry_utm2lonlat(p, crs)) for p in partition.parts]
+                parts = [GeoPolygon.from_shapely(frame.to_lonlat(p)) for p in partition.parts]
                 kept_out = margin_shares(partition.parts, lost, margin)
                 order = np.argsort(-partition.areas, kind="stable")  # auction the big parts first
                 expansion = concurrent_scan(node, [parts[i] for i in order], [float(kept_out[i]) for i in order])
@@ -214,13 +213,14 @@ class Delegator:
                 conflict = self._temporal_conflict(out, context)
                 if conflict is None:
                     out.partitions.append(partition)
+                    out.frame = frame
                     return out
                 out = Outcome(False, expansion, context, conflict)
             reasons.append(f"with {n} agent{'s' * (n > 1)} ({', '.join(b.agent for b in team)}): {out.reason}")
         return Outcome(False, node, context, f"{node.label} cannot be done: " + " | ".join(reasons))
 
-    def _partition(self, free: shapely.Geometry, team: list[Bid], crs) -> PartitionResult:
-        starts = np.array([lonlat2utm(b.position.lon, b.position.lat, crs) for b in team], dtype=float)
+    def _partition(self, free: shapely.Geometry, team: list[Bid], frame: PlanningFrame) -> PartitionResult:
+        starts = np.array([frame.xy(b.position) for b in team], dtype=float)
         weights = [b.sweep_rate_m2ps for b in team]
         return partition_region(free, weights, starts, self.partition_config)
 
@@ -254,11 +254,6 @@ def _no_bidder(node: Node, bids: list[Bid]) -> str:
     return f"no agent can do {node.label}: " + "; ".join(f"{b.agent}: {'; '.join(b.reasons)}" for b in bids)
 
 
-def _areas_utm(node: ScanMapNode, crs) -> tuple[shapely.Geometry, shapely.Geometry | None]:
-    """The scan's region and the union of its no-fly zones (None without any), in the UTM zone."""
-    return geometry_lonlat2utm(node.params.region.to_shapely(), crs), no_fly_utm(node.params.no_fly, crs)
-
-
 def _team_keep_out(team: list[Bid], node: ScanMapNode) -> float:
     """The widest margin any of the team keeps, so that each part is clear for whoever wins it.
 
@@ -271,6 +266,7 @@ def _team_keep_out(team: list[Bid], node: ScanMapNode) -> float:
 def _merge(into: Outcome, out: Outcome) -> None:
     into.durations.update(out.durations)
     into.partitions.extend(out.partitions)
+    into.frame = into.frame or out.frame
     for agent, leaves in out.sequences.items():
         into.sequences.setdefault(agent, []).extend(leaves)
 

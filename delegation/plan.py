@@ -5,12 +5,16 @@ broker, lets the operator delegate the goal to the delegator, checks the whole
 plan's temporal network, and returns the plan with its quality figures:
 areas, path lengths, durations, costs, coverage, partition balance, and the
 keep-out margin each agent kept from the no-fly zones with the ground it took.
+The figures are measured in the planning frame the delegator made when it
+expanded the scan, and the result carries that frame and each part's metric
+geometry for the plan's files.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from uuid import UUID
 
 import pyproj
 import shapely
@@ -23,10 +27,11 @@ from delegation.delegate import DelegationEvent, Delegator
 from delegation.intervals import interval_conflicts
 from delegation.module import DelegationModule
 from delegation.partition import PartitionConfig, PartitionResult
+from delegation.planning_frame import PlanningFrame
 from delegation.profiles import Fleet
 from delegation.schedule import plan_network, with_windows
 from delegation.stn import STNResult
-from mapping.geo import geometry_lonlat2utm, lonlat2utm, utm_crs_for_bounds
+from mapping.geo import lonlat2utm
 from mapping.timing import Stopwatch
 from tst.constraints import TimeWindowConstraint
 from tst.model import Node
@@ -64,12 +69,18 @@ class PlanResult:
     plan: Node
     mission_start: datetime
     reason: str = ""
-    crs: pyproj.CRS | None = None
+    frame: PlanningFrame | None = None  # what the figures below are measured in; set when the plan holds
+    parts: dict[UUID, shapely.Geometry] = field(default_factory=dict)  # each scan leaf's part, in the frame
     agents: list[AgentRow] = field(default_factory=list)
     partitions: list[PartitionResult] = field(default_factory=list)
     schedule: STNResult | None = None
     events: list[DelegationEvent] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def crs(self) -> pyproj.CRS | None:
+        """The planning frame's UTM CRS."""
+        return self.frame.crs if self.frame else None
 
     @property
     def makespan_s(self) -> float:
@@ -106,7 +117,10 @@ def plan_mission(
             result.ok, result.reason = False, stn.conflict.explain()
         else:
             result.plan = with_windows(outcome.node, stn, start)
-            result.crs, result.agents = _agent_rows(result.plan, fleet, outcome)
+            leaves = [n for _, n in result.plan.walk() if n.kind == "scan-map-single" and n.agent]
+            result.frame = outcome.frame or _frame_without_scan(leaves, fleet)
+            result.parts = {leaf.id: result.frame.to_metric(leaf.params.region.to_shapely()) for leaf in leaves}
+            result.agents = _agent_rows(leaves, result.parts, result.frame, fleet, outcome)
     result.timings = stopwatch.as_dict()
     return result
 
@@ -117,22 +131,24 @@ def default_mission_start(goal: Node) -> datetime:
     return min(starts) if starts else datetime.now(UTC).replace(microsecond=0)
 
 
-def _agent_rows(plan: Node, fleet: Fleet, outcome) -> tuple[pyproj.CRS, list[AgentRow]]:
-    leaves = [n for _, n in plan.walk() if n.kind == "scan-map-single" and n.agent]
+def _frame_without_scan(leaves: list[Node], fleet: Fleet) -> PlanningFrame:
+    """The zone of the hand-written scan leaves, else of the agents' starts: a plan no scan-map was expanded in."""
     regions = [leaf.params.region.to_shapely() for leaf in leaves] or [
         shapely.Point(a.start.lon, a.start.lat) for a in fleet.agents
     ]
-    crs = utm_crs_for_bounds(*shapely.union_all(regions).bounds)
+    return PlanningFrame.around(shapely.union_all(regions))
+
+
+def _agent_rows(
+    leaves: list[Node], parts: dict[UUID, shapely.Geometry], frame: PlanningFrame, fleet: Fleet, outcome
+) -> list[AgentRow]:
     rows = []
     for agent in fleet.agents:
         mine = [leaf for leaf in leaves if leaf.agent == agent.id]
         if not mine:
             continue
-        area = covered = 0.0
-        for leaf in mine:
-            part = geometry_lonlat2utm(leaf.params.region.to_shapely(), crs)
-            area += part.area
-            covered += _covered_area(leaf, part, crs)
+        area = sum(parts[leaf.id].area for leaf in mine)
+        covered = sum(_covered_area(leaf, parts[leaf.id], frame) for leaf in mine)
         committed = outcome.context.committed(agent.id)
         rows.append(
             AgentRow(
@@ -150,14 +166,14 @@ def _agent_rows(plan: Node, fleet: Fleet, outcome) -> tuple[pyproj.CRS, list[Age
                 kept_out_m2=sum(leaf.params.kept_out_m2 or 0.0 for leaf in mine),
             )
         )
-    return crs, rows
+    return rows
 
 
-def _covered_area(leaf: Node, part: shapely.Geometry, crs: pyproj.CRS) -> float:
+def _covered_area(leaf: Node, part: shapely.Geometry, frame: PlanningFrame) -> float:
     """Area of the part within half a swath of the planned path, measured independently of the planner."""
     path = leaf.params.path
     if len(path) < 2 or not leaf.params.swath_m:
         return 0.0
-    x, y = lonlat2utm([w.lon for w in path], [w.lat for w in path], crs)
+    x, y = lonlat2utm([w.lon for w in path], [w.lat for w in path], frame.crs)
     footprint = shapely.LineString(list(zip(x, y))).buffer(leaf.params.swath_m / 2.0)
     return part.intersection(footprint).area

@@ -17,7 +17,6 @@ from delegation.keep_out import keep_out_zone
 from delegation.plan import PlanResult
 from delegation.profiles import Fleet
 from mapping.atomic import replaced_together
-from mapping.geo import geometry_lonlat2utm
 from tst.model import Node
 from tst.serialization import dumps
 
@@ -82,7 +81,7 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
             name=leaf.label,
             sensor=p.sensor,
             altitude_above_takeoff_m=p.altitude_m,
-            area_m2=round(geometry_lonlat2utm(p.region.to_shapely(), result.crs).area, 1),
+            area_m2=round(result.parts[leaf.id].area, 1),
             keep_out_m=p.keep_out_m,
             kept_out_m2=round(p.kept_out_m2 or 0.0, 1),
         )
@@ -108,7 +107,7 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
                 agent=leaf.agent,
                 node=str(leaf.id),
                 bends=len(p.homing),
-                length_m=round(geometry_lonlat2utm(way, result.crs).length, 1),
+                length_m=round(result.frame.to_metric(way).length, 1),
                 keep_out_m=p.keep_out_m,
                 altitude_above_takeoff_m=p.altitude_m,
             )
@@ -124,7 +123,7 @@ def _home(fleet: Fleet, agent_id: str) -> tuple[float, float] | None:
 
 
 def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
-    """A map of the plan in the mission's UTM zone: region, holes, no-fly zones, parts by agent, paths."""
+    """A map of the plan in its planning frame: region, holes, no-fly zones, parts by agent, paths."""
     import io
 
     import matplotlib
@@ -134,9 +133,8 @@ def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
     from matplotlib.patches import PathPatch
     from matplotlib.path import Path as MplPath
 
-    crs = result.crs
-    region, no_fly = _goal_areas(goal)
-    region = geometry_lonlat2utm(region, crs)
+    frame = result.frame
+    region = frame.region
     x0, y0 = region.bounds[0], region.bounds[1]  # plot about a local origin: UTM numbers are large
 
     def patch(geom, **style):
@@ -155,12 +153,11 @@ def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
         if leaf.kind != "scan-map-single" or not leaf.agent:
             continue
         colour = colours[leaf.agent]
-        part = geometry_lonlat2utm(leaf.params.region.to_shapely(), crs)
-        ax.add_patch(patch(part, facecolor=colour, alpha=0.25, edgecolor=colour, lw=1))
+        ax.add_patch(patch(result.parts[leaf.id], facecolor=colour, alpha=0.25, edgecolor=colour, lw=1))
         if leaf.params.path:
             lon = [w.lon for w in leaf.params.path]
             lat = [w.lat for w in leaf.params.path]
-            path = geometry_lonlat2utm(shapely.LineString(list(zip(lon, lat))), crs)
+            path = frame.to_metric(shapely.LineString(list(zip(lon, lat))))
             xy = np.asarray(path.coords) - (x0, y0)
             ax.plot(
                 xy[:, 0],
@@ -171,25 +168,21 @@ def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
             )
             if (home := _home(fleet, leaf.agent)) is not None:  # the way home, dashed
                 way = [(w.lon, w.lat) for w in [leaf.params.path[-1], *leaf.params.homing]] + [home]
-                xy = np.asarray(geometry_lonlat2utm(shapely.LineString(way), crs).coords) - (x0, y0)
+                xy = np.asarray(frame.to_metric(shapely.LineString(way)).coords) - (x0, y0)
                 ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.8, ls=":")
-    for zone in no_fly:
-        ax.add_patch(
-            patch(
-                geometry_lonlat2utm(zone, crs), facecolor="red", alpha=0.35, edgecolor="red", hatch="//", label="no-fly"
-            )
-        )
+    for zone in frame.no_fly_zones:
+        ax.add_patch(patch(zone, facecolor="red", alpha=0.35, edgecolor="red", hatch="//", label="no-fly"))
     margin = max((row.keep_out_m for row in result.agents), default=0.0)
-    if no_fly and margin > 0.0:  # the widest margin kept: parts and paths stay outside this line
-        zones = keep_out_zone(shapely.union_all([geometry_lonlat2utm(z, crs) for z in no_fly]), margin)
+    if frame.no_fly is not None and margin > 0.0:  # the widest margin kept: parts and paths stay outside this line
+        zones = keep_out_zone(frame.no_fly, margin)
         ax.add_patch(patch(zones, facecolor="none", edgecolor="red", ls="--", lw=0.8, label=f"keep-out {margin:g} m"))
     for agent in fleet.agents:
-        start = geometry_lonlat2utm(shapely.Point(agent.start.lon, agent.start.lat), crs)
+        start = frame.to_metric(shapely.Point(agent.start.lon, agent.start.lat))
         ax.plot(start.x - x0, start.y - y0, marker="^", color=colours[agent.id], mec="black", ms=9)
         ax.annotate(agent.id, (start.x - x0, start.y - y0), textcoords="offset points", xytext=(5, 5), fontsize=8)
     ax.autoscale_view()
     ax.set_aspect("equal")
-    ax.set_xlabel(f"easting − {x0:.0f} m ({crs.name})")
+    ax.set_xlabel(f"easting − {x0:.0f} m ({frame.crs.name})")
     ax.set_ylabel(f"northing − {y0:.0f} m")
     ax.set_title(f"{goal.label}: {len(result.agents)} agents, makespan {result.makespan_s / 60:.1f} min")
     handles, labels = ax.get_legend_handles_labels()
