@@ -487,7 +487,7 @@ class InsPoses:
 
     def _drain(self) -> None:
         """Hand what the reader thread recorded to the filter's buffers (fixes as NED about home)."""
-        from mapping.geo import geodetic2enu
+        from mapping.geo import LonLatAlt, geodetic2enu
 
         imu, self._imu_in = self._imu_in, []
         gnss, self._gnss_in = self._gnss_in, []
@@ -495,7 +495,7 @@ class InsPoses:
             self.stream.add_imu(t, gyro, accel, mag)
         if gnss and self.home is not None:
             lat, lon, alt = (np.array([g[i] for g in gnss]) for i in (1, 2, 3))
-            e, n, u = geodetic2enu(lon, lat, alt, self.home.lon_deg, self.home.lat_deg, self.home.alt_amsl_m)
+            e, n, u = geodetic2enu(lon, lat, alt, LonLatAlt(self.home.lon_deg, self.home.lat_deg, self.home.alt_amsl_m))
             for g, ned in zip(gnss, np.column_stack([n, e, -u])):
                 self.stream.add_gnss(g[0], ned, g[4])
 
@@ -566,13 +566,13 @@ class InsPoses:
 
     def window(self, t0: float, t1: float) -> Trajectory | None:
         """The filter's poses over [t0, t1] (one either side) in the world's local frame, via WGS84."""
-        from mapping.geo import enu2geodetic
+        from mapping.geo import LonLatAlt, enu2geodetic
 
         traj = self.stream.trajectory(t0, t1)
         if traj is None:
             return None
         e, n, u = traj.translations.T
-        lon, lat, h = enu2geodetic(e, n, u, self.home.lon_deg, self.home.lat_deg, self.home.alt_amsl_m)
+        lon, lat, h = enu2geodetic(e, n, u, LonLatAlt(self.home.lon_deg, self.home.lat_deg, self.home.alt_amsl_m))
         return Trajectory(traj.times, traj.rotations_wxyz, self.to_local(np.column_stack([lon, lat, h])))
 
 

@@ -4,7 +4,9 @@ World geometry lives in the UTM zone of the mission area, picked by pyproj
 from the area's bounds (DESIGN.md, Frames). Points move between WGS84 with
 ellipsoidal heights (EPSG:4979), ECEF (EPSG:4978), UTM and a local ENU frame
 (PROJ's topocentric conversion, EPSG method 9837); `reproject_xyz` moves N×3
-points between any two CRSs. Arguments are lon-first, like pyproj's always_xy.
+points between any two CRSs. Arguments are lon-first, like pyproj's always_xy
+(pymap3d's are lat-first): points are arrays named in that order, and a local
+frame's origin is a `LonLatAlt`, so that its order cannot be confused.
 Transformers are cached: building one costs far more than transforming a few
 thousand points with it.
 """
@@ -32,7 +34,8 @@ class LonLat(NamedTuple):
 
 
 class LonLatAlt(NamedTuple):
-    """A WGS84 position in degrees with its altitude in metres (AMSL unless the name of the field says otherwise)."""
+    """A WGS84 position in degrees with its altitude in metres: AMSL, except where the function taking it says
+    otherwise (an ENU origin's is the ellipsoidal height)."""
 
     lon: float
     lat: float
@@ -146,8 +149,11 @@ def ecef2geodetic(x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _run(transformer(ECEF, WGS84_3D), x, y, z)
 
 
-def _origin(lon0, lat0, h0) -> tuple[float, float, float]:
-    lon0, lat0, h0 = float(lon0), float(lat0), float(h0)
+def _origin(origin: LonLatAlt) -> tuple[float, float, float]:
+    """The ENU origin as (lon, lat, ellipsoidal height) floats; its alt_m is taken as the WGS84 ellipsoidal height."""
+    if not isinstance(origin, LonLatAlt):  # a bare tuple could be in either order
+        raise TypeError(f"an ENU origin is a LonLatAlt(lon=, lat=, alt_m=), not {type(origin).__name__}")
+    lon0, lat0, h0 = float(origin.lon), float(origin.lat), float(origin.alt_m)
     if not (np.isfinite(lon0) and np.isfinite(h0) and -90.0 <= lat0 <= 90.0):
         raise ValueError(f"ENU origin (lon {lon0}, lat {lat0}, h {h0}) is not a point on the ellipsoid")
     return lon0, lat0, h0
@@ -161,24 +167,24 @@ def _topocentric(lon0: float, lat0: float, h0: float, from_geodetic: bool) -> py
     return pyproj.Transformer.from_pipeline(f"+proj=pipeline {cart}{topocentric}")
 
 
-def ecef2enu(x, y, z, lon0, lat0, h0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """ECEF X, Y, Z (m) to east, north, up (m) about the WGS84 point (lon0, lat0, h0)."""
-    return _run(_topocentric(*_origin(lon0, lat0, h0), False), x, y, z)
+def ecef2enu(x, y, z, origin: LonLatAlt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ECEF X, Y, Z (m) to east, north, up (m) about the WGS84 point `origin` (alt_m: ellipsoidal height)."""
+    return _run(_topocentric(*_origin(origin), False), x, y, z)
 
 
-def enu2ecef(e, n, u, lon0, lat0, h0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """East, north, up (m) about the WGS84 point (lon0, lat0, h0) to ECEF X, Y, Z (m)."""
-    return _run(_topocentric(*_origin(lon0, lat0, h0), False), e, n, u, inverse=True)
+def enu2ecef(e, n, u, origin: LonLatAlt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """East, north, up (m) about the WGS84 point `origin` (alt_m: ellipsoidal height) to ECEF X, Y, Z (m)."""
+    return _run(_topocentric(*_origin(origin), False), e, n, u, inverse=True)
 
 
-def geodetic2enu(lon, lat, h, lon0, lat0, h0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """WGS84 lon/lat (degrees) and ellipsoidal height (m) to east, north, up (m) about (lon0, lat0, h0)."""
-    return _run(_topocentric(*_origin(lon0, lat0, h0), True), lon, lat, h)
+def geodetic2enu(lon, lat, h, origin: LonLatAlt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """WGS84 lon/lat (degrees) and ellipsoidal height (m) to east, north, up (m) about `origin`."""
+    return _run(_topocentric(*_origin(origin), True), lon, lat, h)
 
 
-def enu2geodetic(e, n, u, lon0, lat0, h0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """East, north, up (m) about (lon0, lat0, h0) to WGS84 lon/lat (degrees) and ellipsoidal height (m)."""
-    return _run(_topocentric(*_origin(lon0, lat0, h0), True), e, n, u, inverse=True)
+def enu2geodetic(e, n, u, origin: LonLatAlt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """East, north, up (m) about `origin` to WGS84 lon/lat (degrees) and ellipsoidal height (m)."""
+    return _run(_topocentric(*_origin(origin), True), e, n, u, inverse=True)
 
 
 @lru_cache(maxsize=64)
@@ -200,9 +206,10 @@ def _enu_crs(lon0: float, lat0: float, h0: float) -> pyproj.CRS:
     )
 
 
-def enu_crs(lon0, lat0, h0) -> pyproj.CRS:
-    """The local ENU frame about the WGS84 point (lon0, lat0, h0) as a CRS, for tagging simulated clouds."""
-    return _enu_crs(*_origin(lon0, lat0, h0))
+def enu_crs(origin: LonLatAlt) -> pyproj.CRS:
+    """The local ENU frame about the WGS84 point `origin` (alt_m: ellipsoidal height) as a CRS, for tagging
+    simulated clouds."""
+    return _enu_crs(*_origin(origin))
 
 
 def geodetic2utm(lon, lat, h, crs: pyproj.CRS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -6,7 +6,7 @@ import pytest
 
 from mapping.cloud import ATTRIBUTE_DTYPES, CloudError, PointCloud, Units, crs_units
 from mapping.frame import MetricFrame
-from mapping.geo import enu_crs
+from mapping.geo import LonLatAlt, enu_crs
 
 US_FOOT = 1200 / 3937
 # Two points at UTM 33N eastings, where float32 alone would keep only ~6 cm.
@@ -32,7 +32,7 @@ def test_crs_units_are_metres_per_axis_unit(crs, horizontal_m, vertical_m):
 
 
 def test_a_local_enu_frame_is_in_metres():
-    assert crs_units(enu_crs(15.0, 58.5, 100.0)) == Units(1.0, 1.0)
+    assert crs_units(enu_crs(LonLatAlt(15.0, 58.5, 100.0))) == Units(1.0, 1.0)
 
 
 def test_a_geographic_crs_has_no_metric_unit():
@@ -92,7 +92,7 @@ def test_select_keeps_attributes_and_the_local_origin():
 
 def test_with_xyz_keeps_attributes_and_can_change_the_crs():
     cloud = PointCloud(UTM_XYZ, 32633, attributes={"time": [1.0, 2.0]}).to_local()
-    moved = cloud.with_xyz(np.zeros((2, 3)), enu_crs(15.0, 58.5, 0.0))
+    moved = cloud.with_xyz(np.zeros((2, 3)), enu_crs(LonLatAlt(15.0, 58.5, 0.0)))
     assert moved.origin is None and moved.attributes["time"].tolist() == [1.0, 2.0]
     assert moved.crs.is_projected and not moved.crs.equals(cloud.crs)
 

@@ -8,6 +8,7 @@ import shapely
 from mapping.geo import (
     ECEF,
     WGS84_3D,
+    LonLatAlt,
     ecef2enu,
     ecef2geodetic,
     enu2ecef,
@@ -35,7 +36,7 @@ E2 = F * (2 - F)
 LON = np.array([15.0, 15.01, 15.02, 14.99])
 LAT = np.array([58.53, 58.535, 58.54, 58.52])
 H = np.array([100.0, 250.5, -30.0, 8000.0])
-ORIGIN = (15.01, 58.535, 120.0)
+ORIGIN = LonLatAlt(lon=15.01, lat=58.535, alt_m=120.0)
 
 
 @pytest.mark.parametrize(
@@ -121,7 +122,7 @@ def test_scalars_and_broadcast_arrays_are_accepted():
 
 def test_a_point_above_the_origin_is_straight_up_in_enu():
     lon0, lat0, h0 = ORIGIN
-    e, n, u = geodetic2enu(lon0, lat0, h0 + 75.0, lon0, lat0, h0)
+    e, n, u = geodetic2enu(lon0, lat0, h0 + 75.0, ORIGIN)
     assert abs(e) < 1e-6 and abs(n) < 1e-6 and abs(u - 75.0) < 1e-6
 
 
@@ -129,38 +130,43 @@ def test_ecef2enu_is_the_rotation_of_the_offset_from_the_origin():
     ecef = np.column_stack(geodetic2ecef(LON, LAT, H))
     origin = np.array(ecef_closed_form(*ORIGIN))
     expected = (ecef - origin) @ enu_rotation(*ORIGIN[:2]).T
-    enu = np.column_stack(ecef2enu(*ecef.T, *ORIGIN))
+    enu = np.column_stack(ecef2enu(*ecef.T, ORIGIN))
     assert np.abs(enu - expected).max() < 1e-6
 
 
 def test_east_and_north_point_east_and_north():
     lon0, lat0, h0 = ORIGIN
-    e, n, _ = geodetic2enu(lon0 + 0.001, lat0, h0, *ORIGIN)
+    e, n, _ = geodetic2enu(lon0 + 0.001, lat0, h0, ORIGIN)
     assert 55 < e < 60 and abs(n) < 0.01  # 0.001° of longitude at 58.5°N is about 58 m
-    e, n, _ = geodetic2enu(lon0, lat0 + 0.001, h0, *ORIGIN)
+    e, n, _ = geodetic2enu(lon0, lat0 + 0.001, h0, ORIGIN)
     assert abs(e) < 1e-6 and 111 < n < 112
 
 
 def test_enu_round_trips_to_ecef_and_geodetic():
-    e, n, u = geodetic2enu(LON, LAT, H, *ORIGIN)
-    lon, lat, h = enu2geodetic(e, n, u, *ORIGIN)
+    e, n, u = geodetic2enu(LON, LAT, H, ORIGIN)
+    lon, lat, h = enu2geodetic(e, n, u, ORIGIN)
     assert np.abs(lon - LON).max() < 1e-11 and np.abs(lat - LAT).max() < 1e-11 and np.abs(h - H).max() < 1e-6
     ecef = np.column_stack(geodetic2ecef(LON, LAT, H))
-    back = np.column_stack(enu2ecef(*ecef2enu(*ecef.T, *ORIGIN), *ORIGIN))
+    back = np.column_stack(enu2ecef(*ecef2enu(*ecef.T, ORIGIN), ORIGIN))
     assert np.abs(back - ecef).max() < 1e-6
 
 
 def test_an_enu_frame_is_a_crs_that_agrees_with_ecef2enu():
-    crs = enu_crs(*ORIGIN)
+    crs = enu_crs(ORIGIN)
     ecef = np.column_stack(geodetic2ecef(LON, LAT, H))
     through_crs = reproject_xyz(ecef, ECEF, crs)
-    assert np.abs(through_crs - np.column_stack(ecef2enu(*ecef.T, *ORIGIN))).max() < 1e-6
-    assert enu_crs(*ORIGIN) is crs  # cached
+    assert np.abs(through_crs - np.column_stack(ecef2enu(*ecef.T, ORIGIN))).max() < 1e-6
+    assert enu_crs(ORIGIN) is crs  # cached
+
+
+def test_an_origin_in_a_bare_tuple_is_refused_since_its_order_cannot_be_told():
+    with pytest.raises(TypeError, match="LonLatAlt"):
+        geodetic2enu(15.0, 58.5, 0.0, (58.5, 15.0, 0.0))
 
 
 def test_an_origin_off_the_ellipsoid_is_refused():
     with pytest.raises(ValueError, match="not a point on the ellipsoid"):
-        ecef2enu(0.0, 0.0, 0.0, 15.0, 91.0, 0.0)
+        ecef2enu(0.0, 0.0, 0.0, LonLatAlt(lon=15.0, lat=91.0, alt_m=0.0))
 
 
 def test_geodetic2utm_keeps_the_ellipsoidal_height_and_round_trips():
@@ -201,7 +207,7 @@ def test_reproject_xyz_refuses_a_bad_shape():
         (ECEF, lambda: np.column_stack(geodetic2ecef(LON, LAT, H)), 32633),
         (WGS84_3D, lambda: np.column_stack([LON, LAT, H]), 32633),
         (pyproj.CRS.from_epsg(32633), lambda: np.column_stack(lonlat2utm(LON, LAT, pyproj.CRS(32633)) + (H,)), 32633),
-        (enu_crs(-123.07, 44.05, 0.0), lambda: np.array([[10.0, -20.0, 5.0]]), 32610),  # Autzen, one point
+        (enu_crs(LonLatAlt(-123.07, 44.05, 0.0)), lambda: np.array([[10.0, -20.0, 5.0]]), 32610),  # Autzen, one point
         (ECEF, lambda: np.column_stack(geodetic2ecef(151.2, -33.87, 0.0)).reshape(1, 3), 32756),
     ],
 )

@@ -32,7 +32,7 @@ from agents.mavlink import (
     parse_connection,
 )
 from agents.mavlink.telemetry import Home, enu_about
-from mapping.geo import enu2geodetic
+from mapping.geo import LonLatAlt, enu2geodetic
 from mapping.pose import quat_rotate
 from tst.model import Waypoint
 
@@ -177,7 +177,9 @@ class MavsdkAutopilot:
                     self.completed.append(self.current)
                     self.current += 1
             e, n, u = self.enu
-            lon, lat, alt = (float(v) for v in enu2geodetic(e, n, u, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m))
+            lon, lat, alt = (
+                float(v) for v in enu2geodetic(e, n, u, LonLatAlt(HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m))
+            )
             heading = (
                 math.degrees(math.atan2(self.velocity[0], self.velocity[1])) % 360 if np.any(self.velocity[:2]) else 0.0
             )
@@ -198,7 +200,7 @@ def _leg(n: int) -> list[Waypoint]:
     offsets = [(0.0, 25.0), (0.0, 50.0), (20.0, 60.0)][:n]
     out = []
     for e, north in offsets:
-        lon, lat, _ = enu2geodetic(e, north, 0.0, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m)
+        lon, lat, _ = enu2geodetic(e, north, 0.0, LonLatAlt(HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m))
         out.append(Waypoint(lon=float(lon), lat=float(lat), alt=15.0))
     return out
 

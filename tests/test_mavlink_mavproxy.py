@@ -20,7 +20,7 @@ from mavlink_peers import executable, free_udp_ports, log_tail, peer_process
 
 from agents.mavlink import BridgeConfig, MavlinkBridge
 from agents.mavlink.telemetry import Home, enu_about
-from mapping.geo import enu2geodetic
+from mapping.geo import LonLatAlt, enu2geodetic
 from tst.geojson import GeoPolygon
 from tst.model import ScanMapSingleNode, ScanMapSingleParams, Waypoint
 
@@ -45,7 +45,7 @@ def _leaf(altitude_m: float = 12.0) -> ScanMapSingleNode:
     """A small scan-map-single leaf: a lawnmower over a 30 m × 40 m box north-east of home."""
 
     def lonlat(e: float, n: float) -> tuple[float, float]:
-        lon, lat, _ = enu2geodetic(e, n, 0.0, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m)
+        lon, lat, _ = enu2geodetic(e, n, 0.0, LonLatAlt(HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m))
         return float(lon), float(lat)
 
     corners = [lonlat(0, 10), lonlat(30, 10), lonlat(30, 50), lonlat(0, 50)]

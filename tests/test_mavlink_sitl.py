@@ -21,7 +21,7 @@ from mavlink_peers import free_udp_port, wait_until
 from agents.mavlink import BridgeConfig, MavlinkBridge
 from agents.mavlink.telemetry import Home
 from agents.sitl import ErrorModel, Mode, SimulatedVehicle, SitlConfig
-from mapping.geo import enu2geodetic
+from mapping.geo import LonLatAlt, enu2geodetic
 from tst.model import Waypoint
 
 HOME = Home(lat_deg=58.5, lon_deg=15.0, alt_amsl_m=100.0)
@@ -32,7 +32,7 @@ SAFETY_TIMEOUT_S = 120.0  # wall seconds: only a bridge that waits for the lost 
 def waypoints(*east_north: tuple[float, float], alt: float = 10.0) -> list[Waypoint]:
     out = []
     for e, n in east_north:
-        lon, lat, _ = enu2geodetic(e, n, 0.0, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m)
+        lon, lat, _ = enu2geodetic(e, n, 0.0, LonLatAlt(HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m))
         out.append(Waypoint(lon=float(lon), lat=float(lat), alt=alt))
     return out
 

@@ -20,7 +20,7 @@ from agents.sim.world import (
     WorldError,
 )
 from mapping.cloud import crs_units
-from mapping.geo import geodetic2enu, utm_crs_for_bounds
+from mapping.geo import LonLatAlt, geodetic2enu, utm_crs_for_bounds
 from mapping.io import read_cloud
 from mapping.sim.site import House
 
@@ -69,7 +69,7 @@ def test_the_local_frame_is_within_the_utm_scale_of_true_enu_on_the_central_meri
     # topocentric ENU frame by the point scale k0 = 0.9996 (4 cm per 100 m), not by a rotation.
     local = np.array([[200.0, 0.0, 0.0], [0.0, 150.0, 0.0], [150.0, 120.0, 30.0]])
     lla = generated.local_to_lonlatalt(local)
-    enu = np.column_stack(geodetic2enu(lla[:, 0], lla[:, 1], lla[:, 2], 15.0, 58.5, 120.0))
+    enu = np.column_stack(geodetic2enu(lla[:, 0], lla[:, 1], lla[:, 2], LonLatAlt(15.0, 58.5, 120.0)))
     horizontal = np.linalg.norm(local[:, :2], axis=1)
     assert np.all(np.linalg.norm(enu[:, :2] - local[:, :2], axis=1) <= 0.0006 * horizontal + 0.01)
     assert np.allclose(enu[:, 2], local[:, 2], atol=0.01)

@@ -42,7 +42,7 @@ from typing import Literal
 import numpy as np
 
 from agents.platforms import quat_from_euler_ned
-from mapping.geo import geodetic2enu
+from mapping.geo import LonLatAlt, geodetic2enu
 from mapping.pose import (
     Pose,
     Trajectory,
@@ -93,7 +93,7 @@ class PoseSample:
 
 def enu_about(home: Home, lat_deg, lon_deg, alt_amsl_m) -> np.ndarray:
     """WGS84 positions as ENU metres about `home`, (..., 3)."""
-    e, n, u = geodetic2enu(lon_deg, lat_deg, alt_amsl_m, home.lon_deg, home.lat_deg, home.alt_amsl_m)
+    e, n, u = geodetic2enu(lon_deg, lat_deg, alt_amsl_m, LonLatAlt(home.lon_deg, home.lat_deg, home.alt_amsl_m))
     return np.stack([e, n, u], axis=-1)
 
 

@@ -84,7 +84,7 @@ from agents.sitl.errors import (
     estimated_pose,
     gnss_fix,
 )
-from mapping.geo import enu2geodetic, geodetic2enu
+from mapping.geo import LonLatAlt, enu2geodetic, geodetic2enu
 from mapping.pose import (
     Trajectory,
     ned2enu,
@@ -1430,12 +1430,17 @@ class SimulatedVehicle:
     def _ned_to_lla(self, ned: np.ndarray):
         ned = np.asarray(ned, dtype=np.float64)
         lon, lat, h = enu2geodetic(
-            ned[..., 1], ned[..., 0], -ned[..., 2], self.config.home_lon, self.config.home_lat, self.config.home_alt_m
+            ned[..., 1],
+            ned[..., 0],
+            -ned[..., 2],
+            LonLatAlt(self.config.home_lon, self.config.home_lat, self.config.home_alt_m),
         )
         return lat, lon, h
 
     def _lla_to_ned(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
-        e, n, u = geodetic2enu(lon, lat, alt, self.config.home_lon, self.config.home_lat, self.config.home_alt_m)
+        e, n, u = geodetic2enu(
+            lon, lat, alt, LonLatAlt(self.config.home_lon, self.config.home_lat, self.config.home_alt_m)
+        )
         return float(n), float(e), -float(u)
 
     def _truth_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
