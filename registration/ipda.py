@@ -458,17 +458,6 @@ def apply_increment(delta: np.ndarray, transform: np.ndarray, pivot: np.ndarray)
     return increment @ transform
 
 
-def residual_jacobian(points: np.ndarray, pivot: np.ndarray, sigma: float) -> np.ndarray:
-    """∂r/∂δ at δ = 0, for r = (q − x)/σ with x moved by `apply_increment`: N×3×6, [[x − c]×, −I]/σ."""
-    y = np.asarray(points, dtype=np.float64) - pivot
-    jacobian = np.zeros((len(y), 3, 6))
-    jacobian[:, 0, 1], jacobian[:, 0, 2] = -y[:, 2], y[:, 1]
-    jacobian[:, 1, 0], jacobian[:, 1, 2] = y[:, 2], -y[:, 0]
-    jacobian[:, 2, 0], jacobian[:, 2, 1] = -y[:, 1], y[:, 0]
-    jacobian[:, :, 3:] = -np.eye(3)
-    return jacobian / sigma
-
-
 @dataclass
 class _Evaluation:
     """The cost at one increment, and what the normal equations and the σ update need there."""
@@ -517,7 +506,11 @@ def _evaluate(pairs: Association, increment: np.ndarray, sigma: float, config: I
 
 
 def _normal_equations(pairs: Association, at: _Evaluation) -> tuple[np.ndarray, np.ndarray]:
-    """JᵀWJ and JᵀWr, both times σ², at an evaluation, from per-point sums: O(n), not O(n·k)."""
+    """JᵀWJ and JᵀWr, both times σ², at an evaluation, from per-point sums: O(n), not O(n·k).
+
+    A pair's Jacobian is its source point's, J_i = ∂r/∂δ = [[x_i' − c]×, −I]/σ for δ applied by
+    `apply_increment` about the pivot c; it is never formed, only its sums weighted by W_i.
+    """
     x = _apply(at.increment, pairs.points)
     y = x - pairs.pivot
     w = at.weight_sum

@@ -207,20 +207,29 @@ def test_student_t_weights_fall_for_far_neighbours_where_gaussian_ones_vanish_so
     assert ipda.student_t_weights(s, 5.0)[0, 1] > 100 * ipda.gaussian_weights(s)[0, 1]
 
 
-def test_the_lm_jacobian_matches_finite_differences():
+@pytest.mark.parametrize("weights", ["student-t", "gaussian"])
+def test_the_normal_equations_hessian_is_jtwj_with_the_residuals_finite_difference_jacobian(weights):
+    # A pair's residual (q − x')/σ depends on δ only through its source point x' = Exp(δ)·x: one 3×6
+    # Jacobian per source point, so JᵀWJ·σ² = Σ_i W_i (∂x_i'/∂δ)ᵀ(∂x_i'/∂δ), whatever the neighbours.
     rng = np.random.default_rng(5)
-    points, targets = rng.normal(0, 10, (20, 3)), rng.normal(0, 10, (20, 3))
-    transform, pivot, sigma = _transform([0.1, -0.2, 0.3], [1, 2, 3]), rng.normal(0, 5, 3), 0.7
-    moved = points @ transform[:3, :3].T + transform[:3, 3]
+    target = rng.uniform(0, 10, (3_000, 3))
+    source = rng.uniform(1, 9, (300, 3))
+    config = IPDAConfig(n_kd=20, r_kd=2.0, weights=weights)
+    sigma = 0.8
+    pairs = ipda.associate(ipda.TargetIndex(target), source, config)
+    moved_by = ipda.apply_increment(np.array([0.05, -0.02, 0.03, 0.1, 0.2, -0.1]), np.eye(4), pairs.pivot)
+    at = ipda._evaluate(pairs, moved_by, sigma, config)
+    hessian, _ = ipda._normal_equations(pairs, at)
 
-    def residuals(delta):
-        increment = ipda.apply_increment(delta, transform, pivot)
-        return (targets - (points @ increment[:3, :3].T + increment[:3, 3])) / sigma
+    def moved(delta):
+        increment = ipda.apply_increment(delta, at.increment, pairs.pivot)
+        return pairs.points @ increment[:3, :3].T + increment[:3, 3]
 
     step = 1e-6
-    numeric = np.stack([(residuals(step * e) - residuals(-step * e)) / (2 * step) for e in np.eye(6)], axis=-1)
-    np.testing.assert_allclose(ipda.residual_jacobian(moved, pivot, sigma), numeric, atol=1e-6)
-    np.testing.assert_allclose(ipda.apply_increment(np.zeros(6), transform, pivot), transform)
+    jacobian = np.stack([(moved(step * e) - moved(-step * e)) / (2 * step) for e in np.eye(6)], axis=-1)
+    numeric = np.einsum("n,nci,ncj->ij", at.weight_sum, jacobian, jacobian)
+    np.testing.assert_allclose(hessian, numeric, rtol=1e-6, atol=1e-6 * np.abs(numeric).max())
+    np.testing.assert_allclose(ipda.apply_increment(np.zeros(6), at.increment, pairs.pivot), at.increment)
 
 
 @pytest.mark.parametrize("weights", ["student-t", "gaussian"])
