@@ -17,6 +17,7 @@ from delegation.keep_out import keep_out_zone
 from delegation.plan import PlanResult
 from delegation.profiles import Fleet
 from mapping.atomic import replaced_together
+from mapping.geo import LonLat
 from tst.model import Node
 from tst.serialization import dumps
 
@@ -116,10 +117,10 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
     return {"type": "FeatureCollection", "features": features}
 
 
-def _home(fleet: Fleet, agent_id: str) -> tuple[float, float] | None:
-    """Where the agent took off and comes home to (lon, lat): its start."""
+def _home(fleet: Fleet, agent_id: str) -> LonLat | None:
+    """Where the agent took off and comes home to: its start."""
     agent = next((a for a in fleet.agents if a.id == agent_id), None)
-    return None if agent is None else (agent.start.lon, agent.start.lat)
+    return None if agent is None else LonLat(lon=agent.start.lon, lat=agent.start.lat)
 
 
 def plan_png(goal: Node, result: PlanResult, fleet: Fleet) -> bytes:
