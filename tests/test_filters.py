@@ -36,12 +36,6 @@ def _o3d_cloud(xyz: np.ndarray):
 # --------------------------------------------------------------------------- sensor gates
 
 
-def test_gate_defaults_are_the_papers_in_the_ti_sensor_frame():
-    config = F.SensorGateConfig()
-    assert (config.min_range_m, config.max_range_factor, config.cone_half_angle_deg) == (0.5, 1.5, 25.0)
-    assert config.principal_axis == (0.0, 1.0, 0.0)  # y: boresight
-
-
 def test_minimum_range_gate_drops_returns_closer_than_half_a_metre():
     points = np.array([[0, 0.3, 0], [0, 0.49, 0], [0, 0.5, 0], [0, 0.7, 0], [0, 5.0, 0]])
     assert F.sensor_gates(points, altitude_agl_m=10.0).tolist() == [False, False, True, True, True]

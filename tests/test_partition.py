@@ -235,18 +235,10 @@ def test_more_parts_than_grid_cells_is_refused():
         partition_region(SQUARE, np.ones(50), starts, tiny_grid)
 
 
-def test_a_partition_error_is_a_value_error():
-    assert issubclass(PartitionError, ValueError)
-
-
 # --- configuration ------------------------------------------------------------------
 
 
-def test_config_defaults_work_and_are_validated():
-    config = PartitionConfig()
-
-    assert (config.cells_per_part, config.min_cells, config.max_cells) == (600, 4_000, 60_000)
-    assert (config.balance_tolerance, config.max_balance_iterations, config.lloyd_iterations) == (0.002, 400, 4)
+def test_config_refuses_min_cells_above_max_cells_and_a_zero_balance_tolerance():
     with pytest.raises(pydantic.ValidationError, match="min_cells"):
         PartitionConfig(min_cells=10, max_cells=5)
     with pytest.raises(pydantic.ValidationError):

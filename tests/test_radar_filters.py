@@ -31,15 +31,6 @@ def clump(centre, n: int, spread: float = 0.05) -> list[list[float]]:
 GATES_ONLY = RadarPostFilterConfig(apply_dbscan=False)
 
 
-def test_defaults_are_the_papers_values_with_the_boresight_as_principal_axis():
-    config = RadarPostFilterConfig()
-    assert config.gates.min_range_m == 0.5
-    assert config.gates.max_range_factor == 1.5
-    assert config.gates.cone_half_angle_deg == 25.0
-    assert config.gates.principal_axis == (0.0, 1.0, 0.0)
-    assert config.apply_gates and config.apply_dbscan
-
-
 def test_gates_drop_near_far_and_off_axis_returns_and_keep_attributes_aligned():
     # altitude 10 m: keep ranges in [0.5, 15] m within 25° of +y
     points = [

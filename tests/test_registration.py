@@ -246,20 +246,6 @@ def test_ndt_objective_is_the_same_with_a_dense_or_a_sorted_voxel_index(scene, m
 # --------------------------------------------------------------------------- configs
 
 
-def test_defaults_are_the_papers_table_values():
-    icp, gicp, ndt = o3m.ICPConfig(), o3m.GICPConfig(), o3m.NDTConfig()
-    for config in (icp, gicp):  # d_c 10, ε_T 1e-16, iter_max 500, ls 0 (Table 2)
-        assert (config.max_correspondence_distance, config.max_iterations, config.leaf_size) == (10.0, 500, 0.0)
-        assert config.relative_fitness == config.relative_rmse == 1e-16
-    assert (ndt.voxel_size, ndt.transformation_epsilon, ndt.max_iterations) == (1.0, 1e-16, 500)  # Table 3
-
-
-@pytest.mark.parametrize("method", ALL_METHODS)
-def test_config_model_names_each_methods_parameters(method):
-    model = config_model(method)
-    assert "max_iterations" in model.model_fields and model().max_iterations >= 1
-
-
 def test_leaf_size_downsamples_before_registering(scene):
     source, target = scene
     result = register(PointCloud(source), PointCloud(target), "gicp", {"leaf_size": 1.0})

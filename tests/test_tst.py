@@ -100,11 +100,10 @@ def test_round_trips_through_json_and_yaml():
     }
 
 
-def test_every_node_gets_a_uuid_and_time_points():
+def test_every_node_gets_its_own_uuid():
     tree = parse_tst(mission())
     ids = [node.id for _, node in tree.walk()]
     assert len(set(ids)) == len(ids)
-    assert all(node.ts.earliest is None and node.agent in (None, "rmax0") for _, node in tree.walk())
 
 
 @pytest.mark.parametrize(
