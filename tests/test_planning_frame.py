@@ -13,6 +13,7 @@ from delegation.planning_frame import PlanningFrame
 from delegation.profiles import Fleet
 from mapping.geo import LonLat
 from services.inputs import read_model, read_tst
+from tst.model import node_from_dict
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "motala"
 GEOD = pyproj.Geod(ellps="WGS84")
@@ -68,3 +69,14 @@ def test_the_plan_measures_in_the_frame_the_delegator_made_and_keeps_each_parts_
         back = result.frame.to_lonlat(result.parts[leaf.id])
         assert back.symmetric_difference(leaf.params.region.to_shapely()).area < 1e-12
     assert sum(row.area_m2 for row in result.agents) == pytest.approx(sum(p.area for p in result.parts.values()))
+
+
+def test_a_plan_of_hand_written_leaves_gets_a_frame_around_them_without_a_region():
+    fleet = read_model(EXAMPLE / "fleet.yaml", Fleet)
+    small = {"type": "Polygon", "coordinates": [[[15.0, 58.53], [15.004, 58.53], [15.004, 58.532], [15.0, 58.53]]]}
+    leaf = node_from_dict({"kind": "scan-map-single", "params": {"region": small}})
+    result = plan_mission(leaf, fleet)
+    assert result.ok, result.reason
+    assert result.crs.to_epsg() == 32633 and result.frame.region is None
+    ((leaf_id, part),) = result.parts.items()
+    assert leaf_id == result.plan.id and part.area == pytest.approx(result.agents[0].area_m2)
