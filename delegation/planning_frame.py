@@ -55,6 +55,6 @@ class PlanningFrame:
         return geometry_utm2lonlat(geom, self.crs)
 
     def xy(self, position: LonLat) -> tuple[float, float]:
-        """Easting and northing (m) of a lon/lat position."""
+        """Easting and northing (m) of a position: a LonLat, or anything with .lon and .lat (a bid's)."""
         x, y = lonlat2utm(position.lon, position.lat, self.crs)
         return float(x), float(y)
