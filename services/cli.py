@@ -5,32 +5,36 @@ Heavy modules are imported inside the commands so that `--help` is instant.
 
 from __future__ import annotations
 
+import enum
 import sys
 from datetime import datetime
 from pathlib import Path
 
 import typer
 
-from services.common import console, describe, fail
+from services.cli_help import Group, command_for
+from services.common import EXIT_CODES_HELP, console, fail
 
 app = typer.Typer(
+    cls=Group,
     name="skyfuse",
     help="Multi-agent mission and delegation service for heterogeneous UAVs.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-tst_app = typer.Typer(help="Task Specification Trees: schema, validation and drawing.", no_args_is_help=True)
+tst_app = typer.Typer(cls=Group, help="Task Specification Trees: schema, validation and drawing.", no_args_is_help=True)
 app.add_typer(tst_app, name="tst")
 from services.radar_cli import radar_app  # noqa: E402  (typer only; its commands import the radar modules)
 
 app.add_typer(radar_app, name="radar")
 from services.fly_cli import fly_command  # noqa: E402  (typer only; the command imports the agent)
 
-app.command("fly")(fly_command)
+FLY_EXIT_CODES = "Exit codes: 0 done, 1 bad input or a failed flight, 2 bad usage, 130 interrupted (the vehicle RTLs)."
+app.command("fly", cls=command_for("agents.agent:AgentConfig"), epilog=FLY_EXIT_CODES)(fly_command)
 from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the command imports agents.sitl)
 
-app.command("sitl")(sitl_command)
+app.command("sitl", cls=command_for("agents.sitl:SitlConfig"), epilog=EXIT_CODES_HELP)(sitl_command)
 
 
 def _read_tst(path: Path):
@@ -43,17 +47,27 @@ def _read_tst(path: Path):
         fail(str(exc))
 
 
-@app.command()
+PLAN_EXIT_CODES = "Exit codes: 0 planned, 1 bad input, 2 bad usage or a goal that cannot be satisfied."
+
+
+@app.command(cls=command_for("delegation.plan:PlanConfig"), epilog=PLAN_EXIT_CODES)
 def plan(
-    goal: Path = typer.Argument(..., help="Goal TST (.json or .yaml)."),
-    fleet: Path = typer.Option(..., "--fleet", "-f", help="Fleet file listing agent profiles (.yaml or .json)."),
+    goal: Path = typer.Argument(..., metavar="GOAL", help="Goal TST (.json or .yaml)."),
+    fleet: Path = typer.Option(
+        ..., "--fleet", "-f", metavar="FILE", help="Fleet file listing agent profiles (.yaml or .json)."
+    ),
     out: Path = typer.Option(
-        Path("out/plan"), "--out", "-o", help="Directory for plan.json, plan.geojson and plan.png."
+        Path("out/plan"), "--out", "-o", metavar="DIR", help="Directory for plan.json, plan.geojson and plan.png."
     ),
     start: str | None = typer.Option(
-        None, "--start", help="Mission start, ISO 8601 with timezone. Default: the goal's not_before, else now."
+        None,
+        "--start",
+        metavar="TIME",
+        help="Mission start, ISO 8601 with timezone. Default: the goal's not_before, else now.",
     ),
-    config: Path | None = typer.Option(None, "--config", "-c", help="Planner config (.yaml/.json), see PlanConfig."),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", metavar="FILE", help="Planner config (.yaml/.json), see PlanConfig."
+    ),
 ) -> None:
     """Expand, auction and allocate a goal TST over a fleet; write the plan TST, GeoJSON and a picture.
 
@@ -65,6 +79,7 @@ def plan(
     from delegation.plan import PlanConfig, plan_mission
     from delegation.profiles import Fleet
     from mapping.atomic import check_output_folder
+    from services.common import ConfigError, load_config
     from services.goal_reach import reach_problem
     from services.inputs import InputError, read_model
     from services.plan_files import write_plan
@@ -73,8 +88,8 @@ def plan(
     goal_tst = _read_tst(goal)
     try:
         fleet_model = read_model(fleet, Fleet)
-        plan_config = read_model(config, PlanConfig) if config else PlanConfig()
-    except InputError as exc:
+        plan_config = load_config(PlanConfig, config)
+    except (InputError, ConfigError) as exc:
         fail(str(exc))
     mission_start = _parse_start(start) if start else None
     try:
@@ -142,21 +157,42 @@ def plan(
     out_console.print("wrote " + ", ".join(str(p) for p in written))
 
 
-@app.command()
+class Ground(str, enum.Enum):
+    """TerrainConfig.ground: the ground segmentation."""
+
+    smrf = "smrf"
+    dbscan = "dbscan"
+
+
+@app.command(cls=command_for("mapping.terrain.pipeline:TerrainConfig"), epilog=EXIT_CODES_HELP)
 def terrain(
     cloud_file: Path = typer.Argument(..., metavar="CLOUD", help="Point cloud: .las, .laz, .ply, .pcd or .xyz."),
     out: Path = typer.Option(
-        Path("out/terrain"), "--out", "-o", help="Directory for dem.tif, mesh.ply, ground.laz, terrain.png."
+        Path("out/terrain"),
+        "--out",
+        "-o",
+        metavar="DIR",
+        help="Directory for dem.tif, mesh.ply, ground.laz, terrain.png.",
     ),
-    resolution: float | None = typer.Option(None, "--resolution", "-r", help="DEM cell size in metres (default 0.5)."),
-    ground: str | None = typer.Option(
+    resolution: float | None = typer.Option(
+        None, "--resolution", "-r", metavar="METRES", help="DEM cell size in metres; {default resolution_m}."
+    ),
+    ground: Ground | None = typer.Option(
         None,
         "--ground",
         "-g",
-        help="Ground segmentation: smrf (aerial LiDAR, the default) or dbscan (the radar paper's).",
+        help="Ground segmentation: smrf (aerial LiDAR) or dbscan (the radar paper's); {default ground}.",
     ),
-    crs: str | None = typer.Option(None, "--crs", help="CRS for a file that carries none, e.g. EPSG:32633."),
-    config: Path | None = typer.Option(None, "--config", "-c", help="Terrain config (.yaml/.json), see TerrainConfig."),
+    crs: str | None = typer.Option(
+        None, "--crs", metavar="CRS", help="CRS for a file that carries none, e.g. EPSG:32633."
+    ),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        "-c",
+        metavar="FILE",
+        help="Terrain config (.yaml/.json), see TerrainConfig; flags override it.",
+    ),
 ) -> None:
     """Build terrain layers from a cloud: ground points, a DEM GeoTIFF, a surface mesh and a picture.
 
@@ -168,20 +204,16 @@ def terrain(
     from mapping.io import CloudFileError, read_cloud
     from mapping.terrain.dem import GridSizeError
     from mapping.terrain.pipeline import TerrainConfig, build_terrain
-    from services.inputs import InputError, read_model
+    from services.common import ConfigError, load_config
     from services.terrain_files import write_terrain
 
+    flags = {"resolution_m": resolution, "ground": None if ground is None else ground.value}
     try:
-        terrain_config = read_model(config, TerrainConfig) if config else TerrainConfig()
-    except InputError as exc:
-        fail(str(exc))
-    overrides = {"resolution_m": resolution, "ground": ground}
-    try:
-        terrain_config = TerrainConfig.model_validate(
-            {**terrain_config.model_dump(), **{k: v for k, v in overrides.items() if v is not None}}
+        terrain_config = load_config(
+            TerrainConfig, config, flags=flags, flag_names={"resolution_m": "--resolution", "ground": "--ground"}
         )
-    except ValueError as exc:
-        fail(f"--resolution/--ground: {_first_error(exc)}")
+    except ConfigError as exc:
+        fail(str(exc))
     crs_override = _parse_crs(crs) if crs else None
 
     out_console = console()
@@ -221,21 +253,45 @@ def terrain(
     out_console.print("wrote " + ", ".join(str(p) for p in written))
 
 
-@app.command()
+class Method(str, enum.Enum):
+    """registration.api.METHODS: the registration methods."""
+
+    ipda = "ipda"
+    icp = "icp"
+    icp_plane = "icp-plane"
+    gicp = "gicp"
+    ndt = "ndt"
+
+
+@app.command(cls=command_for(), epilog=EXIT_CODES_HELP)
 def register(
-    source: Path = typer.Argument(..., help="Cloud to move: .las, .laz, .ply, .pcd or .xyz."),
-    target: Path = typer.Argument(..., help="Cloud to align to, in the same CRS."),
-    method: str = typer.Option("ipda", "--method", "-m", help="ipda, icp, icp-plane, gicp or ndt."),
-    out: Path = typer.Option(..., "--out", "-o", help="The aligned source cloud (.laz, .las, .ply, .pcd, .xyz)."),
-    init: Path | None = typer.Option(None, "--init", help="Initial target-from-source 4×4 transform (text)."),
-    truth: Path | None = typer.Option(None, "--truth", help="Reference 4×4 transform: print e_trans and e_rot."),
-    plot: Path | None = typer.Option(None, "--plot", help="Convergence plot (.png): errors with --truth, else cost."),
-    save_transform: Path | None = typer.Option(None, "--save-transform", help="Write the estimated 4×4 here."),
-    param: list[str] = typer.Option(
-        [], "--param", "-p", help="Method parameter KEY=VALUE, repeatable, e.g. -p r_kd=5."
+    source: Path = typer.Argument(..., metavar="SOURCE", help="Cloud to move: .las, .laz, .ply, .pcd or .xyz."),
+    target: Path = typer.Argument(..., metavar="TARGET", help="Cloud to align to, in the same CRS."),
+    method: Method = typer.Option(Method.ipda, "--method", help="The registration method."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", metavar="CLOUD", help="The aligned source cloud (.laz, .las, .ply, .pcd, .xyz)."
     ),
-    config: Path | None = typer.Option(None, "--config", "-c", help="Method config (.yaml/.json); -p overrides it."),
-    crs: str | None = typer.Option(None, "--crs", help="CRS for clouds that carry none (both), e.g. EPSG:32633."),
+    init: Path | None = typer.Option(
+        None, "--init", metavar="FILE", help="Initial target-from-source 4×4 transform (text)."
+    ),
+    truth: Path | None = typer.Option(
+        None, "--truth", metavar="FILE", help="Reference 4×4 transform: print e_trans and e_rot."
+    ),
+    plot: Path | None = typer.Option(
+        None, "--plot", metavar="PNG", help="Convergence plot (.png): errors with --truth, else cost."
+    ),
+    save_transform: Path | None = typer.Option(
+        None, "--save-transform", metavar="FILE", help="Write the estimated 4×4 here."
+    ),
+    param: list[str] = typer.Option(
+        [], "--param", "-p", metavar="KEY=VALUE", help="Method parameter, repeatable, e.g. -p r_kd=5; overrides -c."
+    ),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", metavar="FILE", help="Method config (.yaml/.json); -p overrides it."
+    ),
+    crs: str | None = typer.Option(
+        None, "--crs", metavar="CRS", help="CRS for clouds that carry none (both), e.g. EPSG:32633."
+    ),
 ) -> None:
     """Align SOURCE to TARGET and write the aligned source; with --truth, print e_trans and e_rot.
 
@@ -247,26 +303,21 @@ def register(
     from mapping.atomic import check_outputs
     from mapping.cloud import CloudError
     from mapping.io import CloudFileError, read_cloud
-    from registration.api import METHODS, RegistrationError, config_model, transform_cloud
+    from registration.api import RegistrationError, config_model, transform_cloud
     from registration.api import register as align
     from registration.metrics import transform_errors
     from registration.transform_file import TransformFileError, read_transform
-    from services.inputs import InputError, read_model
+    from services.common import ConfigError, load_config, parse_overrides
     from services.register_files import write_registration
 
-    if method not in METHODS:
-        fail(f"--method {method!r} is not one of {', '.join(METHODS)}")
+    method = method.value
     model = config_model(method)
-    params = _parse_params(param)
-    if unknown := sorted(set(params) - set(model.model_fields)):
-        fail(f"{method} has no parameter {', '.join(unknown)}; it has {', '.join(model.model_fields)}")
     try:
-        base = read_model(config, model).model_dump() if config else {}
-        method_config = model.model_validate({**base, **params})
-    except InputError as exc:
-        fail(str(exc))
-    except ValueError as exc:
-        fail(f"{method} parameters: {_first_error(exc)}")
+        if unknown := sorted(set(parse_overrides(param)) - set(model.model_fields)):
+            fail(f"{method} has no parameter {', '.join(unknown)}; it has {', '.join(model.model_fields)}")
+        method_config = load_config(model, config, param)
+    except ConfigError as exc:
+        fail(f"{method} parameters: {exc}")
     crs_override = _parse_crs(crs) if crs else None
     try:
         check_outputs([out, save_transform, plot])
@@ -311,17 +362,6 @@ def register(
     typer.echo("wrote " + ", ".join(str(p) for p in (out, save_transform, plot) if p))
 
 
-def _parse_params(pairs: list[str]) -> dict[str, str]:
-    """KEY=VALUE flags as a dict; pydantic converts the values to the config's types."""
-    params = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            fail(f"-p {pair!r}: expected KEY=VALUE, e.g. -p r_kd=5")
-        params[key.strip()] = value.strip()
-    return params
-
-
 def _parse_crs(text: str):
     import pyproj
 
@@ -329,12 +369,6 @@ def _parse_crs(text: str):
         return pyproj.CRS.from_user_input(text)
     except pyproj.exceptions.CRSError:
         fail(f"--crs {text!r} is not a CRS pyproj knows, e.g. EPSG:32633")
-
-
-def _first_error(exc: Exception) -> str:
-    from pydantic import ValidationError
-
-    return describe(exc, first_only=True) if isinstance(exc, ValidationError) else str(exc)
 
 
 def _parse_start(text: str) -> datetime:
@@ -347,7 +381,7 @@ def _parse_start(text: str) -> datetime:
     return value
 
 
-@tst_app.command("schema")
+@tst_app.command("schema", cls=command_for(), epilog=EXIT_CODES_HELP)
 def tst_schema() -> None:
     """Print the JSON Schema of a TST document.
 
@@ -360,8 +394,8 @@ def tst_schema() -> None:
     sys.stdout.write(json.dumps(json_schema(), indent=2) + "\n")
 
 
-@tst_app.command("validate")
-def tst_validate(file: Path = typer.Argument(..., help="TST file (.json, .yaml or .yml).")) -> None:
+@tst_app.command("validate", cls=command_for(), epilog=EXIT_CODES_HELP)
+def tst_validate(file: Path = typer.Argument(..., metavar="FILE", help="TST file (.json, .yaml or .yml).")) -> None:
     """Check a TST file; each error names the node's path and the field. Exit 1 if invalid.
 
     Example: skyfuse tst validate examples/motala/goal.json
@@ -371,8 +405,8 @@ def tst_validate(file: Path = typer.Argument(..., help="TST file (.json, .yaml o
     typer.echo(f"{file}: valid TST, {count} node{'s' * (count != 1)}, root {node.kind}")
 
 
-@tst_app.command("show")
-def tst_show(file: Path = typer.Argument(..., help="TST file (.json, .yaml or .yml).")) -> None:
+@tst_app.command("show", cls=command_for(), epilog=EXIT_CODES_HELP)
+def tst_show(file: Path = typer.Argument(..., metavar="FILE", help="TST file (.json, .yaml or .yml).")) -> None:
     """Draw a TST as a tree, with (S) sequence and (C) concurrency markers.
 
     Example: skyfuse tst show out/plan/plan.json

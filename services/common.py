@@ -44,19 +44,29 @@ def console(stderr: bool = False) -> Console:
     return Console(stderr=stderr, width=width, highlight=False)
 
 
-def problems(exc: ValidationError, *, skip: Iterable[str] = ("root",)) -> list[str]:
-    """Each of pydantic's errors as `field.path: reason`; `skip` drops wrapper names from the path."""
+def problems(
+    exc: ValidationError, *, skip: Iterable[str] = ("root",), names: Mapping[str, str] | None = None
+) -> list[str]:
+    """Each of pydantic's errors as `field.path: reason`; `skip` drops wrapper names from the path.
+
+    `names` maps a top-level field to the flag it came from, so the error says `--flag (field): reason`.
+    """
     skipped = set(skip)
     lines = []
     for error in exc.errors(include_url=False):
-        where = ".".join(str(p) for p in error["loc"] if p not in skipped) or "(top level)"
+        loc = [str(p) for p in error["loc"] if p not in skipped]
+        where = ".".join(loc) or "(top level)"
+        if loc and names and loc[0] in names:
+            where = f"{names[loc[0]]} ({where})"
         lines.append(f"{where}: {_reason(error['msg'])}")
     return lines
 
 
-def describe(exc: ValidationError, *, first_only: bool = False, sep: str = "; ") -> str:
+def describe(
+    exc: ValidationError, *, first_only: bool = False, sep: str = "; ", names: Mapping[str, str] | None = None
+) -> str:
     """pydantic's errors on one line: the field path and the reason of each, or of the first."""
-    found = problems(exc)
+    found = problems(exc, names=names)
     return found[0] if first_only else sep.join(found)
 
 
@@ -84,14 +94,34 @@ def load_config(
     path: Path | None = None,
     overrides: Iterable[str] = (),
     flags: Mapping[str, Any] | None = None,
+    *,
+    flag_names: Mapping[str, str] | None = None,
 ) -> M:
     """A `model` from, in rising precedence: its defaults, a YAML/JSON file, `-p KEY=VALUE` pairs, then flags.
 
     Flags whose value is None were not given and do not override. Raises
-    ConfigError naming the file (or `-p`, or the flag) and the field.
+    ConfigError naming the file (or `-p`, or the flag, by `flag_names`: field
+    to flag) and the field.
+    """
+    data, source = load_settings(path, overrides, flags)
+    given = {k: v for k, v in (flag_names or {}).items() if (flags or {}).get(k) is not None}
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        where = f"{source}: " if source else ""  # flags alone: each problem names its flag
+        raise ConfigError(f"{where}{describe(exc, names=given)}") from None
+
+
+def load_settings(
+    path: Path | None = None, overrides: Iterable[str] = (), flags: Mapping[str, Any] | None = None
+) -> tuple[dict[str, Any], str]:
+    """The settings `load_config` validates, unvalidated, and where they came from ("" for flags alone).
+
+    For configs built on something else than their defaults (the radar chain
+    on its .cfg): a file, then `-p`, then the flags that are not None.
     """
     data: dict[str, Any] = {}
-    source = "config"
+    source = ""
     if path is not None:
         from services.inputs import InputError, read_text
 
@@ -113,10 +143,7 @@ def load_config(
     for key, value in (flags or {}).items():
         if value is not None:
             data[key] = value
-    try:
-        return model.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(f"{source}: {describe(exc)}") from None
+    return data, source
 
 
 def _decode(path: Path, text: str) -> Any:

@@ -22,7 +22,20 @@ import typer
 
 from services.common import console, fail
 
-POSE_SOURCES = ("autopilot", "ins")
+
+class Sensor(str, enum.Enum):
+    """AgentConfig.sensor: which simulated sensor captures."""
+
+    lidar = "lidar"
+    camera = "camera"
+    radar = "radar"
+
+
+class PoseSource(str, enum.Enum):
+    """AgentConfig.pose_source: whose estimate georeferences the clouds."""
+
+    autopilot = "autopilot"
+    ins = "ins"
 
 
 class OnComplete(str, enum.Enum):
@@ -35,17 +48,26 @@ class OnComplete(str, enum.Enum):
 
 def fly_command(
     leaf_file: Path = typer.Argument(..., metavar="LEAF", help="A scan-map-single node (.json), or a plan.json tree."),
-    mavlink: str = typer.Option("udpin:127.0.0.1:14550", "--mavlink", "-m", help="MAVLink connection string."),
-    sensor: str = typer.Option("lidar", "--sensor", "-s", help="Simulated sensor: lidar, camera or radar."),
+    config_file: Path | None = typer.Option(
+        None, "--config", "-c", metavar="FILE", help="AgentConfig (.yaml/.json); the flags override it."
+    ),
+    mavlink: str = typer.Option(
+        "udpin:127.0.0.1:14550", "--mavlink", metavar="URL", help="MAVLink connection string (pymavlink syntax)."
+    ),
+    sensor: Sensor | None = typer.Option(
+        None, "--sensor", "-s", help="Simulated sensor: lidar, camera or radar; {default sensor}."
+    ),
     out: Path = typer.Option(
         Path("out/fly"),
         "--out",
         "-o",
+        metavar="DIR",
         help="Directory for the clouds, poses.csv, flight.json.",
     ),
     leaf_ref: str | None = typer.Option(
         None,
         "--leaf",
+        metavar="REF",
         help="In a plan tree: the leaf's id (or its first 8 hex), name, or agent.",
     ),
     merge: bool = typer.Option(
@@ -53,22 +75,32 @@ def fly_command(
         "--merge",
         help="Write one merged cloud.laz instead of one LAZ per chunk.",
     ),
-    chunk_s: float = typer.Option(2.0, "--chunk", help="Vehicle seconds of capture per chunk."),
-    timeout: float = typer.Option(
-        600.0,
-        "--timeout",
-        help="Wall seconds the flight may take before it is aborted (RTL).",
+    chunk_s: float | None = typer.Option(
+        None,
+        "--chunk",
+        metavar="SECONDS",
+        help="Vehicle seconds of capture per chunk; {default chunk_s}.",
     ),
-    heartbeat_timeout: float = typer.Option(10.0, "--heartbeat-timeout", help="Wall seconds to wait for the vehicle."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the simulated world and sensor noise."),
-    pose_source: str = typer.Option(
-        "autopilot",
+    timeout: float | None = typer.Option(
+        None,
+        "--timeout",
+        metavar="SECONDS",
+        help="Wall seconds the flight may take before it is aborted (RTL); {default flight_timeout_s}.",
+    ),
+    heartbeat_timeout: float = typer.Option(
+        10.0, "--heartbeat-timeout", metavar="SECONDS", help="Wall seconds to wait for the vehicle."
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", metavar="N", help="Seed of the simulated world and sensor noise; {default seed}."
+    ),
+    pose_source: PoseSource | None = typer.Option(
+        None,
         "--pose-source",
         help="Georeference with the autopilot's estimate, or 'ins': the agent's own INS/GNSS filter on the "
-        "vehicle's HIGHRES_IMU and GPS_RAW_INT (aligned at rest before take-off).",
+        "vehicle's HIGHRES_IMU and GPS_RAW_INT (aligned at rest before take-off); {default pose_source}.",
     ),
     on_complete: OnComplete = typer.Option(
-        OnComplete.rtl,
+        OnComplete.rtl,  # not the bridge's default (hold): a flown leaf should not hover until its battery fails
         "--on-complete",
         help="Once the mission is done: return to launch (a rotorcraft lands there, a fixed-wing loiters), land where "
         "it is, or hold there.",
@@ -76,46 +108,41 @@ def fly_command(
 ) -> None:
     """Fly one leaf through the MAVLink bridge, capture it with a simulated sensor, and write the clouds.
 
-    Example (the vehicle starts at rmax0's start in examples/motala/fleet.yaml):
+    Example (the vehicle starts at rmax0's start in examples/motala/fleet.yaml; --home is latitude first):
 
-             skyfuse sitl --connect udpout:127.0.0.1:14550 --speedup 10 --home 58.5295,14.9990,100 &
+             skyfuse sitl --mavlink udpout:127.0.0.1:14550 --speedup 10 --home 58.5295,14.9990,100 &
              skyfuse plan examples/motala/goal.json --fleet examples/motala/fleet.yaml --out out/plan
              skyfuse fly out/plan/plan.json --leaf rmax0 --mavlink udpin:127.0.0.1:14550 --sensor lidar --out out/fly
     """
     import os
 
     os.environ.setdefault("MAVLINK20", "1")
-    from agents.agent import SENSOR_KINDS, AgentError, load_leaf
+    from agents.agent import AgentConfig, AgentError, load_leaf
+    from agents.mavlink.bridge import BridgeConfig
     from agents.mavlink.link import LinkError, parse_connection
+    from services.common import ConfigError, load_config
 
     # Everything the user gave is checked before a socket is opened or a file written.
-    if sensor not in SENSOR_KINDS:
-        fail(f"--sensor {sensor!r} is not one of {', '.join(SENSOR_KINDS)}")
-    if pose_source not in POSE_SOURCES:
-        fail(f"--pose-source {pose_source!r} is not one of {', '.join(POSE_SOURCES)}")
-    if not chunk_s > 0:
-        fail(f"--chunk must be a positive number of seconds, got {chunk_s}")
+    flags = {
+        "sensor": _value(sensor),
+        "chunk_s": chunk_s,
+        "flight_timeout_s": timeout,
+        "seed": seed,
+        "pose_source": _value(pose_source),
+    }
+    names = {"sensor": "--sensor", "chunk_s": "--chunk", "flight_timeout_s": "--timeout", "seed": "--seed",
+             "pose_source": "--pose-source"}  # fmt: skip
     try:
+        config = load_config(AgentConfig, config_file, flags=flags, flag_names=names)
+        bridge_config = BridgeConfig(after_mission=on_complete.value)
         leaf = load_leaf(leaf_file, ref=leaf_ref)
         parse_connection(mavlink)
-    except (AgentError, LinkError) as exc:
+    except (ConfigError, AgentError, LinkError) as exc:
         fail(str(exc))
     if out.exists() and not out.is_dir():
         fail(f"--out {out} exists and is not a directory")
     try:
-        summary = _fly(
-            leaf,
-            mavlink,
-            sensor,
-            out,
-            merge,
-            chunk_s,
-            timeout,
-            heartbeat_timeout,
-            seed,
-            pose_source,
-            on_complete.value,
-        )
+        summary = _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout)
     except (AgentError, LinkError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
@@ -135,19 +162,11 @@ def fly_command(
         )
 
 
-def _fly(
-    leaf,
-    mavlink,
-    sensor,
-    out,
-    merge,
-    chunk_s,
-    timeout,
-    heartbeat_timeout,
-    seed,
-    pose_source="autopilot",
-    on_complete="rtl",
-) -> dict:
+def _value(choice: enum.Enum | None) -> str | None:
+    return None if choice is None else choice.value
+
+
+def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) -> dict:
     import json
 
     from rich.progress import (
@@ -158,8 +177,8 @@ def _fly(
         TimeElapsedColumn,
     )
 
-    from agents.agent import Agent, AgentConfig, AgentError, world_for_leaf
-    from agents.mavlink.bridge import BridgeConfig, BridgeError, MavlinkBridge
+    from agents.agent import Agent, AgentError, world_for_leaf
+    from agents.mavlink.bridge import BridgeError, MavlinkBridge
     from delegation.profiles import AgentProfile
     from mapping.atomic import staged_folder
     from mapping.cloud import PointCloud
@@ -173,19 +192,13 @@ def _fly(
         endurance_s=3600.0,
         start={"lon": first.lon, "lat": first.lat},
     )
-    config = AgentConfig(
-        sensor=sensor,
-        chunk_s=chunk_s,
-        seed=seed,
-        flight_timeout_s=timeout,
-        pose_source=pose_source,
-    )
-    with MavlinkBridge(mavlink, config=BridgeConfig(after_mission=on_complete)) as bridge:
+    sensor, seed, on_complete = config.sensor, config.seed, bridge_config.after_mission
+    with MavlinkBridge(mavlink, config=bridge_config) as bridge:
         try:
             info = bridge.wait_heartbeat(heartbeat_timeout)
             home = bridge.wait_position()
         except BridgeError as exc:
-            raise AgentError(f"{exc} (is `skyfuse sitl --connect ...` running and sending to {mavlink}?)") from None
+            raise AgentError(f"{exc} (is `skyfuse sitl --mavlink ...` running and sending to {mavlink}?)") from None
         world = world_for_leaf(leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=seed)
         agent = Agent(profile, config=config, world=world)
         with staged_folder(out) as stage:
@@ -239,7 +252,7 @@ def _fly(
                 "leaf": str(leaf.id),
                 "agent": profile.id,
                 "sensor": sensor,
-                "pose_source": pose_source,
+                "pose_source": config.pose_source,
                 "crs": f"EPSG:{world.crs.to_epsg()}",
                 "time_base": "vehicle seconds (MAVLink time_boot_ms / 1000; simulated on skyfuse sitl)",
                 "items_reached": len(report.reached),

@@ -8,21 +8,55 @@ commands so that `skyfuse --help` stays instant.
 
 from __future__ import annotations
 
+import enum
 from pathlib import Path
 
 import typer
 
-from services.common import console, fail
+from services.cli_help import Group, command_for
+from services.common import EXIT_CODES_HELP, console, fail
 
 radar_app = typer.Typer(
+    cls=Group,
     help="FMCW radar: UART recordings and DCA1000 captures to point clouds, and the raw-ADC simulator.",
     no_args_is_help=True,
 )
 
-CFAR_CHOICES = ("ca", "caso", "cago", "os")
-LAYOUT_CHOICES = ("four_lane", "two_lane")
-IQ_CHOICES = ("iq", "qi")
-DOPPLER_WINDOW_CHOICES = ("hann", "hamming", "blackman", "rect")
+
+class Cfar(str, enum.Enum):
+    """RawChainConfig.cfar_kind: the CFAR detector."""
+
+    ca = "ca"
+    caso = "caso"
+    cago = "cago"
+    os = "os"
+
+
+class DopplerWindow(str, enum.Enum):
+    """RawChainConfig.doppler_window: the Doppler FFT window (rect's sidelobes pass a range-only CFAR as ghosts)."""
+
+    hann = "hann"
+    hamming = "hamming"
+    blackman = "blackman"
+    rect = "rect"
+
+
+class Layout(str, enum.Enum):
+    """The DCA1000's LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."""
+
+    four_lane = "four_lane"
+    two_lane = "two_lane"
+
+
+class IQOrder(str, enum.Enum):
+    """The order of a complex sample's halves: iq, or qi for a capture with I and Q swapped."""
+
+    iq = "iq"
+    qi = "qi"
+
+
+def _value(choice: enum.Enum | None) -> str | None:
+    return None if choice is None else choice.value
 
 
 def _read_cfg(path: Path):
@@ -46,12 +80,6 @@ def _check_cloud_out(out: Path) -> None:
         fail(f"--out {out}: the folder {out.parent} does not exist")
 
 
-def _choice(value: str, choices: tuple[str, ...], option: str) -> str:
-    if value not in choices:
-        fail(f"{option} {value!r} is not one of {', '.join(choices)}")
-    return value
-
-
 def _write_cloud(detections, out: Path) -> None:
     from mapping.io import CloudFileError, write_cloud
 
@@ -72,15 +100,17 @@ def _points_summary(counts) -> str:
     return f"points per frame min {counts.min()}, median {np.median(counts):g}, max {counts.max()}"
 
 
-@radar_app.command("uart")
+@radar_app.command("uart", cls=command_for(), epilog=EXIT_CODES_HELP)
 def uart(
     recording: Path = typer.Argument(..., metavar="FILE.dat", help="UART capture of the demo's data port (.dat)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", metavar="CLOUD", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."
+    ),
     cfg: Path | None = typer.Option(
-        None, "--cfg", help="The demo .cfg the radar ran: gives SDK 1.x/2.x points their velocity."
+        None, "--cfg", metavar="FILE.cfg", help="The demo .cfg the radar ran: gives SDK 1.x/2.x points their velocity."
     ),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="List every frame, not only the first ones."),
-    first: int = typer.Option(5, "--first", min=0, help="Frames listed without --verbose."),
+    first: int = typer.Option(5, "--first", min=0, metavar="N", help="Frames listed without --verbose."),
 ) -> None:
     """Decode a TI mmWave UART recording (magic-word framed TLV packets) into a sensor-frame point cloud.
 
@@ -130,53 +160,64 @@ def uart(
     screen.print(f"wrote {out}")
 
 
-@radar_app.command("raw")
+@radar_app.command("raw", cls=command_for("agents.radar.chain:RawChainConfig"), epilog=EXIT_CODES_HELP)
 def raw(
     capture: Path = typer.Argument(..., metavar="FILE.bin", help="DCA1000 raw ADC capture (.bin)."),
     cfg: Path = typer.Option(
-        ..., "--cfg", help="The demo .cfg the radar ran: chirps, frame, CFAR, peak grouping, MOBF."
+        ..., "--cfg", metavar="FILE.cfg", help="The demo .cfg the radar ran: chirps, frame, CFAR, peak grouping, MOBF."
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."),
-    cfar: str | None = typer.Option(None, "--cfar", help="CFAR: ca, caso, cago or os (default: the cfg's cfarCfg)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", metavar="CLOUD", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."
+    ),
+    config_file: Path | None = typer.Option(
+        None,
+        "--config",
+        "-c",
+        metavar="FILE",
+        help="RawChainConfig fields (.yaml/.json) over the chain the .cfg sets up; the flags override it.",
+    ),
+    cfar: Cfar | None = typer.Option(None, "--cfar", help="CFAR detector (default: the cfg's cfarCfg)."),
     mobf: bool | None = typer.Option(None, "--mobf/--no-mobf", help="Multi-object beamforming (default: the cfg's)."),
-    azel: bool = typer.Option(
-        False, "--azel", help="2-D azimuth-elevation FFT map with CFAR: several points per cell."
+    azel: bool | None = typer.Option(
+        None, "--azel", help="2-D azimuth-elevation FFT map with CFAR: several points per cell; {default azel}."
     ),
-    doppler_window: str = typer.Option(
-        "hann",
+    doppler_window: DopplerWindow | None = typer.Option(
+        None,
         "--doppler-window",
-        help="Doppler FFT window: hann, hamming, blackman or rect (rect's sidelobes pass a range-only CFAR as ghosts).",
+        help="Doppler FFT window (rect's sidelobes pass a range-only CFAR as ghosts); {default doppler_window}.",
     ),
-    layout: str = typer.Option(
-        "four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."
+    layout: Layout = typer.Option(
+        Layout.four_lane, "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."
     ),
-    iq_order: str = typer.Option("iq", "--iq-order", help="iq, or qi for a capture with I and Q swapped."),
+    iq_order: IQOrder = typer.Option(IQOrder.iq, "--iq-order", help="iq, or qi for a capture with I and Q swapped."),
 ) -> None:
     """Run the host-side chain (range and Doppler FFTs, CFAR, peak grouping, angles) on a DCA1000 capture.
 
     Example: skyfuse radar raw out/cube.bin --cfg ../shared/data/radar/short_range_3D.cfg --cfar os --mobf --out out/raw.ply
     """
-    if cfar is not None:
-        _choice(cfar, CFAR_CHOICES, "--cfar")
-    doppler_window = _choice(doppler_window, DOPPLER_WINDOW_CHOICES, "--doppler-window")
-    layout = _choice(layout, LAYOUT_CHOICES, "--layout")
-    iq_order = _choice(iq_order, IQ_CHOICES, "--iq-order")
     _check_cloud_out(out)
     config = _read_cfg(cfg)
 
+    from pydantic import ValidationError
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from agents.radar.chain import RawChainConfig, process_frame
     from agents.radar.dca1000 import DCA1000Error, read_dca1000
     from agents.radar.detections import RadarDetections
+    from services.common import ConfigError, describe, load_settings
 
-    overrides = {"cfar_kind": cfar, "mobf": mobf, "azel": azel or None, "doppler_window": doppler_window}
+    flags = {"cfar_kind": _value(cfar), "mobf": mobf, "azel": azel, "doppler_window": _value(doppler_window)}
     try:
-        chain = RawChainConfig.from_radar_config(config, **{k: v for k, v in overrides.items() if v is not None})
+        overrides, source = load_settings(config_file, flags=flags)
+        chain = RawChainConfig.from_radar_config(config, **overrides)
+    except ConfigError as exc:
+        fail(str(exc))
+    except ValidationError as exc:
+        fail(f"{source or cfg}: the chain cannot run this config: {describe(exc)}")
     except ValueError as exc:
         fail(f"{cfg}: the chain cannot run this config: {exc}")
     try:
-        frames = read_dca1000(capture, config, layout=layout, iq_order=iq_order)
+        frames = read_dca1000(capture, config, layout=layout.value, iq_order=iq_order.value)
     except DCA1000Error as exc:
         fail(str(exc))
 
@@ -201,30 +242,54 @@ def raw(
     screen.print(f"wrote {out}")
 
 
-@radar_app.command("simulate")
+@radar_app.command("simulate", cls=command_for("agents.radar.simulate:CaptureSimulation"), epilog=EXIT_CODES_HELP)
 def simulate(
     targets: Path = typer.Option(
-        ..., "--targets", "-t", help='Targets JSON: [{"range_m": 2.0, "azimuth_rad": 0.1, ...}].'
+        ..., "--targets", "-t", metavar="FILE", help='Targets JSON: [{"range_m": 2.0, "azimuth_rad": 0.1, ...}].'
     ),
-    cfg: Path = typer.Option(..., "--cfg", help="TI demo .cfg giving the chirps, frame and virtual array."),
-    out: Path = typer.Option(..., "--out", "-o", help="DCA1000 capture to write (.bin)."),
-    frames: int = typer.Option(1, "--frames", "-n", min=1, help="Frames, each with its own noise."),
-    snr_db: float = typer.Option(15.0, "--snr-db", help="Per-sample SNR of an rcs-1 target, dB."),
-    seed: int = typer.Option(0, "--seed", help="Noise seed: the same seed gives the same file."),
-    adc_scale: float = typer.Option(
-        1000.0, "--adc-scale", min=1e-9, help="ADC counts per unit amplitude (int16 capture)."
+    cfg: Path = typer.Option(
+        ..., "--cfg", metavar="FILE.cfg", help="TI demo .cfg giving the chirps, frame and virtual array."
     ),
-    layout: str = typer.Option(
-        "four_lane", "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)."
+    out: Path = typer.Option(..., "--out", "-o", metavar="FILE.bin", help="DCA1000 capture to write (.bin)."),
+    config_file: Path | None = typer.Option(
+        None, "--config", "-c", metavar="FILE", help="CaptureSimulation (.yaml/.json); the flags override it."
     ),
-    iq_order: str = typer.Option("iq", "--iq-order", help="iq, or qi for a swapped capture."),
+    frames: int | None = typer.Option(
+        None, "--frames", "-n", metavar="N", help="Frames, each with its own noise; {default frames}."
+    ),
+    snr_db: float | None = typer.Option(
+        None, "--snr-db", metavar="DB", help="Per-sample SNR of an rcs-1 target, dB; {default snr_db}."
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", metavar="N", help="Noise seed: the same seed gives the same file; {default seed}."
+    ),
+    adc_scale: float | None = typer.Option(
+        None,
+        "--adc-scale",
+        metavar="COUNTS",
+        help="ADC counts per unit amplitude (int16 capture); {default adc_scale}.",
+    ),
+    layout: Layout | None = typer.Option(
+        None, "--layout", help="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx); {default layout}."
+    ),
+    iq_order: IQOrder | None = typer.Option(
+        None, "--iq-order", help="iq, or qi for a swapped capture; {default iq_order}."
+    ),
 ) -> None:
     """Synthesise the raw ADC frames a config produces for point targets and write them as a DCA1000 .bin.
 
     Example: skyfuse radar simulate --targets targets.json --cfg ../shared/data/radar/short_range_3D.cfg --out out/cube.bin --frames 4
     """
-    layout = _choice(layout, LAYOUT_CHOICES, "--layout")
-    iq_order = _choice(iq_order, IQ_CHOICES, "--iq-order")
+    from agents.radar.simulate import CaptureSimulation
+    from services.common import ConfigError, load_config
+
+    flags = {"frames": frames, "snr_db": snr_db, "seed": seed, "adc_scale": adc_scale, "layout": _value(layout),
+             "iq_order": _value(iq_order)}  # fmt: skip
+    names = {"frames": "--frames", "snr_db": "--snr-db", "seed": "--seed", "adc_scale": "--adc-scale"}
+    try:
+        run = load_config(CaptureSimulation, config_file, flags=flags, flag_names=names)
+    except ConfigError as exc:
+        fail(str(exc))
     if not out.parent.is_dir():
         fail(f"--out {out}: the folder {out.parent} does not exist")
     config = _read_cfg(cfg)
@@ -240,21 +305,21 @@ def simulate(
     if not scene:
         fail(f"{targets}: the list of targets is empty")
     beyond = [i for i, t in enumerate(scene) if t.range_m > config.max_range_m]
-    cube = simulate_frames(config, scene, snr_db, frames, seed, adc_scale=adc_scale)
+    cube = simulate_frames(config, scene, run.snr_db, run.frames, run.seed, adc_scale=run.adc_scale)
     try:
         with replaced_together([out]) as (stand_in,):
-            written = write_dca1000(stand_in, cube, config, layout=layout, iq_order=iq_order)
+            written = write_dca1000(stand_in, cube, config, layout=run.layout, iq_order=run.iq_order)
     except (DCA1000Error, OSError) as exc:
         fail(f"{out}: {exc}")
 
     screen = console()
     screen.print(
-        f"{len(scene)} targets, {frames} frames of {config.num_chirps_per_frame} chirps × {config.num_rx} rx × "
-        f"{config.num_samples} samples, SNR {snr_db:g} dB per sample, seed {seed}"
+        f"{len(scene)} targets, {run.frames} frames of {config.num_chirps_per_frame} chirps × {config.num_rx} rx × "
+        f"{config.num_samples} samples, SNR {run.snr_db:g} dB per sample, seed {run.seed}"
     )
     if beyond:
         screen.print(
             f"[yellow]warning:[/] targets {', '.join(map(str, beyond))} lie beyond the maximum range "
             f"{config.max_range_m:.2f} m and alias"
         )
-    screen.print(f"wrote {out} ({written:,} bytes, {layout}, {iq_order})")
+    screen.print(f"wrote {out} ({written:,} bytes, {run.layout}, {run.iq_order})")

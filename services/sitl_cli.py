@@ -1,22 +1,40 @@
 """`skyfuse sitl`: run one simulated MAVLink 2 vehicle (agents.sitl) until Ctrl-C or SIGTERM.
 
-Thin like services/cli.py: it builds a SitlConfig from the flags, runs the
-vehicle in this process, and prints one line per state change (mode, arming,
-take-off, landing, mission upload, item reached). agents.sitl (and so
-pymavlink and numpy) is imported inside the command so that `skyfuse --help`
-stays instant.
+Thin like services/cli.py: it builds a SitlConfig from `-c` and the flags
+(`services.common.load_config`), runs the vehicle in this process, and prints
+one line per state change (mode, arming, take-off, landing, mission upload,
+item reached). Every flag defaults to None, so SitlConfig supplies the value;
+agents.sitl (and so pymavlink and numpy) is imported inside the command, and
+by the help, so that `skyfuse --help` stays instant.
 """
 
 from __future__ import annotations
 
-import sys
+import enum
+from pathlib import Path
 
 import typer
 
-from services.common import fail
+from services.common import ConfigError, fail
 
-PLATFORMS = ("rmax", "techpod", "quad")
-AUTOPILOTS = ("px4", "ardupilot")
+
+class Platform(str, enum.Enum):
+    """SitlConfig.platform: the airframe preset."""
+
+    rmax = "rmax"
+    techpod = "techpod"
+    quad = "quad"
+
+
+class Autopilot(str, enum.Enum):
+    """SitlConfig.autopilot: whose mode numbers and parameter names to imitate."""
+
+    px4 = "px4"
+    ardupilot = "ardupilot"
+
+
+def _value(choice: enum.Enum | None) -> str | None:
+    return None if choice is None else choice.value
 
 
 def _floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ...]:
@@ -33,66 +51,87 @@ def _floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ..
 
 
 def sitl_command(
-    platform: str = typer.Option(
-        "rmax", "--platform", help="Airframe: rmax (helicopter), techpod (fixed-wing) or quad."
+    config_file: Path | None = typer.Option(
+        None, "--config", "-c", metavar="FILE", help="SitlConfig (.yaml/.json); the flags override it."
     ),
-    sysid: int = typer.Option(1, "--sysid", help="MAVLink system id (1-255)."),
-    connect: str = typer.Option(
-        "udpout:127.0.0.1:14550",
-        "--connect",
-        help="Where to talk: udpout|udpin|tcp|tcpin:HOST:PORT (pymavlink syntax).",
+    platform: Platform | None = typer.Option(
+        None, "--platform", help="Airframe: rmax (helicopter), techpod (fixed-wing) or quad; {default platform}."
     ),
-    speedup: float = typer.Option(
-        1.0, "--speedup", help="Simulated seconds per wall second (time_boot_ms is simulated)."
+    sysid: int | None = typer.Option(None, "--sysid", metavar="1-255", help="MAVLink system id; {default sysid}."),
+    mavlink: str | None = typer.Option(
+        None,
+        "--mavlink",
+        metavar="URL",
+        help="Where to talk: udpout|udpin|tcp|tcpin:HOST:PORT (pymavlink syntax); {default connect}.",
     ),
-    autopilot: str = typer.Option("px4", "--autopilot", help="Mode numbering and parameter names: px4 or ardupilot."),
-    home: str | None = typer.Option(None, "--home", help="Home as LAT,LON,ALT (degrees, degrees, metres AMSL)."),
+    speedup: float | None = typer.Option(
+        None,
+        "--speedup",
+        metavar="X",
+        help="Simulated seconds per wall second (time_boot_ms is simulated); {default speedup}.",
+    ),
+    autopilot: Autopilot | None = typer.Option(
+        None, "--autopilot", help="Mode numbering and parameter names: px4 or ardupilot; {default autopilot}."
+    ),
+    home: str | None = typer.Option(
+        None,
+        "--home",
+        metavar="LAT,LON,ALT",
+        help="Home, latitude first: degrees, degrees, metres AMSL; default {value home_lat},{value home_lon},"
+        "{value home_alt_m}.",
+    ),
     gnss_bias: str | None = typer.Option(
-        None, "--gnss-bias", help="GNSS/estimate bias N,E,D in metres (default: drawn per vehicle from the sysid)."
+        None,
+        "--gnss-bias",
+        metavar="N,E,D",
+        help="GNSS/estimate bias north, east, down in metres (default: drawn per vehicle from the sysid).",
     ),
     perfect: bool = typer.Option(False, "--perfect", help="No navigation error at all: the estimate is the truth."),
-    telemetry_rate: float = typer.Option(
-        10.0, "--telemetry-rate", help="Hz (simulated) of position, attitude and SIM_STATE."
+    telemetry_rate: float | None = typer.Option(
+        None,
+        "--telemetry-rate",
+        metavar="HZ",
+        help="Rate (simulated) of position, attitude and SIM_STATE; {default telemetry_rate_hz}.",
     ),
-    raw_sensors: bool = typer.Option(
-        True, "--raw-sensors/--no-raw-sensors", help="Send HIGHRES_IMU (50 Hz) and GPS_RAW_INT (20 Hz)."
+    raw_sensors: bool | None = typer.Option(
+        None,
+        "--raw-sensors/--no-raw-sensors",
+        help="Send HIGHRES_IMU (50 Hz) and GPS_RAW_INT (20 Hz); {default raw_sensors}.",
     ),
     signing_key: str | None = typer.Option(
-        None, "--signing-key", help="64 hex digits: sign messages, reject unsigned ones."
+        None, "--signing-key", metavar="HEX", help="64 hex digits: sign messages, reject unsigned ones."
     ),
 ) -> None:
     """Run a simulated MAVLink 2 vehicle (PX4- or ArduPilot-style) until Ctrl-C or SIGTERM.
 
-    Example: skyfuse sitl --platform rmax --sysid 1 --connect udpout:127.0.0.1:14550 --speedup 10
+    Example: skyfuse sitl --platform rmax --sysid 1 --mavlink udpout:127.0.0.1:14550 --speedup 10
     """
     import signal
 
-    from agents.sitl.errors import ErrorModel
-    from agents.sitl.vehicle import SimulatedVehicle, SitlConfig, SitlError
+    from agents.sitl import ErrorModel, SimulatedVehicle, SitlConfig, SitlError
+    from services.common import load_config
 
-    if platform not in PLATFORMS:
-        fail(f"--platform {platform!r} is not one of {', '.join(PLATFORMS)}")
-    if autopilot not in AUTOPILOTS:
-        fail(f"--autopilot {autopilot!r} is not one of {', '.join(AUTOPILOTS)}")
-    fields: dict = {
-        "platform": platform, "sysid": sysid, "connect": connect, "speedup": speedup, "autopilot": autopilot,
+    flags: dict = {
+        "platform": _value(platform), "sysid": sysid, "connect": mavlink, "speedup": speedup, "autopilot": _value(autopilot),
         "telemetry_rate_hz": telemetry_rate, "raw_sensors": raw_sensors, "signing_key_hex": signing_key,
     }  # fmt: skip
     if home is not None:
-        fields["home_lat"], fields["home_lon"], fields["home_alt_m"] = _floats(home, 3, "--home", "LAT,LON,ALT")
+        flags["home_lat"], flags["home_lon"], flags["home_alt_m"] = _floats(home, 3, "--home", "LAT,LON,ALT")
     if perfect and gnss_bias is not None:
         fail("--perfect and --gnss-bias contradict each other; give one")
-    if perfect:
-        fields["errors"] = ErrorModel.perfect()
-    elif gnss_bias is not None:
-        if not 1 <= sysid <= 255:
-            fail(f"--sysid {sysid} is not in 1..255")
-        bias = _floats(gnss_bias, 3, "--gnss-bias", "N,E,D metres")
-        fields["errors"] = ErrorModel.per_vehicle(sysid).model_copy(update={"gnss_bias_m": bias})
+    names = {"platform": "--platform", "sysid": "--sysid", "connect": "--mavlink", "speedup": "--speedup",
+             "autopilot": "--autopilot", "telemetry_rate_hz": "--telemetry-rate", "signing_key_hex": "--signing-key",
+             "home_lat": "--home", "home_lon": "--home", "home_alt_m": "--home"}  # fmt: skip
     try:
-        config = SitlConfig.make(**fields)
+        config = load_config(SitlConfig, config_file, flags=flags, flag_names=names)
+        if perfect:
+            config = config.model_copy(update={"errors": ErrorModel.perfect()})
+        elif gnss_bias is not None:
+            bias = _floats(gnss_bias, 3, "--gnss-bias", "N,E,D metres")
+            errors = ErrorModel.per_vehicle(config.sysid).model_copy(update={"gnss_bias_m": bias})
+            config = config.model_copy(update={"errors": errors})
         vehicle = SimulatedVehicle(config, on_event=lambda line: print(line, flush=True))
-    except SitlError as exc:
+    except (ConfigError, SitlError) as exc:
         fail(str(exc))
     signal.signal(signal.SIGTERM, lambda *_: vehicle.stop())
     try:
@@ -104,4 +143,3 @@ def sitl_command(
     finally:
         vehicle.stop()
     print(f"stopped at t={vehicle.time_s:.2f} s (simulated)", flush=True)
-    sys.stdout.flush()

@@ -124,4 +124,4 @@ def skyfuse() -> str:
 
 def sitl_command(port: int, home: str, *options: str) -> list[str]:
     """`skyfuse sitl` at `home` ("lat,lon,alt"), sending to udpout:127.0.0.1:`port` at speed-up 10, plus `options`."""
-    return [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--home", home, *options]
+    return [skyfuse(), "sitl", "--mavlink", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--home", home, *options]

@@ -256,7 +256,7 @@ def sitl(tmp_path):
         "rmax",
         "--sysid",
         str(SYSID),
-        "--connect",
+        "--mavlink",
         f"udpout:127.0.0.1:{port}",
         "--speedup",
         "10",
@@ -335,7 +335,7 @@ def fast_sitl(tmp_path):
     if skyfuse is None:
         pytest.skip("the skyfuse console script is not installed in this venv")
     port = free_udp_port()
-    args = [skyfuse, "sitl", "--platform", "rmax", "--sysid", str(SYSID), "--connect", f"udpout:127.0.0.1:{port}",
+    args = [skyfuse, "sitl", "--platform", "rmax", "--sysid", str(SYSID), "--mavlink", f"udpout:127.0.0.1:{port}",
             "--speedup", "20", "--home", ",".join(map(str, HOME)), "--gnss-bias", ",".join(map(str, INS_BIAS_NED))]  # fmt: skip
     with peer_process(args, tmp_path / "sitl.log") as proc:
         yield port, proc, tmp_path / "sitl.log"
@@ -413,7 +413,7 @@ def test_pose_source_ins_fails_clearly_when_the_vehicle_sends_no_raw_imu_or_gnss
     if skyfuse is None:
         pytest.skip("the skyfuse console script is not installed in this venv")
     port = free_udp_port()
-    args = [skyfuse, "sitl", "--sysid", str(SYSID), "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10",
+    args = [skyfuse, "sitl", "--sysid", str(SYSID), "--mavlink", f"udpout:127.0.0.1:{port}", "--speedup", "10",
             "--home", ",".join(map(str, HOME)), "--no-raw-sensors"]  # fmt: skip
     leaf = load_leaf(small_leaf())
     world = world_for_leaf(leaf, (HOME[1], HOME[0], HOME[2]))

@@ -161,18 +161,28 @@ def test_no_vehicle_on_the_link_exits_1_naming_the_link_and_writes_nothing(tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == ["leaf.json"]
 
 
-def test_an_unknown_sensor_exits_1(tmp_path):
+def test_an_unknown_sensor_is_bad_usage(tmp_path):
     leaf_file = tmp_path / "leaf.json"
     leaf_file.write_text(json.dumps(leaf()))
     done = run_fly([leaf_file, "--sensor", "sonar", "--out", tmp_path / "out"], timeout=30)
-    assert done.returncode == 1 and "--sensor 'sonar' is not one of lidar, camera, radar" in done.stderr
+    message = " ".join(done.stderr.replace("│", " ").split())  # typer's usage box, its lines joined
+    assert (
+        done.returncode == 2
+        and "'--sensor'" in message
+        and "'sonar' is not one of 'lidar', 'camera', 'radar'" in message
+    )
 
 
-def test_an_unknown_pose_source_exits_1(tmp_path):
+def test_an_unknown_pose_source_is_bad_usage(tmp_path):
     leaf_file = tmp_path / "leaf.json"
     leaf_file.write_text(json.dumps(leaf()))
     done = run_fly([leaf_file, "--pose-source", "compass", "--out", tmp_path / "out"], timeout=30)
-    assert done.returncode == 1 and "--pose-source 'compass' is not one of autopilot, ins" in done.stderr
+    message = " ".join(done.stderr.replace("│", " ").split())  # typer's usage box, its lines joined
+    assert (
+        done.returncode == 2
+        and "'--pose-source'" in message
+        and "'compass' is not one of 'autopilot', 'ins'" in message
+    )
 
 
 def test_fly_with_pose_source_ins_names_the_raw_messages_a_vehicle_does_not_send(tmp_path):

@@ -60,6 +60,14 @@ def assert_fails_in_one_line(result, *words: str) -> None:
         assert word in lines[0], (word, lines[0])
 
 
+def assert_refused_as_usage(result, option: str, value: str) -> None:
+    """Exit code 2: typer's choices refused `value` for `option`, naming both, without a traceback."""
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit), result.exception
+    message = " ".join(result.stderr.replace("│", " ").split())  # typer's usage box, its lines joined
+    assert f"'{option}'" in message and f"'{value}' is not one of" in message, result.stderr
+
+
 @pytest.fixture()
 def files(tmp_path: Path) -> Path:
     (tmp_path / "radar.cfg").write_text(CFG)
@@ -173,6 +181,18 @@ def test_simulate_writes_a_capture_of_whole_frames_and_the_same_seed_gives_the_s
     assert "wrote" in result.stdout and not [p for p in files.iterdir() if p.name.startswith(".")]
 
 
+def test_simulate_takes_its_settings_from_a_config_file_and_the_flags_override_it(files):
+    args = ["simulate", "--targets", files / "targets.json", "--cfg", files / "radar.cfg"]
+    (files / "sim.yaml").write_text("frames: 2\nsnr_db: 10\nseed: 5\n")
+    assert radar(*args, "--out", files / "flags.bin", "--frames", "2", "--snr-db", "10", "--seed", "3").exit_code == 0
+    assert radar(*args, "--out", files / "file.bin", "-c", files / "sim.yaml", "--seed", "3").exit_code == 0
+    assert (files / "file.bin").read_bytes() == (files / "flags.bin").read_bytes()  # the file's, then --seed's
+    (files / "bad.yaml").write_text("frames: 0\n")
+    out = files / "never.bin"
+    assert_fails_in_one_line(radar(*args, "--out", out, "-c", files / "bad.yaml"), "bad.yaml", "frames")
+    assert not out.exists()
+
+
 def test_simulate_with_targets_that_are_not_json_fails_and_writes_nothing(files):
     (files / "bad.json").write_text('[{"range_m": 2.0,}]')
     out = files / "cube.bin"
@@ -265,7 +285,7 @@ def test_raw_defaults_to_a_hann_doppler_window_and_takes_another(files, capture)
     assert result.exit_code == 0 and "Doppler window rect" in result.stdout, result.output
     out = files / "cloud.xyz"
     bad = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", out, "--doppler-window", "kaiser")
-    assert_fails_in_one_line(bad, "--doppler-window", "kaiser")
+    assert_refused_as_usage(bad, "--doppler-window", "kaiser")
     assert not out.exists()
 
 
@@ -281,7 +301,7 @@ def test_raw_of_a_capture_whose_size_does_not_match_the_cfg_fails_and_writes_not
 def test_raw_of_a_missing_capture_or_an_unknown_cfar_fails_and_writes_nothing(files, capture):
     out = files / "cloud.laz"
     assert_fails_in_one_line(radar("raw", files / "none.bin", "--cfg", files / "radar.cfg", "--out", out), "none.bin")
-    assert_fails_in_one_line(
+    assert_refused_as_usage(
         radar("raw", capture, "--cfg", files / "radar.cfg", "--out", out, "--cfar", "max"), "--cfar", "max"
     )
     assert not out.exists()

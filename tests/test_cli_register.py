@@ -112,9 +112,9 @@ def test_clouds_in_different_crss_are_refused(tmp_path):
     assert proc.returncode == 1 and "CRS" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_an_unknown_method_is_named(tmp_path):
+def test_an_unknown_method_is_bad_usage_and_named(tmp_path):
     proc = skyfuse("register", "a.ply", "b.ply", "--method", "magic", "--out", str(tmp_path / "o.ply"))
-    assert proc.returncode == 1 and "magic" in proc.stderr and "ipda" in proc.stderr
+    assert proc.returncode == 2 and "magic" in proc.stderr and "ipda" in proc.stderr
 
 
 def test_an_output_that_names_a_folder_is_refused_before_registering(tmp_path):

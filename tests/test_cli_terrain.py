@@ -272,4 +272,4 @@ def test_a_missing_file_and_a_bad_option_are_named(tmp_path):
     bad = skyfuse("terrain", str(tmp_path / "nope.laz"), "--resolution", "-1")
     assert bad.returncode == 1 and "resolution" in bad.stderr
     wrong = skyfuse("terrain", str(tmp_path / "nope.laz"), "--ground", "magic")
-    assert wrong.returncode == 1 and "ground" in wrong.stderr
+    assert wrong.returncode == 2 and "--ground" in wrong.stderr and "magic" in wrong.stderr  # typer's choices

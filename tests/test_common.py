@@ -124,3 +124,16 @@ def test_an_empty_config_file_means_the_defaults(tmp_path):
     path = tmp_path / "empty.yaml"
     path.write_text("")
     assert load_config(Outer, path) == Outer()
+
+
+def test_a_bad_flag_is_named_by_the_flag_and_its_field(tmp_path):
+    with pytest.raises(ConfigError) as caught:
+        load_config(Outer, flags={"speed_mps": "fast"}, flag_names={"speed_mps": "--speed", "name": "--name"})
+    assert (
+        str(caught.value) == "--speed (speed_mps): Input should be a valid number, unable to parse string as a number"
+    )
+    path = tmp_path / "outer.yaml"
+    path.write_text("name: a b\n")
+    with pytest.raises(ConfigError) as caught:  # the name came from the file, not from --name
+        load_config(Outer, path, flags={"name": None}, flag_names={"name": "--name"})
+    assert str(caught.value) == f"{path}: name: no spaces, please"

@@ -1,6 +1,6 @@
 """The bridge flies a leaf on `skyfuse sitl` through MAVProxy, a MAVLink router no one here wrote.
 
-    skyfuse sitl --connect udpout:A  →  mavproxy.py --master=udpin:A --out=udpout:B  →  MavlinkBridge("udpin:B")
+    skyfuse sitl --mavlink udpout:A  →  mavproxy.py --master=udpin:A --out=udpout:B  →  MavlinkBridge("udpin:B")
 
 MAVProxy runs headless (`--daemon --non-interactive --default-modules=`) in its
 own process group, as does the SITL; both are stopped with SIGTERM to the group
@@ -77,7 +77,7 @@ def stack(request, tmp_path):
         str(SYSID),
         "--autopilot",
         request.param,
-        "--connect",
+        "--mavlink",
         f"udpout:127.0.0.1:{sitl_port}",
         "--speedup",
         "4",

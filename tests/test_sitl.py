@@ -659,7 +659,7 @@ def test_skyfuse_sitl_cli_flies_prints_state_changes_and_stops_on_sigterm(sitl_p
     port = free_udp_port()
     gcs = Gcs(port, target=4)
     try:
-        proc = sitl_process("--platform", "quad", "--sysid", "4", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "20",
+        proc = sitl_process("--platform", "quad", "--sysid", "4", "--mavlink", f"udpout:127.0.0.1:{port}", "--speedup", "20",
                             "--autopilot", "ardupilot", "--home", "58.4,15.6,90", "--gnss-bias", "2,-1,0.5")  # fmt: skip
         hb = gcs.wait("HEARTBEAT", 10.0)
         assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == 0  # STABILIZE
@@ -681,11 +681,12 @@ def test_skyfuse_sitl_cli_flies_prints_state_changes_and_stops_on_sigterm(sitl_p
 
 
 def test_skyfuse_sitl_cli_refuses_bad_flags_without_a_traceback(sitl_process):
-    for args, words in [(("--connect", "serial"), "connect"), (("--platform", "zeppelin"), "--platform"),
-                        (("--home", "58,15"), "--home"), (("--gnss-bias", "1,x,2"), "--gnss-bias")]:  # fmt: skip
+    # a value typer's choices refuse is bad usage (2); one the config or the flag's parser refuses, bad input (1)
+    for args, words, code in [(("--mavlink", "serial"), "--mavlink", 1), (("--platform", "zeppelin"), "--platform", 2),
+                              (("--home", "58,15"), "--home", 1), (("--gnss-bias", "1,x,2"), "--gnss-bias", 1)]:  # fmt: skip
         proc = sitl_process(*args)
         _out, err = proc.communicate(timeout=20)
-        assert proc.returncode == 1
+        assert proc.returncode == code, err
         assert words in err and "Traceback" not in err
 
 

@@ -46,7 +46,7 @@ def sitl_and_server():
     procs = []
     try:
         procs.append(subprocess.Popen(
-            [skyfuse, "sitl", "--platform", "rmax", "--sysid", "1", "--connect", f"udpout:127.0.0.1:{udp}",
+            [skyfuse, "sitl", "--platform", "rmax", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{udp}",
              "--speedup", "25", "--home", ",".join(str(v) for v in HOME)],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         ))  # fmt: skip

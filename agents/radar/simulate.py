@@ -51,6 +51,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -101,6 +102,21 @@ class Target(BaseModel):
             elevation_rad=float(np.arcsin(z / r)),
             rcs=rcs,
         )
+
+
+class CaptureSimulation(BaseModel):
+    """How `skyfuse radar simulate` synthesises a capture: frames, noise and the DCA1000 file's layout."""
+
+    model_config = _MODEL
+
+    frames: int = Field(1, ge=1, description="frames, each with its own noise")
+    snr_db: float = Field(15.0, description="per-sample SNR of an rcs-1 target, dB")
+    seed: int = Field(0, description="noise seed: the same seed gives the same file")
+    adc_scale: float = Field(1000.0, ge=1e-9, description="ADC counts per unit amplitude (int16 capture)")
+    layout: Literal["four_lane", "two_lane"] = Field(
+        "four_lane", description="LVDS layout: four_lane (xWR12xx/14xx) or two_lane (xWR16xx/18xx)"
+    )
+    iq_order: Literal["iq", "qi"] = Field("iq", description="iq, or qi for a swapped capture")
 
 
 class Multipath(BaseModel):
