@@ -200,6 +200,7 @@ def terrain(
 
     Example: skyfuse terrain ../shared/data/lidar/autzen_trim.laz --out out/autzen --resolution 1
     """
+    from mapping.atomic import check_output_folder
     from mapping.cloud import CloudError
     from mapping.io import CloudFileError, read_cloud
     from mapping.terrain.dem import GridSizeError
@@ -215,6 +216,10 @@ def terrain(
     except ConfigError as exc:
         fail(str(exc))
     crs_override = _parse_crs(crs) if crs else None
+    try:
+        check_output_folder(out)
+    except OSError as exc:
+        fail(f"--out {exc}")
 
     out_console = console()
     status = console(stderr=True).status(f"reading {cloud_file}…")
@@ -230,6 +235,8 @@ def terrain(
             written = write_terrain(result, out)
     except (CloudFileError, CloudError, GridSizeError) as exc:
         fail(f"{cloud_file}: {exc}" if str(cloud_file) not in str(exc) else str(exc))
+    except OSError as exc:  # disk full, permissions: nothing was written
+        fail(f"cannot write the terrain into {out}: {exc}")
 
     from rich import box
     from rich.table import Table

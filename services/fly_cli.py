@@ -167,8 +167,6 @@ def _value(choice: enum.Enum | None) -> str | None:
 
 
 def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) -> dict:
-    import json
-
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -181,8 +179,8 @@ def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) ->
     from agents.mavlink.bridge import BridgeError, MavlinkBridge
     from delegation.profiles import AgentProfile
     from mapping.atomic import staged_folder
-    from mapping.cloud import PointCloud
-    from mapping.io import CloudFileError, write_cloud
+    from mapping.io import CloudFileError
+    from services.fly_files import flight_summary, write_chunks, write_merged, write_poses, write_summary
 
     first = leaf.params.path[0]
     profile = AgentProfile(
@@ -192,17 +190,16 @@ def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) ->
         endurance_s=3600.0,
         start={"lon": first.lon, "lat": first.lat},
     )
-    sensor, seed, on_complete = config.sensor, config.seed, bridge_config.after_mission
+    on_complete = bridge_config.after_mission
     with MavlinkBridge(mavlink, config=bridge_config) as bridge:
         try:
             info = bridge.wait_heartbeat(heartbeat_timeout)
             home = bridge.wait_position()
         except BridgeError as exc:
             raise AgentError(f"{exc} (is `skyfuse sitl --mavlink ...` running and sending to {mavlink}?)") from None
-        world = world_for_leaf(leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=seed)
+        world = world_for_leaf(leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=config.seed)
         agent = Agent(profile, config=config, world=world)
         with staged_folder(out) as stage:
-            chunks, poses = [], []
             with Progress(
                 TextColumn(f"[bold]sysid {info.system_id}[/] {{task.description}}"),
                 BarColumn(),
@@ -228,69 +225,21 @@ def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) ->
 
                 flight = agent.fly(leaf, bridge, on_progress=show)
                 try:
-                    for chunk in flight:
-                        if merge:
-                            chunks.append(chunk.cloud)
-                        elif len(chunk.cloud):
-                            write_cloud(chunk.cloud, stage / f"chunk_{chunk.seq:04d}.laz")
-                        poses.append(chunk)
+                    chunks = write_chunks(flight, stage, merge)
                 except CloudFileError as exc:
                     raise AgentError(str(exc)) from None
             report = flight.report
             if report is None or not report.completed:
                 why = report.abort_reason if report is not None else "no report"
                 raise AgentError(f"the flight did not complete ({why}); nothing was written")
-            if not poses:
+            if not chunks:
                 raise AgentError(
-                    f"the flight completed but the {sensor} returned nothing: is the leaf's altitude "
+                    f"the flight completed but the {config.sensor} returned nothing: is the leaf's altitude "
                     f"({leaf.params.path[0].alt:g} m) within its range?"
                 )
             if merge:
-                write_cloud(PointCloud.concatenate(chunks), stage / "cloud.laz")
-            _write_poses(stage / "poses.csv", poses)
-            summary = {
-                "leaf": str(leaf.id),
-                "agent": profile.id,
-                "sensor": sensor,
-                "pose_source": config.pose_source,
-                "crs": f"EPSG:{world.crs.to_epsg()}",
-                "time_base": "vehicle seconds (MAVLink time_boot_ms / 1000; simulated on skyfuse sitl)",
-                "items_reached": len(report.reached),
-                "items_total": len(report.mission),
-                "homing_items": len(report.mission.homing_seqs),  # the way home's bends, flown after the survey
-                "chunks": len(poses),
-                "points": int(sum(len(c) for c in poses)),
-                "vehicle": {"sysid": info.system_id, "autopilot": info.autopilot},
-                "on_complete": {  # commanded by the bridge once the last item was reached (hold: nothing)
-                    "action": on_complete,
-                    "result": report.after_mission.result if report.after_mission is not None else None,
-                },
-                "home": {
-                    "lon": home.lon_deg,
-                    "lat": home.lat_deg,
-                    "alt_amsl_m": home.alt_amsl_m,
-                },
-                "chunk_times_s": [[c.t0, c.t1] for c in poses],
-            }
-            (stage / "flight.json").write_text(json.dumps(summary, indent=2))
+                write_merged(chunks, stage / "cloud.laz")
+            write_poses(stage / "poses.csv", chunks)
+            summary = flight_summary(leaf, profile.id, config, world.crs, report, chunks, info, home, on_complete)
+            write_summary(stage / "flight.json", summary)
         return summary
-
-
-def _write_poses(path: Path, chunks) -> None:
-    """The estimated poses of every chunk (deduplicated by time) in the cloud's CRS: time, x, y, z, qw..qz (ENU/FLU)."""
-    import numpy as np
-
-    times = np.concatenate([c.poses.times for c in chunks])
-    xyz = np.concatenate([c.poses.translations + c.origin for c in chunks])
-    q = np.concatenate([c.poses.rotations_wxyz for c in chunks])
-    _, last = np.unique(times[::-1], return_index=True)  # sorted times, each from the last chunk that has it
-    keep = len(times) - 1 - last
-    table = np.column_stack([times[keep], xyz[keep], q[keep]])
-    header = "time_s,x,y,z,qw,qx,qy,qz  # vehicle seconds; x, y, z in the cloud's CRS; q world(ENU grid)-from-body(FLU)"
-    np.savetxt(
-        path,
-        table,
-        delimiter=",",
-        header=header,
-        fmt=["%.6f", "%.4f", "%.4f", "%.4f", "%.8f", "%.8f", "%.8f", "%.8f"],
-    )

@@ -198,12 +198,12 @@ def raw(
     _check_cloud_out(out)
     config = _read_cfg(cfg)
 
+    import numpy as np
     from pydantic import ValidationError
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from agents.radar.chain import RawChainConfig, process_frame
+    from agents.radar.chain import RawChainConfig, process_frames
     from agents.radar.dca1000 import DCA1000Error, read_dca1000
-    from agents.radar.detections import RadarDetections
     from services.common import ConfigError, describe, load_settings
 
     flags = {"cfar_kind": _value(cfar), "mobf": mobf, "azel": azel, "doppler_window": _value(doppler_window)}
@@ -221,17 +221,13 @@ def raw(
     except DCA1000Error as exc:
         fail(str(exc))
 
-    parts = []
     columns = (TextColumn("frames"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console(stderr=True), transient=True) as progress:
-        for i in progress.track(range(len(frames)), total=len(frames)):
-            parts.append(process_frame(frames[i], config, chain, frame_number=i))
-    detections = RadarDetections.concatenate(parts)
+        detections = process_frames(progress.track(frames, total=len(frames)), config, chain)
+    per_frame = np.bincount(detections.frame, minlength=len(frames))
 
     screen = console()
-    screen.print(
-        f"{capture.name}: {len(frames)} frames, {len(detections)} points; {_points_summary([len(p) for p in parts])}"
-    )
+    screen.print(f"{capture.name}: {len(frames)} frames, {len(detections)} points; {_points_summary(per_frame)}")
     screen.print(
         f"chain: {chain.cfar_kind} CFAR ({chain.cfar_dimensions}) at {chain.offset_db:g} dB, "
         f"Doppler window {chain.doppler_window}, peak grouping {'on' if chain.peak_grouping else 'off'}, "
