@@ -50,7 +50,7 @@ def _read_tst(path: Path):
 PLAN_EXIT_CODES = "Exit codes: 0 planned, 1 bad input, 2 bad usage or a goal that cannot be satisfied."
 
 
-@app.command(cls=command_for("delegation.plan:PlanConfig"), epilog=PLAN_EXIT_CODES)
+@app.command(cls=command_for(), epilog=PLAN_EXIT_CODES)
 def plan(
     goal: Path = typer.Argument(..., metavar="GOAL", help="Goal TST (.json or .yaml)."),
     fleet: Path = typer.Option(
