@@ -59,3 +59,34 @@ def test_no_short_flag_means_two_things_and_the_zenoh_ones_are_free():
     assert {s: sorted(names) for s, names in longs.items() if len(names) > 1} == {}
     assert not {"-m", "-e", "-l"} & set(longs)
     assert longs["-c"] == {"--config"}
+
+
+def test_every_choice_a_flag_offers_is_what_its_model_or_function_takes():
+    """The Enums are spelled out so that --help stays instant; they must not drift from the domain's choices."""
+    from typing import get_args
+
+    from agents.agent import AgentConfig
+    from agents.mavlink.bridge import BridgeConfig
+    from agents.radar.chain import RawChainConfig
+    from agents.radar.dca1000 import IQOrder, Layout
+    from agents.sitl import SitlConfig
+    from mapping.terrain.pipeline import TerrainConfig
+    from registration.api import METHODS
+    from services import cli, fly_cli, radar_cli, sitl_cli
+
+    def values(choice) -> set[str]:
+        return {member.value for member in choice}
+
+    def literal(model, field) -> set[str]:
+        return set(get_args(model.model_fields[field].annotation))
+
+    assert values(cli.Method) == set(METHODS)
+    assert values(cli.Ground) == literal(TerrainConfig, "ground")
+    assert values(fly_cli.Sensor) == literal(AgentConfig, "sensor")
+    assert values(fly_cli.PoseSource) == literal(AgentConfig, "pose_source")
+    assert values(fly_cli.OnComplete) == literal(BridgeConfig, "after_mission")
+    assert values(sitl_cli.Platform) == literal(SitlConfig, "platform")
+    assert values(sitl_cli.Autopilot) == literal(SitlConfig, "autopilot")
+    assert values(radar_cli.Cfar) == literal(RawChainConfig, "cfar_kind")
+    assert values(radar_cli.Layout) == set(get_args(Layout))
+    assert values(radar_cli.IQOrder) == set(get_args(IQOrder))
