@@ -16,6 +16,8 @@ that margin is cut clear of it first. So do the transit from where the agent
 is and the way home: their times are those of the legs routed round the
 zones and their margin (`delegation.coverage`; a quick bid routes them
 straight round the corners, `delegation.visibility.way_round_length`).
+The agent measures in its own planning frame, made from the lon/lat node it
+is sent: its part's UTM zone, or its start's for point tasks.
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ from delegation.coverage import CoverageConfig, CoverageError, CoveragePath, pla
 from delegation.estimate import SurveyChoice, choose_survey, quick_sweep_length
 from delegation.keep_out import KeepOutError, clear_of_keep_out, effective_keep_out, keep_out_zone
 from delegation.messages import Check
+from delegation.planning_frame import PlanningFrame
 from delegation.profiles import AgentProfile, LonLat
 from delegation.visibility import way_round_length
-from mapping.geo import geometry_lonlat2utm, lonlat2utm, utm2lonlat, utm_crs_for_bounds
+from mapping.geo import utm2lonlat
 from tst.model import Node
 
 
@@ -85,19 +88,19 @@ def can_do(
     if node.kind == "hover" and not agent.can_hover:
         return CanDo(False, "capability", (f"{agent.id} is a {agent.platform} and cannot hover",))
 
-    crs = _mission_crs(agent, node)
+    frame = _frame(agent, node)
     committed = ctx.committed(agent.id)
-    here = _xy(committed.position or agent.start, crs)
+    here = frame.xy(committed.position or agent.start)
     first_leaf = committed.leaves == 0
 
-    estimate = _estimate(agent, node, ctx, crs, here, first_leaf, exact, coverage or CoverageConfig())
+    estimate = _estimate(agent, node, ctx, frame, here, first_leaf, exact, coverage or CoverageConfig())
     if isinstance(estimate, tuple):  # (check, reason)
-        return CanDo(False, estimate[0], (estimate[1],), crs=crs)
+        return CanDo(False, estimate[0], (estimate[1],), crs=frame.crs)
 
     lo, hi = ctx.window_s()
     start = max(lo, committed.busy_s)
     end = start + estimate.duration_s
-    base = dict(estimate=estimate, start_s=start, end_s=end, crs=crs)
+    base = dict(estimate=estimate, start_s=start, end_s=end, crs=frame.crs)
     if end > hi:
         return CanDo(
             False,
@@ -133,13 +136,13 @@ def can_do(
     return CanDo(True, airborne_s=airborne, **base)
 
 
-def _estimate(agent, node, ctx, crs, here, first_leaf, exact, coverage) -> LeafEstimate | tuple[Check, str]:
+def _estimate(agent, node, ctx, frame, here, first_leaf, exact, coverage) -> LeafEstimate | tuple[Check, str]:
     """The leaf's duration as this agent would fly it, or the failed check and why."""
     alt_lo, alt_hi = ctx.altitude_interval()
     alt_lo, alt_hi = max(alt_lo, agent.min_altitude_m), min(alt_hi, agent.max_altitude_m)
     climb = agent.climb_rate_mps
     cruise_alt = agent.survey_altitude_m or min(max(30.0, alt_lo), alt_hi)
-    home = _xy(agent.start, crs)
+    home = frame.xy(agent.start)
     p = node.params
 
     def altitude_ok(alt: float, what: str) -> tuple[Check, str] | None:
@@ -159,7 +162,7 @@ def _estimate(agent, node, ctx, crs, here, first_leaf, exact, coverage) -> LeafE
             return bad
         return LeafEstimate(p.altitude_m / climb, p.altitude_m / climb, here)
     if kind == "land":
-        target = _xy(p.position, crs) if p.position else here
+        target = frame.xy(p.position) if p.position else here
         return LeafEstimate(flight(target) + cruise_alt / climb, 0.0, target)
     if kind == "hover":
         return LeafEstimate(p.duration_s, homing(here, cruise_alt), here)
@@ -168,17 +171,17 @@ def _estimate(agent, node, ctx, crs, here, first_leaf, exact, coverage) -> LeafE
         for i, wp in enumerate(points):
             if bad := altitude_ok(wp.alt, f"waypoint {i} altitude"):
                 return bad
-        xy = np.array([_xy(wp, crs) for wp in points])
+        xy = np.array([frame.xy(wp) for wp in points])
         legs = np.linalg.norm(np.diff(np.vstack([here, xy]), axis=0), axis=1).sum()
         return LeafEstimate(
             float(legs) / (p.speed_mps or agent.cruise_speed_mps), homing(xy[-1], points[-1].alt), tuple(xy[-1])
         )
     if kind == "scan-map-single":
-        return _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverage, (alt_lo, alt_hi))
+        return _estimate_scan(agent, node, ctx, frame, here, home, first_leaf, exact, coverage, (alt_lo, alt_hi))
     return "capability", f"{agent.id} has no estimate for {kind}"
 
 
-def _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverage, altitude):
+def _estimate_scan(agent, node, ctx, frame, here, home, first_leaf, exact, coverage, altitude):
     p = node.params
     allowed = ctx.allowed_sensors()
     if p.sensor is not None:
@@ -186,8 +189,7 @@ def _estimate_scan(agent, node, ctx, crs, here, home, first_leaf, exact, coverag
     survey = choose_survey(agent, allowed, altitude, p.overlap)
     if isinstance(survey, tuple):
         return survey
-    part = geometry_lonlat2utm(p.region.to_shapely(), crs)
-    no_fly = no_fly_utm(p.no_fly, crs)
+    part, no_fly = frame.region, frame.no_fly
     margin = effective_keep_out(agent.keep_out, p.keep_out_m)
     zone = keep_out_zone(no_fly, margin)
     try:
@@ -244,23 +246,12 @@ def _clear_part(part, no_fly, zone, margin: float, label: str):
     return clear, lost.area
 
 
-def no_fly_utm(areas, crs) -> shapely.Geometry | None:
-    if not areas:
-        return None
-    return shapely.union_all([geometry_lonlat2utm(a.to_shapely(), crs) for a in areas])
-
-
-def _mission_crs(agent: AgentProfile, node: Node) -> pyproj.CRS:
-    """The UTM zone of the node's area (or of the agent's start, for point tasks)."""
+def _frame(agent: AgentProfile, node: Node) -> PlanningFrame:
+    """The agent's own frame for the node: its area's (a scan's part, as sent), or its start's for point tasks."""
     region = getattr(node.params, "region", None)
     if region is not None:
-        return utm_crs_for_bounds(*region.to_shapely().bounds)
-    return utm_crs_for_bounds(agent.start.lon, agent.start.lat, agent.start.lon, agent.start.lat)
-
-
-def _xy(pos, crs) -> tuple[float, float]:
-    x, y = lonlat2utm(pos.lon, pos.lat, crs)
-    return float(x), float(y)
+        return PlanningFrame.for_scan(region, getattr(node.params, "no_fly", ()))
+    return PlanningFrame.around(shapely.Point(agent.start.lon, agent.start.lat))
 
 
 def lonlat_of(xy, crs) -> LonLat:
