@@ -890,7 +890,7 @@ class InsGnssStream:
         if not fixes:
             return
         lon, lat, alt = (np.array([f.position[i] for f in fixes], dtype=np.float64) for i in range(3))
-        e, n, u = geodetic2enu(lon, lat, alt, *self.origin)
+        e, n, u = geodetic2enu(lon, lat, alt, self.origin)
         for fix, p in zip(fixes, np.column_stack([n, e, -u])):
             t = float(fix.time_s)
             if not (math.isfinite(t) and np.all(np.isfinite(p))):

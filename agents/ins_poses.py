@@ -161,5 +161,5 @@ class InsPoses:
         if traj is None:
             return None
         e, n, u = traj.translations.T
-        lon, lat, h = enu2geodetic(e, n, u, *self.stream.origin)
+        lon, lat, h = enu2geodetic(e, n, u, self.stream.origin)
         return Trajectory(traj.times, traj.rotations_wxyz, self.to_local(np.column_stack([lon, lat, h])))

@@ -111,7 +111,7 @@ def test_the_ins_stream_aligns_on_the_bridges_flu_samples_to_the_attitude_and_po
     r_ned_frd = Rotation.from_euler("ZYX", [40.0, 3.0, -2.0], degrees=True)
     r_enu_flu = Rotation.from_matrix(C @ r_ned_frd.as_matrix() @ D)
     accel_flu = r_enu_flu.inv().apply([0.0, 0.0, 9.80665])  # specific force at rest: up, in the body
-    lon, lat, alt = (float(v) for v in enu2geodetic(0.0, 10.0, 2.0, *HOME.lonlatalt))
+    lon, lat, alt = (float(v) for v in enu2geodetic(0.0, 10.0, 2.0, HOME.lonlatalt))
     stream = InsGnssStream(HOME.lonlatalt)
     for k in range(60):
         stream.add_imu(ImuSample(k * 0.02, np.zeros(3), accel_flu))

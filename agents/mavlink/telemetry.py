@@ -109,7 +109,7 @@ class PoseSample:
 
 def enu_about(home: Home, *, lon_deg, lat_deg, alt_amsl_m) -> np.ndarray:
     """WGS84 positions (keyword-only: the order cannot be confused) as ENU metres about `home`, (..., 3)."""
-    e, n, u = geodetic2enu(lon_deg, lat_deg, alt_amsl_m, home.lon_deg, home.lat_deg, home.alt_amsl_m)
+    e, n, u = geodetic2enu(lon_deg, lat_deg, alt_amsl_m, home.lonlatalt)
     return np.stack([e, n, u], axis=-1)
 
 
