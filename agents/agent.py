@@ -26,6 +26,10 @@ delegation module beside the platform's executor. Here:
   as the bridge decodes them (`agents.mavlink.samples`) during the flight: the
   pose for georeferencing when the autopilot provides none
   (`agents.ins_poses.InsPoses`).
+- **Radar.** What the radar captures passes the radar paper's post-filter
+  (§3.4: 0.5 m minimum range, 1.5 × altitude maximum, 25° cone, DBSCAN;
+  `AgentConfig.radar_post_filter`) before it is georeferenced and published,
+  with the altitude the agent knows: its estimated height above take-off.
 - **Output.** `CloudChunk`s: a `mapping.cloud.PointCloud` in the mission's
   UTM CRS (the world's) with per-point time and sensor attributes, the
   estimated poses used (and, in simulation, the true ones), and the leaf id.
@@ -42,6 +46,7 @@ from agents.errors import AgentError, LeafError
 from agents.estimation import InsGnssConfig
 from agents.executor import FlightProgress, LeafFlight
 from agents.leaf import load_leaf
+from agents.radar.filters import RadarPostFilterConfig
 from agents.sensors import SensorKind, make_sensor
 from delegation.messages import Bid, CallForProposals, DelegateReply, DelegateRequest
 from delegation.module import DelegationModule
@@ -87,6 +92,11 @@ class AgentConfig(BaseModel):
         5.0,
         gt=0,
         description="Wall seconds to wait for HIGHRES_IMU and GPS_RAW_INT (and the alignment data) before failing.",
+    )
+    radar_post_filter: RadarPostFilterConfig = Field(
+        default_factory=RadarPostFilterConfig,
+        description="The radar paper's post-filter on what the radar captures (agents.radar.filters: 0.5 m, "
+        "1.5 × the altitude above take-off, 25° cone, DBSCAN); its apply_* fields turn parts off.",
     )
 
 

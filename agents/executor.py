@@ -229,7 +229,9 @@ class LeafFlight:
         if true_traj is None or est_traj is None:
             return None
         world = self.agent.world
-        captured = capture_chunk(world, self.sensor, true_traj, est_traj, t0, t1, rng)
+        captured = capture_chunk(
+            world, self.sensor, true_traj, est_traj, t0, t1, rng, radar_filter=self.agent.config.radar_post_filter
+        )
         if captured is None:
             return None
         cloud, returns = captured

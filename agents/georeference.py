@@ -5,7 +5,8 @@
 - `georeference`: returns through a local-from-body trajectory into the
   world's CRS (`mapping.integrate.integrate_points`, eq. 9 of the radar paper).
 - `capture_chunk`: the agent's capture path, a simulated sensor along the
-  TRUE trajectory, its returns georeferenced with the ESTIMATED one.
+  TRUE trajectory, its returns post-filtered (the radar's, §3.4 of the radar
+  paper) and georeferenced with the ESTIMATED one.
 - `CloudChunk`: one georeferenced piece of a leaf's cloud.
 
 Frames. The simulated world's local frame is its origin's UTM grid moved to
@@ -27,6 +28,8 @@ import numpy as np
 import pyproj
 
 from agents.errors import AgentError
+from agents.radar.filters import RadarPostFilterConfig
+from agents.sensors import post_filter_mask
 from mapping.cloud import PointCloud
 from mapping.integrate import integrate_points
 from mapping.pose import Pose, Trajectory
@@ -86,7 +89,15 @@ def georeference(
 
 
 def capture_chunk(
-    world, sensor, truth: Trajectory, poses: Trajectory, t0: float, t1: float, rng: np.random.Generator
+    world,
+    sensor,
+    truth: Trajectory,
+    poses: Trajectory,
+    t0: float,
+    t1: float,
+    rng: np.random.Generator,
+    *,
+    radar_filter: RadarPostFilterConfig | None = None,
 ) -> tuple[PointCloud, Any] | None:
     """Capture [t0, t1) along the `truth` and georeference every return with `poses`: the agent's capture path.
 
@@ -94,14 +105,23 @@ def capture_chunk(
     trajectory; its body-frame returns are georeferenced at their own
     timestamps through the estimated `poses` (both local-from-body, the world's
     local frame), into the world's CRS (`georeference`). Returns outside the
-    poses' span are dropped. Returns (cloud, the sensor's SensorReturns for the
-    kept points' source), or None when nothing came back or the window is too
-    short for a sensor frame (under 50 ms of truth).
+    poses' span are dropped, and so are those the sensor's post-filter drops
+    (`agents.sensors.post_filter_mask`: the radar paper's, `radar_filter`, its
+    defaults unless given), with the altitude the agent knows: the estimated
+    pose's height above the take-off point (the local frame's z = 0) at each
+    return's time. Returns (cloud, the sensor's SensorReturns for the kept
+    points' source), or None when nothing came back or the window is too short
+    for a sensor frame (under 50 ms of truth).
     """
     if min(t1, truth.end) - t0 < 0.05:
         return None
     returns = sensor.capture(world, truth, t0, min(t1, truth.end), rng)
     inside = (returns.times >= poses.start) & (returns.times <= poses.end)
+    if returns.sensor == "radar" and inside.any():
+        chosen = np.flatnonzero(inside)
+        _, position = poses.at(returns.times[chosen])
+        kept = post_filter_mask(sensor, _subset(returns, chosen), position[:, 2], radar_filter)
+        inside[chosen[~kept]] = False
     if not inside.any():
         return None
     body = returns.to_point_cloud()
@@ -115,6 +135,15 @@ def capture_chunk(
         attributes,
     )
     return cloud, returns
+
+
+def _subset(returns, idx: np.ndarray):
+    """The returns at `idx`, every per-point field with them."""
+    from agents.sim.world import SensorReturns
+
+    intensity = None if returns.intensity is None else returns.intensity[idx]
+    extra = {name: values[idx] for name, values in returns.extra.items()}
+    return SensorReturns(returns.points_body[idx], returns.times[idx], intensity, returns.sensor, extra)
 
 
 @dataclass(frozen=True, eq=False)

@@ -9,6 +9,7 @@ import pydantic
 from pydantic import BaseModel
 
 from agents.errors import AgentError
+from agents.radar.filters import RadarPostFilterConfig
 from mapping.geo import LonLatAlt
 from services.common import describe
 from tst.model import ScanMapSingleNode
@@ -36,6 +37,24 @@ def make_sensor(kind: str, config: BaseModel | dict | None = None):
         except pydantic.ValidationError as exc:
             raise AgentError(f"bad {kind} config: {describe(exc, first_only=True)}") from None
     return Sensor(config)
+
+
+def post_filter_mask(sensor, returns, altitude_agl_m: np.ndarray, config: RadarPostFilterConfig | None = None):
+    """Which returns a sensor's own post-filter keeps: for the radar, the radar paper's (§3.4), else all of them.
+
+    The radar's returns are taken back to its own frame (TI axes, through the
+    mount) and gated there by `agents.radar.filters.post_filter_mask`: 0.5 m
+    minimum range, 1.5 × `altitude_agl_m` (one per return) maximum, the 25°
+    cone about the boresight, then DBSCAN on what the gates kept.
+    """
+    if returns.sensor != "radar":
+        return np.ones(len(returns), dtype=bool)
+    from agents.radar.detections import RadarDetections
+    from agents.radar.filters import post_filter_mask as radar_post_filter_mask
+
+    xyz = sensor.config.mount.pose().inverse().apply(returns.points_body)
+    detections = RadarDetections(xyz, returns.extra["velocity"], returns.intensity, returns.extra["frame"])
+    return radar_post_filter_mask(detections, altitude_agl_m, config)
 
 
 def world_for_leaf(leaf: ScanMapSingleNode, home: LonLatAlt, *, seed: int = 0, margin_m: float = 80.0):

@@ -572,3 +572,36 @@ def test_the_agents_radar_capture_from_a_low_quad_puts_points_on_the_ground_with
     assert np.median(np.abs(dz)) < tolerance, f"median |dz| {np.median(np.abs(dz)):.3f} m > {tolerance:.3f} m"
     assert np.mean(np.abs(dz) < 3 * tolerance) > 0.9
     assert cloud.attributes["sensor"].min() == cloud.attributes["sensor"].max()  # all radar
+
+
+def test_the_radar_agent_publishes_only_what_the_radar_papers_post_filter_keeps(field_world):
+    """0.5 m minimum range, 1.5 × the altitude it knows (its estimate's height above take-off), 25° about the
+    boresight, in the radar's own frame, then DBSCAN: every published point passes, and the gates did drop some."""
+    from agents.georeference import capture_chunk
+    from agents.radar.filters import RadarPostFilterConfig
+    from agents.sensors import make_sensor
+
+    truth, (t0, _) = survey_truth(height=6.0, speed=3.0, y=20.0)
+    radar = make_sensor("radar")
+    everything = RadarPostFilterConfig(apply_gates=False, apply_dbscan=False)
+    raw, _ = capture_chunk(
+        field_world, radar, truth, truth, t0, t0 + 3.0, np.random.default_rng(5), radar_filter=everything
+    )
+    kept, _ = capture_chunk(field_world, radar, truth, truth, t0, t0 + 3.0, np.random.default_rng(5))
+
+    def in_radar_frame(cloud):
+        times = cloud.attributes["time"]
+        r, t = truth.at(times)
+        body = np.einsum("nji,nj->ni", r, cloud.world_xyz - field_world.origin_utm - t)  # Rᵀ (p − t)
+        return radar.config.mount.pose().inverse().apply(body), t[:, 2]
+
+    def passes(cloud):
+        xyz, altitude = in_radar_frame(cloud)
+        rng = np.linalg.norm(xyz, axis=1)
+        off_axis = np.degrees(np.arccos(np.clip(xyz[:, 1] / rng, -1.0, 1.0)))  # TI's y is the boresight
+        return (rng >= 0.5 - 1e-6) & (rng <= 1.5 * altitude + 1e-6) & (off_axis <= 25.0 + 1e-6)
+
+    assert len(kept) > 100 and passes(kept).all()
+    assert not passes(raw).all() and len(kept) < len(raw)
+    raw_rows = {tuple(row) for row in np.round(raw.world_xyz, 6)}
+    assert all(tuple(row) in raw_rows for row in np.round(kept.world_xyz, 6))  # a subset: nothing moved or added
