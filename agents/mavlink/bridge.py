@@ -371,7 +371,7 @@ class MavlinkBridge:
                 self._latest_truth = sample
                 streams = list(self._truth_streams)
         for stream in streams:
-            stream._push(sample)
+            stream.push(sample)
 
     def _request_home(self, sysid: int, compid: int) -> None:
         """Ask for HOME_POSITION (MAV_CMD_REQUEST_MESSAGE), the ENU origin; the ACK is not waited for."""

@@ -219,7 +219,8 @@ class Inbox:
         self._queue: deque = deque(maxlen=maxlen)
         self._cond = threading.Condition()
 
-    def _put(self, msg) -> None:
+    def put(self, msg) -> None:
+        """Queue a message (the link's reader thread: the inbox's one producer)."""
         with self._cond:
             self._queue.append(msg)
             self._cond.notify_all()
@@ -455,7 +456,7 @@ class MavlinkLink:
                 self._safe(sub.callback, msg)
         for box in inboxes:
             if box.types is None or kind in box.types:
-                box._put(msg)
+                box.put(msg)
 
     @staticmethod
     def _safe(callback, *args) -> None:

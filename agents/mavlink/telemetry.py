@@ -245,7 +245,8 @@ class PoseStream:
         self._closed = False
         self._on_close = on_close
 
-    def _push(self, sample: PoseSample) -> None:
+    def push(self, sample: PoseSample) -> None:
+        """Add a sample (the bridge's reader thread: the stream's one producer)."""
         with self._cond:
             self._queue.append(sample)
             self._all.append(sample)
