@@ -113,9 +113,13 @@ T = TypeVar("T")
 
 
 class SampleQueue(Generic[T]):
-    """Samples queued for one consumer by the reader thread; `close()` stops them (register before you need them)."""
+    """Samples queued for one consumer by the reader thread; `close()` stops them (register before you need them).
 
-    def __init__(self, maxlen: int = 100_000, on_close: Callable[[], None] | None = None) -> None:
+    Unbounded unless `maxlen` is given (then the oldest are dropped): the INS
+    must see every IMU sample, however long its consumer was busy.
+    """
+
+    def __init__(self, maxlen: int | None = None, on_close: Callable[[], None] | None = None) -> None:
         self._queue: deque[T] = deque(maxlen=maxlen)
         self._cond = threading.Condition()
         self._on_close = on_close
