@@ -22,17 +22,19 @@ from __future__ import annotations
 import bisect
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyproj
 
 from agents.errors import AgentError
-from agents.radar.filters import RadarPostFilterConfig
 from agents.sensors import post_filter_mask
 from mapping.cloud import PointCloud
 from mapping.integrate import integrate_points
 from mapping.pose import Pose, Trajectory
+
+if TYPE_CHECKING:
+    from agents.radar.filters import RadarPostFilterConfig
 
 
 def samples_to_local_trajectory(samples: Iterable, to_local: Callable[[np.ndarray], np.ndarray]) -> Trajectory:

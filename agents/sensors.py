@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 import pydantic
 from pydantic import BaseModel
 
 from agents.errors import AgentError
-from agents.radar.filters import RadarPostFilterConfig
 from mapping.geo import LonLatAlt
 from services.common import describe
 from tst.model import ScanMapSingleNode
+
+if TYPE_CHECKING:
+    from agents.radar.filters import RadarPostFilterConfig
 
 SensorKind = Literal["lidar", "camera", "radar"]
 SENSOR_KINDS: tuple[str, ...] = get_args(SensorKind)
