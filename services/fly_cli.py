@@ -201,7 +201,7 @@ def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) ->
             home = bridge.wait_position()
         except BridgeError as exc:
             raise AgentError(f"{exc} (is `skyfuse sitl --mavlink ...` running and sending to {mavlink}?)") from None
-        world = world_for_leaf(leaf, (home.lon_deg, home.lat_deg, home.alt_amsl_m), seed=config.seed)
+        world = world_for_leaf(leaf, home.lonlatalt, seed=config.seed)
         agent = Agent(profile, config=config, world=world)
         with staged_folder(out) as stage:
             with Progress(
