@@ -26,8 +26,13 @@ from agents.mavlink.mission import MissionItem
 from agents.sitl import ErrorModel, SimulatedVehicle, SitlConfig, SitlError
 from agents.sitl.mission_server import item_from_message
 
+M = mavutil.mavlink
 HOME = (58.5, 15.0, 100.0)
 GCS_SYSID, GCS_COMPID = 255, 190
+CUSTOM = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # DO_SET_MODE's param1: param2 (and param3) are the autopilot's
+PX4 = {name: (main, sub) for name, (_base, main, sub) in mavutil.px4_map.items()}  # name → (main, sub) mode
+COPTER = {name: number for number, name in mavutil.mode_mapping_acm.items()}  # ArduCopter's custom modes
+PLANE = {name: number for number, name in mavutil.mode_mapping_apm.items()}  # ArduPlane's
 QUIET = ErrorModel.perfect()
 
 
@@ -67,7 +72,7 @@ class Gcs:
                 if confirmation == attempts - 1:
                     raise
 
-    def upload(self, items, mission_type=0):
+    def upload(self, items, mission_type=M.MAV_MISSION_TYPE_MISSION):
         """MISSION_COUNT → answer each MISSION_REQUEST_INT → the final MISSION_ACK's type."""
         self.conn.mav.mission_count_send(self.target, 1, len(items), mission_type)
         while True:
@@ -79,17 +84,19 @@ class Gcs:
                                                 it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, mission_type)  # fmt: skip
 
     def download(self):
-        self.conn.mav.mission_request_list_send(self.target, 1, 0)
+        self.conn.mav.mission_request_list_send(self.target, 1, M.MAV_MISSION_TYPE_MISSION)
         count = self.wait("MISSION_COUNT", 5.0).count
         items = []
         for seq in range(count):
-            self.conn.mav.mission_request_int_send(self.target, 1, seq, 0)
+            self.conn.mav.mission_request_int_send(self.target, 1, seq, M.MAV_MISSION_TYPE_MISSION)
             items.append(item_from_message(self.wait("MISSION_ITEM_INT", 5.0, lambda m, s=seq: m.seq == s)))
-        self.conn.mav.mission_ack_send(self.target, 1, 0, 0)
+        self.conn.mav.mission_ack_send(self.target, 1, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
         return items
 
 
-def waypoint(seq, north_m, east_m, alt_m, frame=6, command=16, param2=0.0) -> MissionItem:
+def waypoint(
+    seq, north_m, east_m, alt_m, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command=M.MAV_CMD_NAV_WAYPOINT, param2=0.0
+) -> MissionItem:
     lat = HOME[0] + north_m / 111_195.0
     lon = HOME[1] + east_m / (111_195.0 * math.cos(math.radians(HOME[0])))
     return MissionItem(
@@ -145,26 +152,30 @@ def px4_mode(hb) -> tuple[int, int]:
 def test_px4_style_heartbeat_and_mode_changes(link):
     _vehicle, gcs = link(platform="rmax", autopilot="px4", speedup=10)
     hb = gcs.wait("HEARTBEAT")
-    assert (hb.autopilot, hb.type) == (mavutil.mavlink.MAV_AUTOPILOT_PX4, mavutil.mavlink.MAV_TYPE_HELICOPTER)
-    assert px4_mode(hb) == (4, 3)  # AUTO.LOITER (HOLD)
-    assert hb.base_mode & 1 and not hb.base_mode & 128  # custom modes, disarmed
-    assert gcs.command(176, 1, 3, 0) == 0  # DO_SET_MODE POSCTL
-    assert px4_mode(gcs.wait("HEARTBEAT", condition=lambda m: px4_mode(m) != (4, 3))) == (3, 0)
-    assert gcs.command(176, 1, 4, 6) == 0  # AUTO.LAND
-    assert px4_mode(gcs.wait("HEARTBEAT", condition=lambda m: px4_mode(m) != (3, 0))) == (4, 6)
-    assert gcs.command(176, 1, 4, 4) == 2  # AUTO.MISSION without a mission: denied
+    assert (hb.autopilot, hb.type) == (M.MAV_AUTOPILOT_PX4, M.MAV_TYPE_HELICOPTER)
+    assert px4_mode(hb) == PX4["LOITER"]  # AUTO.LOITER (HOLD)
+    assert hb.base_mode & CUSTOM and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED  # custom modes, disarmed
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, *PX4["POSCTL"]) == M.MAV_RESULT_ACCEPTED
+    assert px4_mode(gcs.wait("HEARTBEAT", condition=lambda m: px4_mode(m) != PX4["LOITER"])) == PX4["POSCTL"]
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, *PX4["LAND"]) == M.MAV_RESULT_ACCEPTED  # AUTO.LAND
+    assert px4_mode(gcs.wait("HEARTBEAT", condition=lambda m: px4_mode(m) != PX4["POSCTL"])) == PX4["LAND"]
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, *PX4["MISSION"]) == M.MAV_RESULT_DENIED  # without a mission
 
 
 @pytest.mark.parametrize(
-    ("platform", "mav_type", "boot", "guided", "loiter"), [("quad", 2, 0, 4, 5), ("techpod", 1, 0, 15, 12)]
+    ("platform", "mav_type", "boot", "guided", "loiter"),
+    [
+        ("quad", M.MAV_TYPE_QUADROTOR, COPTER["STABILIZE"], COPTER["GUIDED"], COPTER["LOITER"]),
+        ("techpod", M.MAV_TYPE_FIXED_WING, PLANE["MANUAL"], PLANE["GUIDED"], PLANE["LOITER"]),
+    ],
 )
 def test_ardupilot_style_heartbeat_and_mode_numbers(link, platform, mav_type, boot, guided, loiter):
     _vehicle, gcs = link(platform=platform, autopilot="ardupilot", speedup=10)
     hb = gcs.wait("HEARTBEAT")
-    assert (hb.autopilot, hb.type, hb.custom_mode) == (mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type, boot)
-    assert gcs.command(176, 1, guided) == 0
+    assert (hb.autopilot, hb.type, hb.custom_mode) == (M.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type, boot)
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, guided) == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode != boot).custom_mode == guided
-    assert gcs.command(176, 1, loiter) == 0
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, loiter) == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("HEARTBEAT", condition=lambda m: m.custom_mode != guided).custom_mode == loiter
 
 
@@ -173,19 +184,20 @@ def test_ardupilot_style_heartbeat_and_mode_numbers(link, platform, mav_type, bo
 
 def test_px4_flight_upload_download_arm_takeoff_mission_rtl_disarm(link):
     vehicle, gcs = link(platform="rmax", autopilot="px4", speedup=40, errors=QUIET)
-    assert gcs.upload(SQUARE) == 0  # MAV_MISSION_ACCEPTED
+    assert gcs.upload(SQUARE) == M.MAV_MISSION_ACCEPTED
     downloaded = gcs.download()
     assert [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in downloaded] == [
         (i.seq, i.frame, i.command, i.x, i.y, i.z) for i in SQUARE
     ]
 
-    assert gcs.command(400, 1) == 0  # arm
-    assert gcs.wait("HEARTBEAT", condition=lambda m: m.base_mode & 128)
-    assert gcs.command(22, 0, 0, 0, float("nan"), 0, 0, HOME[2] + 15.0) == 0  # take off to 15 m (PX4: param7 AMSL)
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert gcs.wait("HEARTBEAT", condition=lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+    take_off = (M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, HOME[2] + 15.0)  # to 15 m (PX4: param7 AMSL)
+    assert gcs.command(*take_off) == M.MAV_RESULT_ACCEPTED
     gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 14_000)
-    assert px4_mode(gcs.wait("HEARTBEAT", 10.0, lambda m: px4_mode(m) == (4, 3))) == (4, 3)  # hold after take-off
+    assert px4_mode(gcs.wait("HEARTBEAT", 10.0, lambda m: px4_mode(m) == PX4["LOITER"])) == PX4["LOITER"]  # hold
 
-    assert gcs.command(300, 0, 3) == 0  # MISSION_START
+    assert gcs.command(M.MAV_CMD_MISSION_START, 0, 3) == M.MAV_RESULT_ACCEPTED
     reached = [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in SQUARE]
     assert reached == [0, 1, 2, 3]
     # each one was reached inside the acceptance radius (checked on the simulator's truth)
@@ -197,10 +209,13 @@ def test_px4_flight_upload_download_arm_takeoff_mission_rtl_disarm(link):
         close = np.hypot(north, east) < vehicle.config.acceptance_radius_m + 0.05
         assert np.any(close & (np.abs(alt - HOME[2] - item.z) < 1.0))
 
-    assert gcs.command(20) == 0  # RTL: returns, lands, and PX4-style auto-disarms
-    gcs.wait("EXTENDED_SYS_STATE", 60.0, lambda m: m.landed_state == 1)
-    assert gcs.command(400, 0) == 0  # disarm (accepted whether or not auto-disarm came first)
-    assert not gcs.wait("HEARTBEAT", 5.0, lambda m: not m.base_mode & 128).base_mode & 128
+    # RTL: returns, lands, and PX4-style auto-disarms
+    assert gcs.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
+    gcs.wait("EXTENDED_SYS_STATE", 60.0, lambda m: m.landed_state == M.MAV_LANDED_STATE_ON_GROUND)
+    # disarm (accepted whether or not auto-disarm came first)
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED
+    armed = M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert not gcs.wait("HEARTBEAT", 5.0, lambda m: not m.base_mode & armed).base_mode & armed
     position = gcs.wait("GLOBAL_POSITION_INT")
     assert abs(position.lat - HOME[0] * 1e7) < 30 and abs(position.lon - HOME[1] * 1e7) < 60  # home again (< 0.4 m)
 
@@ -210,28 +225,26 @@ def test_ardupilot_copter_takes_off_in_guided_and_flies_auto(link):
     # ArduPilot's convention: seq 0 is home. Whatever is uploaded there is stored as home and never flown.
     elsewhere = waypoint(0, -60, -60, 20)
     mission = [elsewhere] + [waypoint(seq, n, e, alt) for seq, n, e, alt in ((1, 40, 0, 20), (2, 40, 40, 20))]
-    assert gcs.upload(mission) == 0
+    assert gcs.upload(mission) == M.MAV_MISSION_ACCEPTED
     downloaded = gcs.download()
-    home = (0, 16, round(HOME[0] * 1e7), round(HOME[1] * 1e7), HOME[2])  # seq, NAV_WAYPOINT, home, altitude AMSL
+    home = (0, M.MAV_CMD_NAV_WAYPOINT, round(HOME[0] * 1e7), round(HOME[1] * 1e7), HOME[2])  # altitude AMSL
     assert [(i.seq, i.command, i.x, i.y, i.z) for i in downloaded] == [home] + [
         (i.seq, i.command, i.x, i.y, i.z) for i in mission[1:]
     ]
     current = gcs.wait("MISSION_CURRENT", condition=lambda m: m.total != 0xFFFF)
-    assert (current.seq, current.total, current.mission_state) == (
-        1,
-        2,
-        2,
-    )  # starts at 1; home not counted; NOT_STARTED
-    assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 2  # disarmed: denied
-    assert gcs.command(400, 1) == 0
-    assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 4  # not in GUIDED: failed, as ArduCopter does
-    assert gcs.command(176, 1, 4) == 0  # GUIDED
-    assert gcs.command(22, 0, 0, 0, 0, 0, 0, 10.0) == 0  # ArduPilot: param7 is above home
+    # starts at 1; home not counted
+    assert (current.seq, current.total, current.mission_state) == (1, 2, M.MISSION_STATE_NOT_STARTED)
+    take_off = (M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10.0)  # ArduPilot: param7 is above home
+    assert gcs.command(*take_off) == M.MAV_RESULT_DENIED  # disarmed
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert gcs.command(*take_off) == M.MAV_RESULT_FAILED  # not in GUIDED: failed, as ArduCopter does
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, COPTER["GUIDED"]) == M.MAV_RESULT_ACCEPTED
+    assert gcs.command(*take_off) == M.MAV_RESULT_ACCEPTED
     gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 9_000)
-    assert gcs.command(176, 1, 3) == 0  # AUTO
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, COPTER["AUTO"]) == M.MAV_RESULT_ACCEPTED
     assert [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in range(2)] == [1, 2]
-    done = gcs.wait("MISSION_CURRENT", 10.0, lambda m: m.mission_state == 5)  # MISSION_STATE_COMPLETE
-    assert (done.seq, done.total, done.mission_mode) == (2, 2, 1)
+    done = gcs.wait("MISSION_CURRENT", 10.0, lambda m: m.mission_state == M.MISSION_STATE_COMPLETE)
+    assert (done.seq, done.total, done.mission_mode) == (2, 2, 1)  # mission_mode 1: in mission mode (no enum)
     _, track = vehicle.truth_geodetic()
     lat, lon = track.lat, track.lon
     north = (lat - elsewhere.x * 1e-7) * 111_195.0
@@ -242,15 +255,23 @@ def test_ardupilot_copter_takes_off_in_guided_and_flies_auto(link):
 def test_fixed_wing_reaches_every_item_within_its_turn_radius_and_never_stalls(link):
     vehicle, gcs = link(platform="techpod", autopilot="px4", speedup=60, errors=QUIET)
     mission = [
-        waypoint(0, 0, 0, 40, command=22),
+        waypoint(0, 0, 0, 40, command=M.MAV_CMD_NAV_TAKEOFF),
         waypoint(1, 250, 0, 40),
         waypoint(2, 250, 250, 50),
         waypoint(3, 0, 250, 50),
     ]
-    mission[0] = MissionItem(seq=0, command=22, frame=6, x=0, y=0, z=40.0, param4=float("nan"))  # take off here to 40 m
-    assert gcs.upload(mission) == 0
-    assert gcs.command(400, 1) == 0
-    assert gcs.command(300) == 0
+    mission[0] = MissionItem(
+        seq=0,
+        command=M.MAV_CMD_NAV_TAKEOFF,
+        frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        x=0,
+        y=0,
+        z=40.0,
+        param4=float("nan"),
+    )  # take off here to 40 m
+    assert gcs.upload(mission) == M.MAV_MISSION_ACCEPTED
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert gcs.command(M.MAV_CMD_MISSION_START) == M.MAV_RESULT_ACCEPTED
     assert [gcs.wait("MISSION_ITEM_REACHED", 30.0).seq for _ in mission] == [0, 1, 2, 3]
     speeds = []
     for _ in range(20):  # it loiters after the last item: still flying at or above its stall margin
@@ -269,23 +290,25 @@ def test_fixed_wing_reaches_every_item_within_its_turn_radius_and_never_stalls(l
 
 def test_upload_retries_a_lost_request_then_gives_up(link):
     vehicle, gcs = link(speedup=10, protocol_timeout_s=0.2, protocol_retries=2)
-    gcs.conn.mav.mission_count_send(1, 1, 2, 0)
+    gcs.conn.mav.mission_count_send(1, 1, 2, M.MAV_MISSION_TYPE_MISSION)
     first = gcs.wait("MISSION_REQUEST_INT")
     again = gcs.wait("MISSION_REQUEST_INT")  # ignored the first: the vehicle asks again after its timeout
     assert first.seq == again.seq == 0
     it = SQUARE[0]
-    gcs.conn.mav.mission_item_int_send(1, 1, 0, it.frame, it.command, 0, 1, 0, 0, 0, it.param4, it.x, it.y, it.z, 0)
+    gcs.conn.mav.mission_item_int_send(
+        1, 1, 0, it.frame, it.command, 0, 1, 0, 0, 0, it.param4, it.x, it.y, it.z, M.MAV_MISSION_TYPE_MISSION
+    )
     assert gcs.wait("MISSION_REQUEST_INT", condition=lambda m: m.seq == 1).seq == 1
     ack = gcs.wait("MISSION_ACK", 5.0)  # never answered: cancelled after the retries
-    assert ack.type == mavutil.mavlink.MAV_MISSION_OPERATION_CANCELLED
+    assert ack.type == M.MAV_MISSION_OPERATION_CANCELLED
     assert vehicle.mission == []
 
 
 def test_clear_all_empties_the_mission(link):
     _vehicle, gcs = link(speedup=10)
-    assert gcs.upload(SQUARE) == 0
-    gcs.conn.mav.mission_clear_all_send(1, 1, 0)
-    assert gcs.wait("MISSION_ACK").type == 0
+    assert gcs.upload(SQUARE) == M.MAV_MISSION_ACCEPTED
+    gcs.conn.mav.mission_clear_all_send(1, 1, M.MAV_MISSION_TYPE_MISSION)
+    assert gcs.wait("MISSION_ACK").type == M.MAV_MISSION_ACCEPTED
     assert gcs.download() == []
 
 
@@ -294,27 +317,30 @@ def test_clear_all_empties_the_mission(link):
 
 def test_bad_commands_and_items_are_refused_with_a_reason(link):
     vehicle, gcs = link(speedup=10)
-    assert gcs.command(22, 0, 0, 0, float("nan"), 0, 0, 120.0) == 2  # take off while disarmed: DENIED
-    assert gcs.command(300) == 2  # start with no mission: DENIED
-    assert gcs.command(20) == 2  # RTL while disarmed: DENIED
-    assert gcs.command(31010) == 3  # an unknown command: UNSUPPORTED
-    assert gcs.command(176, 1, 6, 0) == 3  # OFFBOARD is not simulated: UNSUPPORTED
-    assert gcs.command(512, 9999) == 3  # request an unknown message
-    bad_frame = [waypoint(0, 10, 0, 20, frame=1)]  # MAV_FRAME_LOCAL_NED
-    assert gcs.upload(bad_frame) == mavutil.mavlink.MAV_MISSION_UNSUPPORTED_FRAME
-    bad_command = [waypoint(0, 10, 0, 20, command=183)]  # DO_SET_SERVO
-    assert gcs.upload(bad_command) == mavutil.mavlink.MAV_MISSION_UNSUPPORTED
+    take_off = (M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, 120.0)
+    assert gcs.command(*take_off) == M.MAV_RESULT_DENIED  # take off while disarmed
+    assert gcs.command(M.MAV_CMD_MISSION_START) == M.MAV_RESULT_DENIED  # start with no mission
+    assert gcs.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_DENIED  # RTL while disarmed
+    assert gcs.command(M.MAV_CMD_USER_1) == M.MAV_RESULT_UNSUPPORTED  # a command it does not know
+    offboard = PX4["OFFBOARD"]  # not simulated
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, *offboard) == M.MAV_RESULT_UNSUPPORTED
+    assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, 9999) == M.MAV_RESULT_UNSUPPORTED  # an unknown message
+    bad_frame = [waypoint(0, 10, 0, 20, frame=M.MAV_FRAME_LOCAL_NED)]
+    assert gcs.upload(bad_frame) == M.MAV_MISSION_UNSUPPORTED_FRAME
+    bad_command = [waypoint(0, 10, 0, 20, command=M.MAV_CMD_DO_SET_SERVO)]
+    assert gcs.upload(bad_command) == M.MAV_MISSION_UNSUPPORTED
     assert vehicle.mission == []
     # in the air, a plain disarm is refused (force needs param2 = 21196)
-    assert gcs.command(400, 1) == 0 and gcs.command(176, 1, 4, 2) == 0  # arm, AUTO.TAKEOFF
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, *PX4["TAKEOFF"]) == M.MAV_RESULT_ACCEPTED  # AUTO.TAKEOFF
     gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 3_000)
-    assert gcs.command(400, 0) == 2
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_DENIED
     assert vehicle.state.armed
 
 
 def test_messages_for_another_system_are_ignored(link):
     vehicle, gcs = link(speedup=10)
-    gcs.conn.mav.command_long_send(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm sysid 7
+    gcs.conn.mav.command_long_send(7, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)  # arm sysid 7
     with pytest.raises(AssertionError):
         gcs.wait("COMMAND_ACK", 1.0)
     assert not vehicle.state.armed and vehicle.counters["ignored_other_target"] >= 1
@@ -322,22 +348,21 @@ def test_messages_for_another_system_are_ignored(link):
 
 def test_autopilot_version_and_parameters_answer_requests(link):
     vehicle, gcs = link(speedup=10)
-    assert gcs.command(512, 148) == 0
+    assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
     version = gcs.wait("AUTOPILOT_VERSION")
-    assert version.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    assert version.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert version.capabilities & M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert version.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     gcs.conn.mav.param_request_read_send(1, 1, b"MIS_TAKEOFF_ALT", -1)
     assert gcs.wait("PARAM_VALUE").param_value == pytest.approx(vehicle.config.takeoff_alt_m)
-    gcs.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 7.0, 9)
+    gcs.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 7.0, M.MAV_PARAM_TYPE_REAL32)
     assert gcs.wait("PARAM_VALUE", condition=lambda m: m.param_id == "MIS_TAKEOFF_ALT").param_value == 7.0
-    assert gcs.command(400, 1) == 0 and gcs.command(22) == 0  # no altitude given: MIS_TAKEOFF_ALT
-    gcs.wait("HEARTBEAT", 20.0, lambda m: px4_mode(m) == (4, 3))  # the take-off ended in HOLD
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert gcs.command(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED  # no altitude given: MIS_TAKEOFF_ALT
+    gcs.wait("HEARTBEAT", 20.0, lambda m: px4_mode(m) == PX4["LOITER"])  # the take-off ended in HOLD
     assert vehicle.state.altitude_m == pytest.approx(7.0, abs=1.1)
 
 
 # --- what ground stations expect (issue 10) -----------------------------------------------------------------
-
-M = mavutil.mavlink
 
 
 def int_param(msg) -> int:
@@ -487,17 +512,17 @@ def flags(*names: str) -> int:
 @pytest.mark.parametrize(
     ("platform", "autopilot", "modes"),
     [  # (DO_SET_MODE param2, param3) → the base_mode the autopilot's own code sends in that mode
-        ("rmax", "px4", [((4, 3), flags("C", "A", "G", "S")),  # AUTO.LOITER (boot)
-                         ((3, 0), flags("C", "M", "S", "G")),  # POSCTL
-                         ((4, 5), flags("C", "A", "G", "S")),  # AUTO.RTL
-                         ((4, 6), flags("C", "A", "G", "S"))]),  # AUTO.LAND
-        ("quad", "ardupilot", [((0, 0), flags("C", "S", "M")),  # STABILIZE (boot): never AUTO on ArduPilot
-                               ((4, 0), flags("C", "S", "M", "G")),  # GUIDED
-                               ((9, 0), flags("C", "S", "M")),  # LAND
-                               ((5, 0), flags("C", "S", "M", "G"))]),  # LOITER
-        ("techpod", "ardupilot", [((0, 0), flags("C", "S", "M")),  # MANUAL (boot)
-                                  ((11, 0), flags("C", "S", "M", "G")),  # RTL
-                                  ((12, 0), flags("C", "S", "M", "G"))]),  # LOITER (armable: RTL is not)
+        ("rmax", "px4", [(PX4["LOITER"], flags("C", "A", "G", "S")),  # AUTO.LOITER (boot)
+                         (PX4["POSCTL"], flags("C", "M", "S", "G")),
+                         (PX4["RTL"], flags("C", "A", "G", "S")),  # AUTO.RTL
+                         (PX4["LAND"], flags("C", "A", "G", "S"))]),  # AUTO.LAND
+        ("quad", "ardupilot", [((COPTER["STABILIZE"], 0), flags("C", "S", "M")),  # (boot): never AUTO on ArduPilot
+                               ((COPTER["GUIDED"], 0), flags("C", "S", "M", "G")),
+                               ((COPTER["LAND"], 0), flags("C", "S", "M")),
+                               ((COPTER["LOITER"], 0), flags("C", "S", "M", "G"))]),
+        ("techpod", "ardupilot", [((PLANE["MANUAL"], 0), flags("C", "S", "M")),  # (boot)
+                                  ((PLANE["RTL"], 0), flags("C", "S", "M", "G")),
+                                  ((PLANE["LOITER"], 0), flags("C", "S", "M", "G"))]),  # (armable: RTL is not)
     ],
 )  # fmt: skip
 def test_heartbeat_base_mode_is_the_autopilots_for_each_mode(link, platform, autopilot, modes):
@@ -562,17 +587,18 @@ def test_reported_position_and_attitude_differ_from_the_truth_by_the_configured_
 
 def test_a_resent_command_gets_the_first_result_again_and_does_not_run_twice(link):
     vehicle, gcs = link(platform="quad", autopilot="px4", speedup=10, errors=QUIET)
-    gcs.conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
-    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 400).result == 0
-    gcs.conn.mav.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)  # disarm on the ground: runs
-    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 400).result == 0
+    arm, rtl = M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_RETURN_TO_LAUNCH
+    gcs.conn.mav.command_long_send(1, 1, arm, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == arm).result == M.MAV_RESULT_ACCEPTED
+    gcs.conn.mav.command_long_send(1, 1, arm, 0, 0, 0, 0, 0, 0, 0, 0)  # disarm on the ground: runs
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == arm).result == M.MAV_RESULT_ACCEPTED
     # the same disarm again as a resend (its ACK "lost"): answered, not run; a fresh arm would run
-    gcs.conn.mav.command_long_send(1, 1, 400, 1, 0, 0, 0, 0, 0, 0, 0)
-    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 400).result == 0
+    gcs.conn.mav.command_long_send(1, 1, arm, 1, 0, 0, 0, 0, 0, 0, 0)
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == arm).result == M.MAV_RESULT_ACCEPTED
     assert vehicle.counters["commands_resent"] == 1 and vehicle.counters["commands"] == 2
     # a resend that does not match the last command is a new command
-    gcs.conn.mav.command_long_send(1, 1, 20, 1, 0, 0, 0, 0, 0, 0, 0)  # RTL while disarmed
-    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == 20).result == 2  # DENIED
+    gcs.conn.mav.command_long_send(1, 1, rtl, 1, 0, 0, 0, 0, 0, 0, 0)  # RTL while disarmed
+    assert gcs.wait("COMMAND_ACK", 5.0, lambda m: m.command == rtl).result == M.MAV_RESULT_DENIED
     assert vehicle.counters["commands"] == 3
 
 
@@ -584,7 +610,7 @@ def test_raw_sensors_stream_at_their_rates_in_simulated_time(link):
     assert np.median(np.diff([m.time_usec for m in gps])) == pytest.approx(50_000, abs=1)  # 20 Hz
     accel = np.array([[m.xacc, m.yacc, m.zacc] for m in imu])
     assert accel[:, 2].mean() == pytest.approx(-9.80665, abs=0.2)  # specific force at rest: (0, 0, -g)
-    assert all(m.fix_type == 3 for m in gps)
+    assert all(m.fix_type == M.GPS_FIX_TYPE_3D_FIX for m in gps)
 
 
 # --- time ---------------------------------------------------------------------------------------------------
@@ -673,13 +699,13 @@ def test_skyfuse_sitl_cli_flies_prints_state_changes_and_stops_on_sigterm(sitl_p
         proc = sitl_process("--platform", "quad", "--sysid", "4", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "20",
                             "--autopilot", "ardupilot", "--home", "58.4,15.6,90", "--gnss-bias", "2,-1,0.5")  # fmt: skip
         hb = gcs.wait("HEARTBEAT", 10.0)
-        assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == 0  # STABILIZE
+        assert hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == COPTER["STABILIZE"]
         home = gcs.wait("HOME_POSITION", 10.0)
         assert (home.latitude, home.longitude, home.altitude) == (584_000_000, 156_000_000, 90_000)
         truth, local = gcs.wait("SIM_STATE"), gcs.wait("LOCAL_POSITION_NED")
         assert abs(truth.lat_int - 584_000_000) < 2 and np.allclose([local.x, local.y, local.z], [2, -1, 0.5], atol=0.5)
-        assert gcs.command(400, 1) == 0
-        assert gcs.command(176, 1, 4) == 0  # GUIDED
+        assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        assert gcs.command(M.MAV_CMD_DO_SET_MODE, CUSTOM, COPTER["GUIDED"]) == M.MAV_RESULT_ACCEPTED
         os.killpg(proc.pid, signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
     finally:
@@ -749,7 +775,9 @@ def test_the_truth_trajectory_samples_back_to_ned(link):
     from agents.sitl.errors import sample_truth_ned
 
     vehicle, gcs = link(platform="quad", speedup=40, errors=QUIET)
-    assert gcs.command(400, 1) == 0 and gcs.command(22, 0, 0, 0, float("nan"), 0, 0, HOME[2] + 12.0) == 0  # take off
+    assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    take_off = (M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, HOME[2] + 12.0)
+    assert gcs.command(*take_off) == M.MAV_RESULT_ACCEPTED
     gcs.wait("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt > 11_500)
     vehicle.stop()  # freeze the truth
     times, positions, quats = sample_truth_ned(vehicle.truth, 50.0)

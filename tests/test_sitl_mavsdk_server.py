@@ -18,11 +18,13 @@ from pathlib import Path
 
 import pytest
 from mavlink_peers import free_tcp_port, free_udp_port, stop_group
+from pymavlink import mavutil
 
 mavsdk_grpc = pytest.importorskip(
     "mavsdk_grpc", reason="PyPI mavsdk-grpc (which bundles mavsdk_server) is not installed"
 )
 
+M = mavutil.mavlink
 HOME = (58.5, 15.0, 100.0)
 
 
@@ -66,8 +68,9 @@ def square_mission(MissionItem):
     metres_lon = metres_lat / math.cos(math.radians(HOME[0]))
     corners = [(40, 0), (40, 40), (0, 40), (0, 0)]
     return [
-        MissionItem(seq, 6, 16, int(seq == 0), 1, 0.0, 0.0, 0.0, float("nan"),
-                    round((HOME[0] + n * metres_lat) * 1e7), round((HOME[1] + e * metres_lon) * 1e7), 20.0, 0)
+        MissionItem(seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, int(seq == 0), 1,
+                    0.0, 0.0, 0.0, float("nan"), round((HOME[0] + n * metres_lat) * 1e7),
+                    round((HOME[1] + e * metres_lon) * 1e7), 20.0, M.MAV_MISSION_TYPE_MISSION)
         for seq, (n, e) in enumerate(corners)
     ]  # fmt: skip
 
@@ -150,7 +153,7 @@ async def expectations(grpc_port: int) -> dict:
 
     watcher = asyncio.ensure_future(watch_protocol_version())
     await asyncio.sleep(0.5)  # let the subscription reach mavsdk_server
-    request = {"target_system": 1, "target_component": 1, "command": 519, "confirmation": 0,  # REQUEST_PROTOCOL_VERSION
+    request = {"target_system": 1, "target_component": 1, "command": M.MAV_CMD_REQUEST_PROTOCOL_VERSION, "confirmation": 0,
                "param1": 1, "param2": 0, "param3": 0, "param4": 0, "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
     await drone.mavlink_direct.send_message(MavlinkMessage("COMMAND_LONG", 0, 0, 1, 1, json.dumps(request)))
     try:
