@@ -22,6 +22,7 @@ os.environ["MAVLINK20"] = "1"
 import numpy as np
 import pytest
 from mavlink_peers import free_udp_port, wait_until
+from pymavlink import mavutil
 
 from agents.mavlink import (
     BridgeConfig,
@@ -66,7 +67,8 @@ def quiet_mavsdk():
     mavsdk.log_unsubscribe()
 
 
-NAV_TAKEOFF, NAV_WAYPOINT = 22, 16
+MAV = mavutil.mavlink
+NAV_TAKEOFF, NAV_WAYPOINT = MAV.MAV_CMD_NAV_TAKEOFF, MAV.MAV_CMD_NAV_WAYPOINT
 
 
 class MavsdkAutopilot:
@@ -269,7 +271,7 @@ def test_speed_item_is_uploaded_and_reached_in_sequence(autopilot_and_bridge):
     autopilot, bridge = autopilot_and_bridge
     bridge.wait_heartbeat(timeout_s=10)
     report = bridge.fly_waypoints(_leg(1), speed_mps=12.0, timeout_s=60)
-    assert [it.command for it in autopilot.items] == [NAV_TAKEOFF, 178, NAV_WAYPOINT]  # 178: DO_CHANGE_SPEED
+    assert [it.command for it in autopilot.items] == [NAV_TAKEOFF, MAV.MAV_CMD_DO_CHANGE_SPEED, NAV_WAYPOINT]
     assert autopilot.items[1].param2 == pytest.approx(12.0)
     assert report.reached_seqs == [0, 1, 2]
     assert [r.kind for r in report.reached] == ["takeoff", "speed", "waypoint"]
@@ -460,9 +462,9 @@ class ScriptedVehicle:
 
     def _request(self, seq: int) -> None:
         if self.legacy:
-            self.conn.mav.mission_request_send(245, 190, seq, 0)
+            self.conn.mav.mission_request_send(245, 190, seq, MAV.MAV_MISSION_TYPE_MISSION)
         else:
-            self.conn.mav.mission_request_int_send(245, 190, seq, 0)
+            self.conn.mav.mission_request_int_send(245, 190, seq, MAV.MAV_MISSION_TYPE_MISSION)
 
     def _run(self) -> None:
         m, count, last_hb = self.m, 0, 0.0
@@ -480,7 +482,7 @@ class ScriptedVehicle:
                 if self.ignore_first_count and self.counts_seen == 1:
                     continue
                 if self.refuse is not None:
-                    self.conn.mav.mission_ack_send(245, 190, self.refuse, 0)
+                    self.conn.mav.mission_ack_send(245, 190, self.refuse, MAV.MAV_MISSION_TYPE_MISSION)
                     continue
                 count = msg.count
                 self._request(0)
@@ -489,7 +491,7 @@ class ScriptedVehicle:
                 if msg.seq + 1 < count:
                     self._request(msg.seq + 1)
                 else:
-                    self.conn.mav.mission_ack_send(245, 190, m.MAV_MISSION_ACCEPTED, 0)
+                    self.conn.mav.mission_ack_send(245, 190, m.MAV_MISSION_ACCEPTED, MAV.MAV_MISSION_TYPE_MISSION)
 
 
 def _upload_to(vehicle_behaviour: dict):
@@ -514,7 +516,7 @@ def test_legacy_mission_request_is_answered_with_float_mission_items():
         got = vehicle.items[seq]
         assert got.get_type() == "MISSION_ITEM" and got.command == item.command
         assert got.x == pytest.approx(item.lat_deg, abs=1e-5) and got.y == pytest.approx(item.lon_deg, abs=1e-5)
-        assert got.frame == 3  # MAV_FRAME_GLOBAL_RELATIVE_ALT: the float form of the _INT frame
+        assert got.frame == MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT  # the float form of the _INT frame
 
 
 def test_a_lost_mission_count_is_resent():
