@@ -122,6 +122,8 @@ def skyfuse() -> str:
     return exe
 
 
-def sitl_command(port: int, home: str, *options: str) -> list[str]:
-    """`skyfuse sitl` at `home` ("lat,lon,alt"), sending to udpout:127.0.0.1:`port` at speed-up 10, plus `options`."""
-    return [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10", "--home", home, *options]
+def sitl_command(port: int, home: str, *options: str, speedup: float = 10) -> list[str]:
+    """`skyfuse sitl` at `home` ("LAT,LON,ALT", latitude first, as --home takes it), sending to
+    udpout:127.0.0.1:`port` at `speedup`, plus `options`."""
+    return [skyfuse(), "sitl", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", f"{speedup:g}", "--home", home,
+            *options]  # fmt: skip

@@ -229,7 +229,7 @@ def test_the_agent_bids_with_its_delegation_module_and_refuses_a_leaf_for_anothe
 # A flight against `skyfuse sitl` (engineer P's vehicle, in a subprocess of its own process group)
 
 sys.path.insert(0, str(Path(__file__).parent))
-from mavlink_peers import executable, free_udp_port, log_tail, peer_process
+from mavlink_peers import free_udp_port, log_tail, peer_process, sitl_command
 
 HOME = (58.5, 15.0, 100.0)  # lat, lon, alt AMSL
 SYSID, GNSS_BIAS_NED = (
@@ -245,26 +245,9 @@ def small_leaf() -> dict:
 
 @pytest.fixture
 def sitl(tmp_path):
-    skyfuse = executable("skyfuse")
-    if skyfuse is None:
-        pytest.skip("the skyfuse console script is not installed in this venv")
     port = free_udp_port()
-    args = [
-        skyfuse,
-        "sitl",
-        "--platform",
-        "rmax",
-        "--sysid",
-        str(SYSID),
-        "--connect",
-        f"udpout:127.0.0.1:{port}",
-        "--speedup",
-        "10",
-        "--home",
-        ",".join(map(str, HOME)),
-        "--gnss-bias",
-        ",".join(map(str, GNSS_BIAS_NED)),
-    ]
+    args = sitl_command(port, ",".join(map(str, HOME)), "--platform", "rmax", "--sysid", str(SYSID),
+                        "--gnss-bias", ",".join(map(str, GNSS_BIAS_NED)))  # fmt: skip
     with peer_process(args, tmp_path / "sitl.log") as proc:
         yield port, proc, tmp_path / "sitl.log"
 
@@ -331,12 +314,9 @@ INS_BIAS_NED = (2.0, -3.0, -4.0)  # 4 m of GNSS bias down: the cloud sits 4 m up
 @pytest.fixture
 def fast_sitl(tmp_path):
     """`skyfuse sitl` at 20× (sysid 3, rmax) with a GNSS bias of INS_BIAS_NED, sending HIGHRES_IMU and GPS_RAW_INT."""
-    skyfuse = executable("skyfuse")
-    if skyfuse is None:
-        pytest.skip("the skyfuse console script is not installed in this venv")
     port = free_udp_port()
-    args = [skyfuse, "sitl", "--platform", "rmax", "--sysid", str(SYSID), "--connect", f"udpout:127.0.0.1:{port}",
-            "--speedup", "20", "--home", ",".join(map(str, HOME)), "--gnss-bias", ",".join(map(str, INS_BIAS_NED))]  # fmt: skip
+    args = sitl_command(port, ",".join(map(str, HOME)), "--platform", "rmax", "--sysid", str(SYSID),
+                        "--gnss-bias", ",".join(map(str, INS_BIAS_NED)), speedup=20)  # fmt: skip
     with peer_process(args, tmp_path / "sitl.log") as proc:
         yield port, proc, tmp_path / "sitl.log"
 
@@ -409,12 +389,8 @@ def test_pose_source_ins_fails_clearly_when_the_vehicle_sends_no_raw_imu_or_gnss
     from agents.agent import world_for_leaf
     from agents.mavlink.bridge import MavlinkBridge
 
-    skyfuse = executable("skyfuse")
-    if skyfuse is None:
-        pytest.skip("the skyfuse console script is not installed in this venv")
     port = free_udp_port()
-    args = [skyfuse, "sitl", "--sysid", str(SYSID), "--connect", f"udpout:127.0.0.1:{port}", "--speedup", "10",
-            "--home", ",".join(map(str, HOME)), "--no-raw-sensors"]  # fmt: skip
+    args = sitl_command(port, ",".join(map(str, HOME)), "--sysid", str(SYSID), "--no-raw-sensors")
     leaf = load_leaf(small_leaf())
     world = world_for_leaf(leaf, (HOME[1], HOME[0], HOME[2]))
     with peer_process(args, tmp_path / "sitl.log"), MavlinkBridge(f"udpin:127.0.0.1:{port}") as bridge:

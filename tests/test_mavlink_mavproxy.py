@@ -16,7 +16,7 @@ os.environ["MAVLINK20"] = "1"
 
 import numpy as np
 import pytest
-from mavlink_peers import executable, free_udp_ports, log_tail, peer_process
+from mavlink_peers import executable, free_udp_ports, log_tail, peer_process, sitl_command
 
 from agents.mavlink import BridgeConfig, MavlinkBridge
 from agents.mavlink.telemetry import Home, enu_about
@@ -68,22 +68,9 @@ def stack(request, tmp_path):
     if (reason := _missing()) is not None:
         pytest.skip(reason)
     sitl_port, bridge_port = free_udp_ports(2)
-    sitl = [
-        executable("skyfuse"),
-        "sitl",
-        "--platform",
-        "quad",
-        "--sysid",
-        str(SYSID),
-        "--autopilot",
-        request.param,
-        "--connect",
-        f"udpout:127.0.0.1:{sitl_port}",
-        "--speedup",
-        "4",
-        "--home",
-        f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_amsl_m}",
-    ]
+    home = f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_amsl_m}"
+    sitl = sitl_command(sitl_port, home, "--platform", "quad", "--sysid", str(SYSID), "--autopilot", request.param,
+                        speedup=4)  # fmt: skip
     router = [
         executable("mavproxy.py"),
         f"--master=udpin:127.0.0.1:{sitl_port}",

@@ -13,11 +13,9 @@ import asyncio
 import importlib.resources
 import math
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-from mavlink_peers import free_tcp_port, free_udp_port, stop_group
+from mavlink_peers import free_tcp_port, free_udp_port, sitl_command, stop_group
 from pymavlink import mavutil
 
 mavsdk_grpc = pytest.importorskip(
@@ -44,12 +42,10 @@ def sitl_and_server():
     """`skyfuse sitl` sending to a UDP port on which mavsdk_server listens; yields the gRPC port."""
     server = mavsdk_server_binary()
     udp, grpc = free_udp_port(), free_tcp_port()
-    skyfuse = str(Path(sys.executable).parent / "skyfuse")
     procs = []
     try:
         procs.append(subprocess.Popen(
-            [skyfuse, "sitl", "--platform", "rmax", "--sysid", "1", "--connect", f"udpout:127.0.0.1:{udp}",
-             "--speedup", "25", "--home", ",".join(str(v) for v in HOME)],
+            sitl_command(udp, ",".join(str(v) for v in HOME), "--platform", "rmax", "--sysid", "1", speedup=25),
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         ))  # fmt: skip
         procs.append(subprocess.Popen(
