@@ -1,9 +1,12 @@
 """The simulated MAVLink vehicle (SITL): platform kinematics, navigation errors and the MAVLink autopilot side.
 
 `SimulatedVehicle(SitlConfig(...))` runs one vehicle in a thread or in the
-caller; `skyfuse sitl` runs it as a process. `errors` owns the error model
-(truth vs estimate) that the estimation and the agent consume. Mode numbers and names come from the
-bridge's one table, `agents.mavlink.modes`.
+caller; `skyfuse sitl` runs it as a process. `vehicle` is the loop over the
+parts: `autopilot` (the pure step), `mission_server`, `commands`,
+`parameters`, `streams`, `truth` and `home_frame`; `config` holds `SitlConfig`.
+`errors` owns the error model (truth vs estimate) that the estimation and the
+agent consume. Mode numbers and names come from the bridge's one table,
+`agents.mavlink.modes`; mission items are the bridge's `MissionItem`.
 """
 
 from agents.sitl.autopilot import Mode
