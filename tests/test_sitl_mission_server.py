@@ -116,6 +116,8 @@ def test_items_are_checked_for_their_command_frame_and_coordinates():
     assert check_item(item()) == mavlink.MAV_MISSION_ACCEPTED
     assert check_item(item(command=mavlink.MAV_CMD_DO_SET_SERVO)) == mavlink.MAV_MISSION_UNSUPPORTED
     assert check_item(item(frame=mavlink.MAV_FRAME_LOCAL_NED)) == mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    assert check_item(item(x=910_000_000)) == mavlink.MAV_MISSION_INVALID_PARAM5_X  # latitude is x (param5)
+    assert check_item(item(y=-1_810_000_000)) == mavlink.MAV_MISSION_INVALID_PARAM6_Y  # longitude is y (param6)
     assert check_item(item(z=float("nan"))) == mavlink.MAV_MISSION_ERROR
     take_off_here = item(command=mavlink.MAV_CMD_NAV_TAKEOFF, x=0, y=0)
     assert check_item(take_off_here) == mavlink.MAV_MISSION_ACCEPTED  # lat/lon 0: here

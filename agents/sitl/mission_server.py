@@ -26,9 +26,7 @@ from agents.mavlink.mission import MissionItem
 from agents.sitl.autopilot import Mission
 from agents.sitl.config import SitlConfig
 
-# Sent for a latitude / longitude out of range: MAV_MISSION_INVALID_PARAM4 and _PARAM5_X, one below the
-# PARAM5_X / PARAM6_Y the checks mean (kept as sent; see the commit that corrects them).
-_MISSION_BAD_LATITUDE, _MISSION_BAD_LONGITUDE = mavlink.MAV_MISSION_INVALID_PARAM4, mavlink.MAV_MISSION_INVALID_PARAM5_X
+_MISSION_BAD_LATITUDE, _MISSION_BAD_LONGITUDE = mavlink.MAV_MISSION_INVALID_PARAM5_X, mavlink.MAV_MISSION_INVALID_PARAM6_Y
 _POSITIONAL = (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND)
 MISSION_COMMANDS = _POSITIONAL + (mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_DO_CHANGE_SPEED)
 _GLOBAL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_INT,

@@ -177,8 +177,8 @@ class Streams:
         remaining = self.model.endurance_s(battery_fraction=s.battery_fraction) if s.armed else 0
         self._mav.battery_status_send(
             0,
-            mavlink.MAV_BATTERY_FUNCTION_UNKNOWN,  # (sic: meant ALL; see the commit that corrects it)
-            mavlink.MAV_BATTERY_TYPE_LION,  # (sic: meant LIPO; idem)
+            mavlink.MAV_BATTERY_FUNCTION_ALL,
+            mavlink.MAV_BATTERY_TYPE_LIPO,
             32767,
             cells,
             int(power / volts * 100),
