@@ -26,7 +26,10 @@ from agents.mavlink.mission import MissionItem
 from agents.sitl.autopilot import Mission
 from agents.sitl.config import SitlConfig
 
-_MISSION_BAD_LATITUDE, _MISSION_BAD_LONGITUDE = mavlink.MAV_MISSION_INVALID_PARAM5_X, mavlink.MAV_MISSION_INVALID_PARAM6_Y
+_MISSION_BAD_LATITUDE, _MISSION_BAD_LONGITUDE = (
+    mavlink.MAV_MISSION_INVALID_PARAM5_X,
+    mavlink.MAV_MISSION_INVALID_PARAM6_Y,
+)
 _POSITIONAL = (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND)
 MISSION_COMMANDS = _POSITIONAL + (mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_DO_CHANGE_SPEED)
 _GLOBAL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_INT,
@@ -116,7 +119,7 @@ class MissionServer:
     # --- upload ----------------------------------------------------------------------------------------
 
     def on_count(self, mav, msg) -> None:
-        peer, mission_type = _peer(msg), getattr(msg, "mission_type", 0)
+        peer, mission_type = _peer(msg), getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
         if mission_type != mavlink.MAV_MISSION_TYPE_MISSION:  # no fence or rally storage: only an empty one
             result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
             mav.mission_ack_send(*peer, result, mission_type)
@@ -164,7 +167,7 @@ class MissionServer:
     # --- download ----------------------------------------------------------------------------------------
 
     def on_request_list(self, mav, msg) -> None:
-        peer, mission_type = _peer(msg), getattr(msg, "mission_type", 0)
+        peer, mission_type = _peer(msg), getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
         count = len(self.mission.items) if mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0
         mav.mission_count_send(peer[0], peer[1], count, mission_type)
         if count:
@@ -172,7 +175,7 @@ class MissionServer:
             self.transfer = _Transfer("download", peer, mission_type, count, deadline=deadline)
 
     def on_request(self, mav, msg) -> None:
-        peer, mission_type = _peer(msg), getattr(msg, "mission_type", 0)
+        peer, mission_type = _peer(msg), getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
         items = self.mission.items
         if mission_type != mavlink.MAV_MISSION_TYPE_MISSION or not 0 <= msg.seq < len(items):
             mav.mission_ack_send(peer[0], peer[1], mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)
@@ -196,7 +199,7 @@ class MissionServer:
     # --- the rest ----------------------------------------------------------------------------------------
 
     def on_clear_all(self, mav, msg) -> None:
-        peer, mission_type = _peer(msg), getattr(msg, "mission_type", 0)
+        peer, mission_type = _peer(msg), getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
         if mission_type in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
             self.clear()
         mav.mission_ack_send(peer[0], peer[1], mavlink.MAV_MISSION_ACCEPTED, mission_type)
