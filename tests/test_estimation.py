@@ -273,7 +273,7 @@ def test_a_wild_fix_is_gated_out_and_counted():
 # ---------------------------------------------------------------------------
 # Magnetometer
 
-# The SITL's field (agents/sitl/vehicle.py _EARTH_FIELD_GAUSS), the config's default.
+# The SITL's field (agents/sitl/streams.py _EARTH_FIELD_GAUSS), the config's default.
 EARTH_FIELD_NED = np.array([0.16, 0.01, 0.48])
 MAG_SIGMA = 0.005  # gauss: a calibrated MEMS magnetometer's noise (the SITL's own readings are noise-free)
 
