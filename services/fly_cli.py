@@ -183,6 +183,7 @@ def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) ->
     from agents.sensors import world_for_leaf
     from delegation.profiles import AgentProfile
     from mapping.atomic import staged_folder
+    from mapping.geo import LonLatAlt
     from mapping.io import CloudFileError
     from services.fly_files import flight_summary, write_chunks, write_merged, write_poses, write_summary
 
@@ -201,7 +202,9 @@ def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) ->
             home = bridge.wait_position()
         except BridgeError as exc:
             raise AgentError(f"{exc} (is `skyfuse sitl --mavlink ...` running and sending to {mavlink}?)") from None
-        world = world_for_leaf(leaf, home.lonlatalt, seed=config.seed)
+        world = world_for_leaf(
+            leaf, LonLatAlt(lon=home.lon_deg, lat=home.lat_deg, alt_m=home.alt_amsl_m), seed=config.seed
+        )
         agent = Agent(profile, config=config, world=world)
         with staged_folder(out) as stage:
             with Progress(

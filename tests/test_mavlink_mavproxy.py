@@ -1,6 +1,6 @@
 """The bridge flies a leaf on `skyfuse sitl` through MAVProxy, a MAVLink router no one here wrote.
 
-    skyfuse sitl --mavlink udpout:A  →  mavproxy.py --master=udpin:A --out=udpout:B  →  MavlinkBridge("udpin:B")
+    skyfuse sitl --connect udpout:A  →  mavproxy.py --master=udpin:A --out=udpout:B  →  MavlinkBridge("udpin:B")
 
 MAVProxy runs headless (`--daemon --non-interactive --default-modules=`) in its
 own process group, as does the SITL; both are stopped with SIGTERM to the group
@@ -16,15 +16,15 @@ os.environ["MAVLINK20"] = "1"
 
 import numpy as np
 import pytest
-from mavlink_peers import executable, free_udp_ports, log_tail, peer_process
+from mavlink_peers import executable, free_udp_ports, log_tail, peer_process, sitl_command
 
 from agents.mavlink import BridgeConfig, MavlinkBridge
 from agents.mavlink.telemetry import Home, enu_about
-from mapping.geo import LonLatAlt, enu2geodetic
+from mapping.geo import enu2geodetic
 from tst.geojson import GeoPolygon
 from tst.model import ScanMapSingleNode, ScanMapSingleParams, Waypoint
 
-HOME = Home(lon_deg=15.0, lat_deg=58.5, alt_amsl_m=100.0)
+HOME = Home(lat_deg=58.5, lon_deg=15.0, alt_amsl_m=100.0)
 SYSID = 7
 
 
@@ -45,7 +45,7 @@ def _leaf(altitude_m: float = 12.0) -> ScanMapSingleNode:
     """A small scan-map-single leaf: a lawnmower over a 30 m × 40 m box north-east of home."""
 
     def lonlat(e: float, n: float) -> tuple[float, float]:
-        lon, lat, _ = enu2geodetic(e, n, 0.0, LonLatAlt(HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m))
+        lon, lat, _ = enu2geodetic(e, n, 0.0, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m)
         return float(lon), float(lat)
 
     corners = [lonlat(0, 10), lonlat(30, 10), lonlat(30, 50), lonlat(0, 50)]
@@ -68,22 +68,9 @@ def stack(request, tmp_path):
     if (reason := _missing()) is not None:
         pytest.skip(reason)
     sitl_port, bridge_port = free_udp_ports(2)
-    sitl = [
-        executable("skyfuse"),
-        "sitl",
-        "--platform",
-        "quad",
-        "--sysid",
-        str(SYSID),
-        "--autopilot",
-        request.param,
-        "--mavlink",
-        f"udpout:127.0.0.1:{sitl_port}",
-        "--speedup",
-        "4",
-        "--home",
-        f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_amsl_m}",
-    ]
+    home = f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_amsl_m}"
+    sitl = sitl_command(sitl_port, home, "--platform", "quad", "--sysid", str(SYSID), "--autopilot", request.param,
+                        speedup=4)  # fmt: skip
     router = [
         executable("mavproxy.py"),
         f"--master=udpin:127.0.0.1:{sitl_port}",
@@ -154,7 +141,7 @@ def test_bridge_flies_a_leaf_on_the_sitl_through_mavproxy(stack):
 
     # Truth ends at the last waypoint (ENU about home, z up); the estimate is near it, off by the error model.
     last = leaf.params.path[-1]
-    goal = enu_about(HOME, lon_deg=last.lon, lat_deg=last.lat, alt_amsl_m=HOME.alt_amsl_m + last.alt)
+    goal = enu_about(HOME, last.lat, last.lon, HOME.alt_amsl_m + last.alt)
     end_truth = truth.samples[-1].position_enu_m
     assert np.linalg.norm(end_truth[:2] - goal[:2]) < 2 * bridge.config.acceptance_radius_m + 1.0
     assert end_truth[2] == pytest.approx(last.alt, abs=1.5)

@@ -13,16 +13,16 @@ import asyncio
 import importlib.resources
 import math
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-from mavlink_peers import free_tcp_port, free_udp_port, stop_group
+from mavlink_peers import free_tcp_port, free_udp_port, sitl_command, stop_group
+from pymavlink import mavutil
 
 mavsdk_grpc = pytest.importorskip(
     "mavsdk_grpc", reason="PyPI mavsdk-grpc (which bundles mavsdk_server) is not installed"
 )
 
+M = mavutil.mavlink
 HOME = (58.5, 15.0, 100.0)
 
 
@@ -42,12 +42,10 @@ def sitl_and_server():
     """`skyfuse sitl` sending to a UDP port on which mavsdk_server listens; yields the gRPC port."""
     server = mavsdk_server_binary()
     udp, grpc = free_udp_port(), free_tcp_port()
-    skyfuse = str(Path(sys.executable).parent / "skyfuse")
     procs = []
     try:
         procs.append(subprocess.Popen(
-            [skyfuse, "sitl", "--platform", "rmax", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{udp}",
-             "--speedup", "25", "--home", ",".join(str(v) for v in HOME)],
+            sitl_command(udp, ",".join(str(v) for v in HOME), "--platform", "rmax", "--sysid", "1", speedup=25),
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         ))  # fmt: skip
         procs.append(subprocess.Popen(
@@ -66,8 +64,9 @@ def square_mission(MissionItem):
     metres_lon = metres_lat / math.cos(math.radians(HOME[0]))
     corners = [(40, 0), (40, 40), (0, 40), (0, 0)]
     return [
-        MissionItem(seq, 6, 16, int(seq == 0), 1, 0.0, 0.0, 0.0, float("nan"),
-                    round((HOME[0] + n * metres_lat) * 1e7), round((HOME[1] + e * metres_lon) * 1e7), 20.0, 0)
+        MissionItem(seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, int(seq == 0), 1,
+                    0.0, 0.0, 0.0, float("nan"), round((HOME[0] + n * metres_lat) * 1e7),
+                    round((HOME[1] + e * metres_lon) * 1e7), 20.0, M.MAV_MISSION_TYPE_MISSION)
         for seq, (n, e) in enumerate(corners)
     ]  # fmt: skip
 
@@ -150,7 +149,7 @@ async def expectations(grpc_port: int) -> dict:
 
     watcher = asyncio.ensure_future(watch_protocol_version())
     await asyncio.sleep(0.5)  # let the subscription reach mavsdk_server
-    request = {"target_system": 1, "target_component": 1, "command": 519, "confirmation": 0,  # REQUEST_PROTOCOL_VERSION
+    request = {"target_system": 1, "target_component": 1, "command": M.MAV_CMD_REQUEST_PROTOCOL_VERSION, "confirmation": 0,
                "param1": 1, "param2": 0, "param3": 0, "param4": 0, "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
     await drone.mavlink_direct.send_message(MavlinkMessage("COMMAND_LONG", 0, 0, 1, 1, json.dumps(request)))
     try:
