@@ -7,7 +7,7 @@ is bits 16–23 and sub mode bits 24–31. ArduPilot's `custom_mode` is the mode
 number of the vehicle's own table (Copter and Plane differ).
 
 This is the one mode table of skyfuse: the bridge names and commands modes with it,
-and the SITL (`agents.sitl.vehicle`) encodes its HEARTBEAT and decodes DO_SET_MODE
+and the SITL encodes its HEARTBEAT (`agents.sitl.streams`) and decodes DO_SET_MODE (`agents.sitl.commands`)
 with it (`custom_mode_of`, `mode_from_set_mode`), so both ends agree by construction.
 
 Autopilot dialects: "px4", "ardupilot", and "generic" for an autopilot whose
