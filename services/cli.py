@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from services.cli_help import Group, command_for
+from services.cli_help import Group, command_for, config_option
 from services.common import EXIT_CODES_HELP, console, fail
 
 app = typer.Typer(
@@ -65,9 +65,7 @@ def plan(
         metavar="TIME",
         help="Mission start, ISO 8601 with timezone. Default: the goal's not_before, else now.",
     ),
-    config: Path | None = typer.Option(
-        None, "--config", "-c", metavar="FILE", help="Planner config (.yaml/.json), see PlanConfig."
-    ),
+    config: Path | None = config_option("PlanConfig"),
 ) -> None:
     """Expand, auction and allocate a goal TST over a fleet; write the plan TST, GeoJSON and a picture.
 
@@ -186,13 +184,7 @@ def terrain(
     crs: str | None = typer.Option(
         None, "--crs", metavar="CRS", help="CRS for a file that carries none, e.g. EPSG:32633."
     ),
-    config: Path | None = typer.Option(
-        None,
-        "--config",
-        "-c",
-        metavar="FILE",
-        help="Terrain config (.yaml/.json), see TerrainConfig; flags override it.",
-    ),
+    config: Path | None = config_option("TerrainConfig"),
 ) -> None:
     """Build terrain layers from a cloud: ground points, a DEM GeoTIFF, a surface mesh and a picture.
 
@@ -293,9 +285,7 @@ def register(
     param: list[str] = typer.Option(
         [], "--param", "-p", metavar="KEY=VALUE", help="Method parameter, repeatable, e.g. -p r_kd=5; overrides -c."
     ),
-    config: Path | None = typer.Option(
-        None, "--config", "-c", metavar="FILE", help="Method config (.yaml/.json); -p overrides it."
-    ),
+    config: Path | None = config_option("The method's config", "-p and the flags"),
     crs: str | None = typer.Option(
         None, "--crs", metavar="CRS", help="CRS for clouds that carry none (both), e.g. EPSG:32633."
     ),

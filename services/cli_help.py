@@ -76,3 +76,12 @@ def _fill(models: Mapping[str, type], match: re.Match) -> str:
     kind, name, field = match.groups()
     model = models[name] if name else next(iter(models.values()))
     return default_of(model, field) if kind == "default" else value_of(model, field)
+
+
+def config_option(what: str, overridden_by: str = "the flags"):
+    """The `-c/--config FILE` option every command takes: `what` names the model the file holds."""
+    import typer
+
+    return typer.Option(
+        None, "--config", "-c", metavar="FILE", help=f"{what} (.yaml/.json); {overridden_by} override it."
+    )

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import typer
 
+from services.cli_help import config_option
 from services.common import console, fail
 
 
@@ -48,9 +49,7 @@ class OnComplete(str, enum.Enum):
 
 def fly_command(
     leaf_file: Path = typer.Argument(..., metavar="LEAF", help="A scan-map-single node (.json), or a plan.json tree."),
-    config_file: Path | None = typer.Option(
-        None, "--config", "-c", metavar="FILE", help="AgentConfig (.yaml/.json); the flags override it."
-    ),
+    config_file: Path | None = config_option("AgentConfig"),
     mavlink: str = typer.Option(
         "udpin:127.0.0.1:14550", "--mavlink", metavar="URL", help="MAVLink connection string (pymavlink syntax)."
     ),

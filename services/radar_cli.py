@@ -13,7 +13,7 @@ from pathlib import Path
 
 import typer
 
-from services.cli_help import Group, command_for
+from services.cli_help import Group, command_for, config_option
 from services.common import EXIT_CODES_HELP, console, fail
 
 radar_app = typer.Typer(
@@ -169,13 +169,7 @@ def raw(
     out: Path = typer.Option(
         ..., "--out", "-o", metavar="CLOUD", help="Point cloud to write (.ply, .laz, .las, .pcd, .xyz)."
     ),
-    config_file: Path | None = typer.Option(
-        None,
-        "--config",
-        "-c",
-        metavar="FILE",
-        help="RawChainConfig fields (.yaml/.json) over the chain the .cfg sets up; the flags override it.",
-    ),
+    config_file: Path | None = config_option("RawChainConfig fields over the chain the .cfg sets up"),
     cfar: Cfar | None = typer.Option(None, "--cfar", help="CFAR detector (default: the cfg's cfarCfg)."),
     mobf: bool | None = typer.Option(None, "--mobf/--no-mobf", help="Multi-object beamforming (default: the cfg's)."),
     azel: bool | None = typer.Option(
@@ -247,9 +241,7 @@ def simulate(
         ..., "--cfg", metavar="FILE.cfg", help="TI demo .cfg giving the chirps, frame and virtual array."
     ),
     out: Path = typer.Option(..., "--out", "-o", metavar="FILE.bin", help="DCA1000 capture to write (.bin)."),
-    config_file: Path | None = typer.Option(
-        None, "--config", "-c", metavar="FILE", help="CaptureSimulation (.yaml/.json); the flags override it."
-    ),
+    config_file: Path | None = config_option("CaptureSimulation"),
     frames: int | None = typer.Option(
         None, "--frames", "-n", metavar="N", help="Frames, each with its own noise; {default frames}."
     ),

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import typer
 
+from services.cli_help import config_option
 from services.common import ConfigError, fail
 
 
@@ -51,9 +52,7 @@ def _floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ..
 
 
 def sitl_command(
-    config_file: Path | None = typer.Option(
-        None, "--config", "-c", metavar="FILE", help="SitlConfig (.yaml/.json); the flags override it."
-    ),
+    config_file: Path | None = config_option("SitlConfig"),
     platform: Platform | None = typer.Option(
         None, "--platform", help="Airframe: rmax (helicopter), techpod (fixed-wing) or quad; {default platform}."
     ),

@@ -1,6 +1,6 @@
 """The bridge flies a leaf on `skyfuse sitl` through MAVProxy, a MAVLink router no one here wrote.
 
-    skyfuse sitl --connect udpout:A  →  mavproxy.py --master=udpin:A --out=udpout:B  →  MavlinkBridge("udpin:B")
+    skyfuse sitl --mavlink udpout:A  →  mavproxy.py --master=udpin:A --out=udpout:B  →  MavlinkBridge("udpin:B")
 
 MAVProxy runs headless (`--daemon --non-interactive --default-modules=`) in its
 own process group, as does the SITL; both are stopped with SIGTERM to the group
@@ -24,7 +24,7 @@ from mapping.geo import enu2geodetic
 from tst.geojson import GeoPolygon
 from tst.model import ScanMapSingleNode, ScanMapSingleParams, Waypoint
 
-HOME = Home(lat_deg=58.5, lon_deg=15.0, alt_amsl_m=100.0)
+HOME = Home(lon_deg=15.0, lat_deg=58.5, alt_amsl_m=100.0)
 SYSID = 7
 
 
@@ -45,7 +45,7 @@ def _leaf(altitude_m: float = 12.0) -> ScanMapSingleNode:
     """A small scan-map-single leaf: a lawnmower over a 30 m × 40 m box north-east of home."""
 
     def lonlat(e: float, n: float) -> tuple[float, float]:
-        lon, lat, _ = enu2geodetic(e, n, 0.0, HOME.lon_deg, HOME.lat_deg, HOME.alt_amsl_m)
+        lon, lat, _ = enu2geodetic(e, n, 0.0, HOME.lonlatalt)
         return float(lon), float(lat)
 
     corners = [lonlat(0, 10), lonlat(30, 10), lonlat(30, 50), lonlat(0, 50)]
@@ -141,7 +141,7 @@ def test_bridge_flies_a_leaf_on_the_sitl_through_mavproxy(stack):
 
     # Truth ends at the last waypoint (ENU about home, z up); the estimate is near it, off by the error model.
     last = leaf.params.path[-1]
-    goal = enu_about(HOME, last.lat, last.lon, HOME.alt_amsl_m + last.alt)
+    goal = enu_about(HOME, lon_deg=last.lon, lat_deg=last.lat, alt_amsl_m=HOME.alt_amsl_m + last.alt)
     end_truth = truth.samples[-1].position_enu_m
     assert np.linalg.norm(end_truth[:2] - goal[:2]) < 2 * bridge.config.acceptance_radius_m + 1.0
     assert end_truth[2] == pytest.approx(last.alt, abs=1.5)
