@@ -29,7 +29,8 @@ delegation module beside the platform's executor. Here:
 - **Radar.** What the radar captures passes the radar paper's post-filter
   (§3.4: 0.5 m minimum range, 1.5 × altitude maximum, 25° cone, DBSCAN;
   `AgentConfig.radar_post_filter`) before it is georeferenced and published,
-  with the altitude the agent knows: its estimated height above take-off.
+  with the height above ground the radar measures from its near-nadir
+  returns (`agents.sensors.height_above_ground`).
 - **Output.** `CloudChunk`s: a `mapping.cloud.PointCloud` in the mission's
   UTM CRS (the world's) with per-point time and sensor attributes, the
   estimated poses used (and, in simulation, the true ones), and the leaf id.
@@ -96,7 +97,7 @@ class AgentConfig(BaseModel):
     radar_post_filter: RadarPostFilterConfig = Field(
         default_factory=RadarPostFilterConfig,
         description="The radar paper's post-filter on what the radar captures (agents.radar.filters: 0.5 m, "
-        "1.5 × the altitude above take-off, 25° cone, DBSCAN); its apply_* fields turn parts off.",
+        "1.5 × the height above ground, 25° cone, DBSCAN); its apply_* fields turn parts off.",
     )
 
 

@@ -28,7 +28,7 @@ import numpy as np
 import pyproj
 
 from agents.errors import AgentError
-from agents.sensors import post_filter_mask
+from agents.sensors import height_above_ground, post_filter_mask
 from mapping.cloud import PointCloud
 from mapping.integrate import integrate_points
 from mapping.pose import Pose, Trajectory
@@ -109,9 +109,10 @@ def capture_chunk(
     local frame), into the world's CRS (`georeference`). Returns outside the
     poses' span are dropped, and so are those the sensor's post-filter drops
     (`agents.sensors.post_filter_mask`: the radar paper's, `radar_filter`, its
-    defaults unless given), with the altitude the agent knows: the estimated
-    pose's height above the take-off point (the local frame's z = 0) at each
-    return's time. Returns (cloud, the sensor's SensorReturns for the kept
+    defaults unless given), with the height above ground the radar measures
+    itself at each return's time (`agents.sensors.height_above_ground`: its
+    near-nadir returns through the estimated attitude; the estimated pose's
+    height above take-off, the local z, only when it has none). Returns (cloud, the sensor's SensorReturns for the kept
     points' source), or None when nothing came back or the window is too short
     for a sensor frame (under 50 ms of truth).
     """
@@ -121,8 +122,12 @@ def capture_chunk(
     inside = (returns.times >= poses.start) & (returns.times <= poses.end)
     if returns.sensor == "radar" and inside.any():
         chosen = np.flatnonzero(inside)
-        _, position = poses.at(returns.times[chosen])
-        kept = post_filter_mask(sensor, _subset(returns, chosen), position[:, 2], radar_filter)
+        radar = _subset(returns, chosen)
+        rotation, position = poses.at(radar.times)
+        lever = np.asarray(sensor.config.mount.xyz_m, dtype=np.float64)
+        offsets = np.einsum("nij,nj->ni", rotation, radar.points_body - lever)  # from the radar, local axes
+        height = height_above_ground(offsets, radar.times, np.maximum(position[:, 2], 0.0))
+        kept = post_filter_mask(sensor, radar, height, radar_filter)
         inside[chosen[~kept]] = False
     if not inside.any():
         return None

@@ -46,8 +46,9 @@ def post_filter_mask(sensor, returns, altitude_agl_m: np.ndarray, config: RadarP
 
     The radar's returns are taken back to its own frame (TI axes, through the
     mount) and gated there by `agents.radar.filters.post_filter_mask`: 0.5 m
-    minimum range, 1.5 × `altitude_agl_m` (one per return) maximum, the 25°
-    cone about the boresight, then DBSCAN on what the gates kept.
+    minimum range, 1.5 × `altitude_agl_m` (one per return; `height_above_ground`
+    estimates it) maximum, the 25° cone about the boresight, then DBSCAN on
+    what the gates kept.
     """
     if returns.sensor != "radar":
         return np.ones(len(returns), dtype=bool)
@@ -57,6 +58,47 @@ def post_filter_mask(sensor, returns, altitude_agl_m: np.ndarray, config: RadarP
     xyz = sensor.config.mount.pose().inverse().apply(returns.points_body)
     detections = RadarDetections(xyz, returns.extra["velocity"], returns.intensity, returns.extra["frame"])
     return radar_post_filter_mask(detections, altitude_agl_m, config)
+
+
+NADIR_CONE_DEG = 10.0  # returns this close to straight down measure the height above ground
+HEIGHT_WINDOW_S = 0.25  # about ±2 radar frames: the ground under the radar changes little in that time
+
+
+def height_above_ground(
+    offsets_local: np.ndarray,
+    times: np.ndarray,
+    fallback_m: float | np.ndarray,
+    *,
+    nadir_cone_deg: float = NADIR_CONE_DEG,
+    window_s: float = HEIGHT_WINDOW_S,
+) -> np.ndarray:
+    """The radar's height above the ground at each return's time, from its own near-nadir returns (N,).
+
+    The radar paper's post-filter needs "the distance x meters above the
+    ground" the drone is estimated at; a real agent has its own returns, not
+    the world. `offsets_local` are the returns relative to the radar in a
+    z-up frame (N×3, the estimated attitude applied): a return within
+    `nadir_cone_deg` of straight down measures the height by its depth (−z).
+    Each return gets the median depth of those within `window_s` of its time;
+    where there are none, the median of all of them; with none at all,
+    `fallback_m` (a scalar or one value per return). The median lets a roof
+    or a stray return not pull the ground in.
+    """
+    offsets = np.asarray(offsets_local, dtype=np.float64).reshape(-1, 3)
+    times = np.asarray(times, dtype=np.float64)
+    height = np.array(np.broadcast_to(np.asarray(fallback_m, dtype=np.float64), times.shape))
+    depth = -offsets[:, 2]
+    nadir = depth >= np.linalg.norm(offsets, axis=1) * np.cos(np.radians(nadir_cone_deg))
+    nadir &= depth > 0
+    if not nadir.any():
+        return height
+    height[:] = np.median(depth[nadir])
+    nadir_times, nadir_depth = times[nadir], depth[nadir]
+    for t in np.unique(times):  # one time per radar frame: a few dozen per chunk
+        close = np.abs(nadir_times - t) <= window_s
+        if close.any():
+            height[times == t] = np.median(nadir_depth[close])
+    return height
 
 
 def world_for_leaf(leaf: ScanMapSingleNode, home: LonLatAlt, *, seed: int = 0, margin_m: float = 80.0):

@@ -575,8 +575,8 @@ def test_the_agents_radar_capture_from_a_low_quad_puts_points_on_the_ground_with
 
 
 def test_the_radar_agent_publishes_only_what_the_radar_papers_post_filter_keeps(field_world):
-    """0.5 m minimum range, 1.5 × the altitude it knows (its estimate's height above take-off), 25° about the
-    boresight, in the radar's own frame, then DBSCAN: every published point passes, and the gates did drop some."""
+    """0.5 m minimum range, 1.5 × its height above the ground (the flight's 6 m over the flat field), 25° about
+    the boresight, in the radar's own frame, then DBSCAN: every published point passes, and the gates did drop some."""
     from agents.georeference import capture_chunk
     from agents.radar.filters import RadarPostFilterConfig
     from agents.sensors import make_sensor
@@ -605,3 +605,45 @@ def test_the_radar_agent_publishes_only_what_the_radar_papers_post_filter_keeps(
     assert not passes(raw).all() and len(kept) < len(raw)
     raw_rows = {tuple(row) for row in np.round(raw.world_xyz, 6)}
     assert all(tuple(row) in raw_rows for row in np.round(kept.world_xyz, 6))  # a subset: nothing moved or added
+
+
+def test_height_above_ground_is_the_median_depth_of_the_near_nadir_returns_about_each_time():
+    """The radar paper's x, from the radar's own returns: a roof or an oblique return does not set it."""
+    from agents.sensors import height_above_ground
+
+    def down(depth, off_nadir_deg, azimuth_deg=0.0):  # a return at `depth` below the radar, tilted off nadir
+        a, b = np.radians(off_nadir_deg), np.radians(azimuth_deg)
+        return depth * np.array([np.tan(a) * np.cos(b), np.tan(a) * np.sin(b), -1.0])
+
+    early = [down(8.0, 0.0), down(8.1, 5.0, 90.0), down(7.9, 9.0, 200.0), down(3.0, 2.0), down(2.0, 40.0)]
+    late = [down(5.0, 3.0), down(5.2, 1.0, 45.0), down(5.1, 0.0)]
+    offsets = np.array(early + late)
+    times = np.array([0.0] * len(early) + [1.0] * len(late))
+    height = height_above_ground(offsets, times, 99.0)
+    # early: the 3 m roof is one of four near-nadir returns, the 40° one is not near nadir: the median is 7.95 m
+    np.testing.assert_allclose(height, [7.95] * len(early) + [5.1] * len(late))
+    # a frame with no near-nadir return of its own takes the median of all of them; none at all, the fallback
+    lone = height_above_ground(np.vstack([offsets, down(6.0, 30.0)]), np.append(times, 3.0), 99.0)
+    assert lone[-1] == pytest.approx(np.median([8.0, 8.1, 7.9, 3.0, 5.0, 5.2, 5.1]))
+    np.testing.assert_array_equal(height_above_ground(offsets[[4]], [0.0], 99.0), [99.0])
+
+
+def test_the_radar_gates_its_range_by_the_height_above_the_ground_it_sees_not_above_take_off():
+    """Over ground 4 m below take-off, flying 4 m above take-off (8 m above ground): 1.5 × 4 m would drop every
+    return of the 25° cone (8–8.8 m away); 1.5 × the 8 m the radar measures keeps them."""
+    from agents.georeference import capture_chunk
+    from agents.radar.filters import RadarPostFilterConfig
+    from agents.sensors import make_sensor
+
+    low = World.build((100.0, 80.0), ground_height_m=-4.0)
+    truth, (t0, _) = survey_truth(height=4.0, speed=3.0, y=40.0)
+    radar = make_sensor("radar")
+    gates = RadarPostFilterConfig(apply_dbscan=False)
+    captured = capture_chunk(low, radar, truth, truth, t0, t0 + 3.0, np.random.default_rng(5), radar_filter=gates)
+    assert captured is not None, "the gates dropped every return"
+    kept, _ = captured
+    local = kept.world_xyz - low.origin_utm
+    _, position = truth.at(kept.attributes["time"])
+    slant = np.linalg.norm(local - position, axis=1)
+    assert len(kept) > 300 and slant.min() > 1.5 * 4.0 and slant.max() <= 1.5 * 8.0 * 1.01
+    assert np.median(np.abs(local[:, 2] + 4.0)) < 0.1  # the ground's returns
