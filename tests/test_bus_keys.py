@@ -34,6 +34,7 @@ def test_wildcards_services_listen_on():
     assert keys.clouds("m1") == "skyfuse/clouds/m1/**"
     assert keys.clouds("m1", "uav1") == "skyfuse/clouds/m1/uav1/*"
     assert keys.maps("m1") == "skyfuse/maps/m1/*"
+    assert keys.every_mission("abort") == "skyfuse/missions/*/abort"
     with pytest.raises(KeyNameError, match="give the mission"):
         keys.clouds(agent="uav1")
 

@@ -23,7 +23,7 @@ from pydantic import BaseModel, ValidationError
 from typer.testing import CliRunner
 
 from mapping.cloud import PointCloud
-from services.bus.codec import CLOUD_ENCODING, JSON_ENCODING, Messages, decode_cloud, encode_message
+from services.bus.codec import CLOUD_ENCODING, JSON_ENCODING, Encoded, Messages, decode_cloud, encode_message
 from services.bus.flags import ConnectFlag, ListenFlag, ModeFlag, ZenohConfigFlag, bus_config
 from services.bus.session import Bus, BusConfig, BusError, Mode, open_session, zenoh_config
 from services.common import ConfigError
@@ -48,7 +48,7 @@ PEER = textwrap.dedent(
     from mapping.cloud import PointCloud
     from services.bus.codec import CLOUD_ENCODING, JSON_ENCODING, encode_cloud, encode_message
     from services.bus.session import BusConfig, open_session, wait_for_subscribers
-    from tests.test_bus_session import Version, million_point_cloud
+    from tests.test_bus_session import VERSIONS, Version, million_point_cloud
 
     action, endpoint = sys.argv[1], sys.argv[2]
     say = lambda word: print(word, flush=True)
@@ -86,11 +86,18 @@ PEER = textwrap.dedent(
             publisher.put(encode_message(Version(number=1)).payload, encoding=CLOUD_ENCODING)  # the wrong form
             publisher.put(encode_message(Version(number=7)).payload)
             say("sent")
+        elif action == "bidder":  # answers calls for proposals, then shows itself alive (after the queryable)
+            agent = sys.argv[3]
+            bus.answer(bus.keys.bid(agent), VERSIONS.decode, lambda key, v: encode_message(Version(number=v.number + len(agent))))
+            bus.token(bus.keys.alive(agent))
+            say("ready")
+            sys.stdin.readline()
         elif action == "everything":
             bus.token(bus.keys.alive("uav1"))
             bus.subscribe(bus.keys.clouds(), lambda p, e: p, lambda k, v: None)
             bus.subscribe_latest(bus.keys.maps("m1"), lambda p, e: p, lambda k, v: None)
             bus.watch_alive(bus.keys.every_agent("alive"), lambda k, a: None)
+            bus.answer(bus.keys.profile("uav1"), lambda p, e: None, lambda k, v: None)
             bus.latest_publisher(bus.keys.plan("m1"), JSON_ENCODING).put(b"{}")
             say("declared")
     say("closed")
@@ -126,10 +133,10 @@ def peer():
     """Starts the peer process; kills whatever is left at the end."""
     started: list[subprocess.Popen] = []
 
-    def start(action: str, endpoint: str) -> subprocess.Popen:
+    def start(action: str, endpoint: str, *args: str) -> subprocess.Popen:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         process = subprocess.Popen(
-            [sys.executable, "-c", PEER, action, endpoint],
+            [sys.executable, "-c", PEER, action, endpoint, *args],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -394,3 +401,72 @@ def test_bus_needs_no_open_session_to_be_built_but_closes_the_one_it_is_given():
     bus = Bus(session)
     bus.close()
     assert session.is_closed()
+
+
+# Queries
+
+
+def _raw(payload: bytes) -> Encoded:
+    return Encoded(payload, JSON_ENCODING)
+
+
+@pytest.mark.parametrize(
+    ("request_", "reason"),
+    [
+        (_raw(b"{not json"), "not JSON"),
+        (None, "not JSON"),  # a query with no payload, where one is needed
+        (_raw(b'{"kind": "nonsense", "version": 1}'), "unknown kind 'nonsense'; this key accepts 'version'"),
+        (_raw(b'{"kind": "version", "version": 9, "number": 1}'), "version 9 is not supported"),
+        (_raw(b'{"kind": "version", "version": 1, "number": "x"}'), "version: number: Input should be a valid integer"),
+        (_raw(b" " * 5000), "over the limit of 4,096"),
+        (Encoded(encode_message(Version(number=1)).payload, CLOUD_ENCODING), "encoding"),
+        (_raw(encode_message(Version(number=13)).payload), "the service failed (RuntimeError)"),
+        (_raw(encode_message(Version(number=14)).payload), "not JSON"),  # the reply is garbage: the asker says so
+    ],
+)
+def test_a_bad_query_gets_an_error_reply_naming_it_and_the_next_one_works(router, request_, reason, caplog):
+    def respond(key, request):
+        if request.number == 13:
+            raise RuntimeError("unlucky")
+        if request.number == 14:
+            return Encoded(b"{", JSON_ENCODING)
+        return encode_message(Version(number=request.number * 10))
+
+    router.answer(router.keys.bid("uav1"), VERSIONS.decode, respond)
+    with open_session(BusConfig(mode=Mode.client, connect=[router.endpoint])) as bus:
+        with caplog.at_level(logging.WARNING, logger="services.bus"):
+            [refused] = bus.ask(bus.keys.bid("uav1"), request_, VERSIONS.decode, timeout_s=WAIT_S)
+        assert refused.value is None and reason in refused.error
+        [answered] = bus.ask(bus.keys.bid("uav1"), encode_message(Version(number=2)), VERSIONS.decode, WAIT_S)
+        assert answered == ("skyfuse/agents/uav1/delegation/bid", Version(number=20), None)
+    assert any("skyfuse/agents/uav1/delegation/bid" in r.getMessage() for r in caplog.records)  # logged, with its key
+
+
+def test_a_wildcard_queryable_replies_on_the_key_asked(router):
+    router.answer(router.keys.every_mission("abort"), VERSIONS.decode, lambda key, v: encode_message(v))
+    with open_session(BusConfig(mode=Mode.client, connect=[router.endpoint])) as bus:
+        [answer] = bus.ask(bus.keys.abort("m7"), encode_message(Version(number=1)), VERSIONS.decode, WAIT_S)
+        assert answer.key == "skyfuse/missions/m7/abort" and answer.value == Version(number=1)
+        [refused] = bus.ask("skyfuse/missions/*/abort", encode_message(Version(number=1)), VERSIONS.decode, WAIT_S)
+        assert "for a concrete key" in refused.error
+
+
+def test_an_auction_is_one_ask_that_collects_every_agents_bid(router, peer):
+    alive = Inbox()
+    router.watch_alive(router.keys.every_agent("alive"), alive)
+    bidders = [peer("bidder", router.endpoint, agent) for agent in ("uav1", "uav22")]
+    for process in bidders:
+        _expect(process, "ready")
+    alive.wait_for(2)  # each token was declared after its queryable, so both queryables are known
+    answers = router.ask(
+        router.keys.every_agent("delegation/bid"), encode_message(Version(number=100)), VERSIONS.decode, WAIT_S
+    )
+    assert sorted((a.key, a.value.number) for a in answers) == [
+        ("skyfuse/agents/uav1/delegation/bid", 104),
+        ("skyfuse/agents/uav22/delegation/bid", 105),
+    ]
+    for process in bidders:
+        process.stdin.write("done\n")
+        process.stdin.flush()
+        _expect(process, "closed")
+        _exits_promptly(process)

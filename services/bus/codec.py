@@ -132,6 +132,15 @@ def encode_message(message: BaseModel, max_bytes: int = MAX_CONTROL_BYTES) -> En
     return Encoded(payload, JSON_ENCODING)
 
 
+class ErrorReply(BaseModel):
+    """What a queryable answers when it cannot use a query: the problem, in words (DESIGN.md, Wire)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["error"] = "error"
+    version: int = 1
+    message: str
+
+
 # Bulk data: the values
 
 
@@ -472,3 +481,6 @@ def _default(model: type[BaseModel], name: str, kind: type) -> Any:
     if field is None or not isinstance(field.default, kind) or isinstance(field.default, bool):
         raise TypeError(f"{model.__name__} needs a {name!r} field with a {kind.__name__} default to go on the bus")
     return field.default
+
+
+ERROR_REPLIES = Messages(ErrorReply)  # what `Bus.ask` reads an error reply with

@@ -146,6 +146,12 @@ class Keys:
             raise KeyNameError(f"unknown mission topic {topic!r}; known: {', '.join(get_args(MissionTopic))}")
         return self._join("missions", _mission_id(mission), topic)
 
+    def every_mission(self, topic: MissionTopic) -> str:
+        """`missions/*/<topic>`: one queryable for every mission's abort, a watch on every status."""
+        if topic not in get_args(MissionTopic):
+            raise KeyNameError(f"unknown mission topic {topic!r}; known: {', '.join(get_args(MissionTopic))}")
+        return self._join("missions", "*", topic)
+
     def goal(self, mission: str) -> str:
         """The mission's goal TST."""
         return self.mission(mission, "goal")

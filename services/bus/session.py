@@ -18,13 +18,13 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Generic, NamedTuple, TypeVar
 
 import zenoh
 import zenoh.ext
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
-from services.bus.codec import Encoded, Payload, PayloadError
+from services.bus.codec import ERROR_REPLIES, Encoded, ErrorReply, Payload, PayloadError, encode_message
 from services.bus.keys import DEFAULT_PREFIX, Keys, check_prefix
 from services.common import ConfigError
 
@@ -34,6 +34,7 @@ T = TypeVar("T")
 E = TypeVar("E")
 Decoder = Callable[[Payload, "zenoh.Encoding | None"], T]  # codec.Messages(...).decode, codec.decode_cloud, ...
 Handler = Callable[[str, T], None]  # (the sample's key, the decoded value)
+Responder = Callable[[str, T], "Encoded | None"]  # (the query's key, its decoded payload) -> the reply, or none
 
 # Zenoh fragments a payload this big; losing one fragment loses it all, so the sender waits instead of dropping.
 BIG_PAYLOAD_BYTES = 64 * 1024
@@ -202,6 +203,72 @@ class Bus:
             history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
 
+    # queries
+
+    def answer(self, key: str, decode: Decoder[T], respond: Responder[T]) -> zenoh.Queryable:
+        """A queryable on `key` replying what `respond(key, request)` returns (nothing for None).
+
+        A request that does not decode, or a PayloadError from `respond`, gets
+        an ErrorReply naming the problem; any other failure is logged and
+        answered as one, so the asker learns at once instead of timing out.
+        """
+
+        def on_query(query: zenoh.Query) -> None:
+            # Leaving the block finalises the query, which ends the asker's wait; a reference kept anywhere
+            # (a traceback in a kept log record) would otherwise hold it open until the asker's timeout.
+            with query:
+                _respond(query)
+
+        def _respond(query: zenoh.Query) -> None:
+            asked = str(query.key_expr)
+            reply_key = asked if "*" in key else key  # a reply goes on a concrete key; `*` is in every wildcard
+            try:
+                if "*" in reply_key:
+                    raise PayloadError(f"ask {key} for a concrete key, not {asked}")
+                payload = query.payload if query.payload is not None else b""
+                reply = respond(asked, decode(payload, query.encoding))
+            except PayloadError as exc:
+                log.warning("refused a query on %s: %s", asked, str(exc))
+                _refuse(query, str(exc))
+                return
+            except Exception as exc:
+                log.exception("the responder for %s failed", asked)
+                _refuse(query, f"{key}: the service failed ({type(exc).__name__})")
+                return
+            if reply is not None:
+                query.reply(reply_key, reply.payload, encoding=reply.encoding)
+
+        return self._declare(self.session.declare_queryable, key, on_query)
+
+    def ask(self, key: str, request: Encoded | None, decode: Decoder[T], timeout_s: float = 5.0) -> list[Answer[T]]:
+        """Every queryable's answer on `key` (a wildcard asks them all: an auction) within `timeout_s`.
+
+        A reply that does not decode is an Answer with the error, logged, not
+        an exception: one bad bidder must not spoil an auction.
+        """
+        options: dict[str, Any] = {}
+        if request is not None:
+            options.update(payload=request.payload, encoding=request.encoding)
+        replies = self.session.get(
+            key,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout_s,
+            **options,
+        )
+        answers: list[Answer[T]] = []
+        for reply in replies:
+            sample = reply.ok
+            if sample is None:
+                answers.append(Answer(None, None, _error_text(reply.err)))
+                continue
+            try:
+                answers.append(Answer(str(sample.key_expr), decode(sample.payload, sample.encoding), None))
+            except PayloadError as exc:
+                log.warning("dropped a reply on %s: %s", sample.key_expr, str(exc))
+                answers.append(Answer(str(sample.key_expr), None, str(exc)))
+        return answers
+
     # lifetime
 
     def close(self) -> None:
@@ -228,6 +295,14 @@ class Bus:
         return entity
 
 
+class Answer(NamedTuple, Generic[T]):
+    """One reply to `Bus.ask`: the replier's key and its decoded value, or the error it sent or caused."""
+
+    key: str | None
+    value: T | None
+    error: str | None
+
+
 def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> bool:
     """Whether a subscriber matched `publisher` within `timeout_s`: a first sample put before would reach no one."""
     deadline = time.monotonic() + timeout_s
@@ -246,7 +321,7 @@ def _delivery(decode: Decoder[T], on_message: Handler[T]) -> Callable[[zenoh.Sam
         try:
             value = decode(sample.payload, sample.encoding)
         except PayloadError as exc:
-            log.warning("dropped a payload on %s: %s", key, exc)
+            log.warning("dropped a payload on %s: %s", key, str(exc))  # a string: a kept record holds no frames
             return
         _call(on_message, key, value)
 
@@ -259,6 +334,21 @@ def _call(handler: Callable[..., None], *args: Any) -> None:
         handler(*args)
     except Exception:
         log.exception("the handler for %s failed", args[0])
+
+
+def _refuse(query: zenoh.Query, message: str) -> None:
+    reply = encode_message(ErrorReply(message=message[:4000]))
+    query.reply_err(reply.payload, encoding=reply.encoding)
+
+
+def _error_text(error: zenoh.ReplyError | None) -> str:
+    if error is None:
+        return "an empty error reply"
+    try:
+        return ERROR_REPLIES.decode(error.payload, error.encoding).message
+    except PayloadError as exc:  # not one of ours: Zenoh's own (a timeout, an unknown key) or a foreign service's
+        text = error.payload.to_bytes()[:200].decode("utf-8", "replace")
+        return f"{text} ({exc})" if text else str(exc)
 
 
 def _congestion(encoded: Encoded) -> zenoh.CongestionControl:
