@@ -2,7 +2,17 @@
 
 import pytest
 
-from services.bus.keys import AgentKey, CloudKey, KeyNameError, Keys, MapKey, MissionKey, SubmitKey, check_id
+from services.bus.keys import (
+    AgentKey,
+    CloudKey,
+    KeyNameError,
+    Keys,
+    MapKey,
+    MissionKey,
+    ServiceKey,
+    SubmitKey,
+    check_id,
+)
 
 
 def test_every_key_of_the_design_under_the_default_prefix():
@@ -13,6 +23,7 @@ def test_every_key_of_the_design_under_the_default_prefix():
     assert keys.bid("uav1") == "skyfuse/agents/uav1/delegation/bid"
     assert keys.delegate("uav1") == "skyfuse/agents/uav1/delegation/delegate"
     assert keys.abort_delegation("uav1") == "skyfuse/agents/uav1/delegation/abort"
+    assert keys.service_alive("registration") == "skyfuse/services/registration/alive"
     assert keys.submit() == "skyfuse/missions/submit"
     assert keys.goal("m1") == "skyfuse/missions/m1/goal"
     assert keys.plan("m1") == "skyfuse/missions/m1/plan"
@@ -35,6 +46,7 @@ def test_wildcards_services_listen_on():
     assert keys.clouds("m1", "uav1") == "skyfuse/clouds/m1/uav1/*"
     assert keys.maps("m1") == "skyfuse/maps/m1/*"
     assert keys.every_mission("abort") == "skyfuse/missions/*/abort"
+    assert keys.every_service_alive() == "skyfuse/services/*/alive"
     with pytest.raises(KeyNameError, match="give the mission"):
         keys.clouds(agent="uav1")
 
@@ -54,6 +66,7 @@ def test_parse_gives_back_what_built_each_key():
     assert keys.parse(keys.bid("uav1")) == AgentKey("uav1", "delegation/bid")
     assert keys.parse(keys.alive("uav1")) == AgentKey("uav1", "alive")
     assert keys.parse(keys.submit()) == SubmitKey()
+    assert keys.parse(keys.service_alive("maps")) == ServiceKey("maps")
     assert keys.parse(keys.status("m1")) == MissionKey("m1", "status")
     assert keys.parse(keys.map("m1", "dem")) == MapKey("m1", "dem")
 
@@ -68,6 +81,7 @@ def test_parse_gives_back_what_built_each_key():
         "skyfuse/clouds/m/a/07",  # not the key cloud() builds
         "skyfuse/clouds/m/a/x",
         "skyfuse/maps/m/tin",
+        "skyfuse/services/maps/state",
         "skyfuse/missions/m/goal/extra",
         "skyfuse/missions/submit/goal",  # the reserved mission id
         "skyfuse/",

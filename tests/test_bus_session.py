@@ -288,6 +288,18 @@ def test_close_undeclares_everything_and_the_bus_refuses_new_declarations(router
         bus.token(bus.keys.alive("uav8"))
 
 
+def test_the_session_closes_when_its_block_raises(router):
+    alive = Inbox()
+    router.watch_alive(router.keys.every_service_alive(), alive)
+    with pytest.raises(RuntimeError, match="boom"):
+        with open_session(BusConfig(mode=Mode.client, connect=[router.endpoint])) as bus:
+            bus.token(bus.keys.service_alive("maps"))
+            alive.wait_for(1)
+            raise RuntimeError("boom")
+    assert bus.session.is_closed()
+    assert alive.wait_for(2) == [("skyfuse/services/maps/alive", True), ("skyfuse/services/maps/alive", False)]
+
+
 def test_a_failing_handler_is_logged_and_the_next_sample_still_arrives(router, caplog):
     inbox = Inbox()
 

@@ -55,6 +55,13 @@ class AgentKey:
 
 
 @dataclass(frozen=True)
+class ServiceKey:
+    """`services/<service>/alive`: a service's liveliness token (issue 12: one per agent and per service)."""
+
+    service: str
+
+
+@dataclass(frozen=True)
 class MissionKey:
     """`missions/<mission>/<topic>`."""
 
@@ -84,7 +91,7 @@ class MapKey:
     layer: MapLayer
 
 
-ParsedKey = AgentKey | MissionKey | SubmitKey | CloudKey | MapKey
+ParsedKey = AgentKey | ServiceKey | MissionKey | SubmitKey | CloudKey | MapKey
 
 
 @dataclass(frozen=True)
@@ -133,6 +140,16 @@ class Keys:
         if topic not in get_args(AgentTopic):
             raise KeyNameError(f"unknown agent topic {topic!r}; known: {', '.join(get_args(AgentTopic))}")
         return self._join("agents", "*", topic)
+
+    # services/<name>/alive
+
+    def service_alive(self, service: str) -> str:
+        """The liveliness token of a service (operator, delegation, registration, maps), one per process."""
+        return self._join("services", check_id(service, "service name"), "alive")
+
+    def every_service_alive(self) -> str:
+        """`services/*/alive`: every service's token."""
+        return self._join("services", "*", "alive")
 
     # missions/...
 
@@ -210,6 +227,8 @@ class Keys:
                 topic = "/".join(tail[1:])
                 if topic in get_args(AgentTopic):
                     return AgentKey(check_id(tail[0], "agent id"), topic)  # type: ignore[arg-type]
+            elif head == "services" and len(tail) == 2 and tail[1] == "alive":
+                return ServiceKey(check_id(tail[0], "service name"))
             elif head == "missions" and tail == [_SUBMIT]:
                 return SubmitKey()
             elif head == "missions" and len(tail) == 2 and tail[1] in get_args(MissionTopic):

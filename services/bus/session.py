@@ -357,7 +357,7 @@ def _congestion(encoded: Encoded) -> zenoh.CongestionControl:
 
 
 def _where(config: BusConfig) -> str:
-    parts = [f"mode {config.mode.value if config.mode else 'peer'}"]
+    parts = [f"mode {config.mode.value}" if config.mode else "mode from the config file, else peer"]
     if config.connect:
         parts.append("connect " + ", ".join(config.connect))
     if config.listen:
