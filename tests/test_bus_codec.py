@@ -167,6 +167,12 @@ def test_a_local_cloud_travels_as_float32_offsets_and_its_origin():
     _same(local, decode_cloud(zenoh.ZBytes(encoded.payload)).data)
 
 
+def test_any_bytes_like_payload_decodes():
+    payload = encode_cloud(_cloud(7)).payload
+    for form in (bytearray(payload), memoryview(payload), memoryview(np.frombuffer(payload, np.uint64))):
+        _same(_cloud(7), decode_cloud(form).data)
+
+
 def test_a_crs_without_an_epsg_code_travels_as_wkt():
     compound = pyproj.CRS("EPSG:32633+5773")  # UTM 33N + EGM96 height: no single EPSG code
     decoded = decode_cloud(encode_cloud(_cloud(10, crs=compound)).payload).data

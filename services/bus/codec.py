@@ -438,7 +438,11 @@ def _crs(text: str) -> pyproj.CRS:
 
 
 def _bytes(payload: Payload) -> bytes | bytearray | memoryview:
-    return payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload
+    if isinstance(payload, zenoh.ZBytes):
+        return payload.to_bytes()
+    if isinstance(payload, memoryview) and payload.itemsize != 1:
+        return payload.cast("B")  # len() of a view of floats counts floats, not bytes
+    return payload
 
 
 def _bulk(
