@@ -99,6 +99,12 @@ def test_a_bad_control_payload_is_a_payload_error_naming_the_problem(payload, re
         PINGS.decode(payload)
 
 
+def test_a_long_value_is_cut_short_in_the_error():
+    with pytest.raises(PayloadError) as caught:
+        PINGS.decode(_json({"kind": "k" * 100_000, "version": 1}))
+    assert len(str(caught.value)) < 200 and str(caught.value).startswith("unknown kind 'kkk")
+
+
 def test_an_oversized_message_is_refused_before_parsing():
     small = Messages(Ping, max_bytes=100)
     with pytest.raises(PayloadError, match="payload of 1,000 bytes is over the limit of 100"):

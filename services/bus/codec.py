@@ -109,11 +109,11 @@ class Messages(Generic[M]):
             raise PayloadError(f"expected a JSON object, got {_json_type(data)}")
         kind = data.get("kind")
         if not isinstance(kind, str) or kind not in self._models:
-            got = "no kind" if kind is None else f"unknown kind {kind!r}"
+            got = "no kind" if kind is None else f"unknown kind {_short(kind)}"
             raise PayloadError(f"{got}; this key accepts {', '.join(map(repr, self._models))}")
         version = data.get("version")
         if isinstance(version, bool) or not isinstance(version, int):
-            raise PayloadError(f"{kind}: version must be an integer, got {version!r}")
+            raise PayloadError(f"{kind}: version must be an integer, got {_short(version)}")
         if version not in self._versions[kind]:
             supported = ", ".join(map(str, sorted(self._versions[kind])))
             raise PayloadError(f"{kind}: version {version} is not supported (supported: {supported})")
@@ -357,9 +357,11 @@ def _read_header(raw: bytes | bytearray | memoryview, model: type[H]) -> H:
         raise PayloadError(f"header: expected a JSON object, got {_json_type(data)}")
     kind = model.KIND
     if data.get("kind") != kind:
-        raise PayloadError(f"expected a {kind} payload, got kind {data.get('kind')!r}")
+        raise PayloadError(f"expected a {kind} payload, got kind {_short(data.get('kind'))}")
     if type(data.get("version")) is not int or data["version"] != BULK_VERSION:
-        raise PayloadError(f"{kind}: version {data.get('version')!r} is not supported (supported: {BULK_VERSION})")
+        raise PayloadError(
+            f"{kind}: version {_short(data.get('version'))} is not supported (supported: {BULK_VERSION})"
+        )
     try:
         header = model.model_validate(data)
     except ValidationError as exc:
@@ -461,7 +463,7 @@ def _check_size(size: int, limit: int) -> None:
 
 def _check_encoding(encoding: zenoh.Encoding | None, expected: zenoh.Encoding) -> None:
     if encoding is not None and str(encoding) != str(expected):
-        raise PayloadError(f"encoding {str(encoding)!r}, expected {str(expected)!r}")
+        raise PayloadError(f"encoding {_short(str(encoding))}, expected {str(expected)!r}")
 
 
 def _json(raw: bytes | bytearray | memoryview, what: str) -> Any:
@@ -474,6 +476,11 @@ def _json(raw: bytes | bytearray | memoryview, what: str) -> Any:
 
 def _no_constant(name: str) -> None:
     raise ValueError(f"{name} is not JSON")  # Python's json reads NaN and Infinity; no other reader does
+
+
+def _short(value: Any) -> str:
+    text = repr(value)  # a sender's value in an error: a log line, not a copy of a megabyte
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _json_type(value: Any) -> str:
