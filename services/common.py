@@ -147,16 +147,27 @@ def load_settings(
 
 
 def _decode(path: Path, text: str) -> Any:
+    return parse_document(path, text)
+
+
+def parse_document(path: Path, text: str) -> Any:
+    """The plain data of a .json/.yaml/.yml file's text; a syntax error is one ConfigError line with its place."""
     import yaml
 
-    suffix = path.suffix.lower()
+    suffix = Path(path).suffix.lower()
     try:
         if suffix == ".json":
             return json.loads(text)
         if suffix in (".yaml", ".yml"):
             return yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise ConfigError(f"{path}: cannot parse: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"{path}: not valid YAML: {getattr(exc, 'problem', None) or exc}{where}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: the document is nested too deeply") from None
     raise ConfigError(f"{path}: expected a .json, .yaml or .yml file")
 
 

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, TypeVar
 
-import yaml
 from pydantic import BaseModel, ValidationError
 
-from services.common import problems
+from services.common import ConfigError, parse_document, problems
 from tst.model import Node
 from tst.serialization import format_for, loads
 from tst.validate import TSTValidationError
@@ -57,10 +55,6 @@ def read_model(path: Path, model: type[M]) -> M:
 
 def _decode(path: Path, text: str) -> Any:
     try:
-        if path.suffix.lower() == ".json":
-            return json.loads(text)
-        if path.suffix.lower() in (".yaml", ".yml"):
-            return yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise InputError(f"{path}: cannot parse: {exc}") from None
-    raise InputError(f"{path}: expected a .json, .yaml or .yml file")
+        return parse_document(path, text)
+    except ConfigError as exc:
+        raise InputError(str(exc)) from None

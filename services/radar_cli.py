@@ -196,6 +196,7 @@ def raw(
     from pydantic import ValidationError
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from agents.radar.angles import AngleError
     from agents.radar.chain import RawChainConfig, process_frames
     from agents.radar.dca1000 import DCA1000Error, read_dca1000
     from services.common import ConfigError, describe, load_settings
@@ -216,8 +217,11 @@ def raw(
         fail(str(exc))
 
     columns = (TextColumn("frames"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console(stderr=True), transient=True) as progress:
-        detections = process_frames(progress.track(frames, total=len(frames)), config, chain)
+    try:
+        with Progress(*columns, console=console(stderr=True), transient=True) as progress:
+            detections = process_frames(progress.track(frames, total=len(frames)), config, chain)
+    except AngleError as exc:  # an FFT size the array's rows do not fit: known at the first frame
+        fail(f"{source or cfg}: the chain cannot run this config: {exc}")
     per_frame = np.bincount(detections.frame, minlength=len(frames))
 
     screen = console()

@@ -307,6 +307,15 @@ def test_raw_of_a_missing_capture_or_an_unknown_cfar_fails_and_writes_nothing(fi
     assert not out.exists()
 
 
+def test_raw_with_an_angle_fft_shorter_than_the_array_fails_in_one_line_and_writes_nothing(files, capture):
+    settings = files / "chain.json"
+    settings.write_text('{"angle_fft_size": 3}')
+    out = files / "cloud.laz"
+    result = radar("raw", capture, "--cfg", files / "radar.cfg", "--out", out, "-c", settings)
+    assert_fails_in_one_line(result, "chain.json", "azimuth FFT size 3")
+    assert not out.exists()
+
+
 def test_the_installed_command_reports_bad_input_without_a_traceback(files):
     proc = subprocess.run(
         [

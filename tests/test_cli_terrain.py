@@ -134,6 +134,17 @@ def test_the_cell_limit_comes_from_the_config(tmp_path):
     assert "160,801 cells" in message and "limit of 10,000 (dem.max_cells)" in message and "is 2.1 m" in message
 
 
+def test_a_misspelt_config_key_is_refused_not_ignored(tmp_path):
+    cloud = _flat_square(tmp_path, 20.0, 500)
+    config = tmp_path / "terrain.yaml"
+    for text, key in (("resolution: 2\n", "resolution"), ("smrf:\n  slop: 0.1\n", "smrf.slop")):
+        config.write_text(text)
+        proc = skyfuse("terrain", str(cloud), "--crs", "EPSG:32633", "-c", str(config), "--out", str(tmp_path / "o"))
+        message = _one_line_error(proc)
+        assert "terrain.yaml" in message and key in message, message
+        assert not (tmp_path / "o").exists()
+
+
 def test_a_ground_filter_grid_past_the_limit_is_named_with_the_cell_size_that_fits(tmp_path):
     cloud = _flat_square(tmp_path, 12_000.0, 2000)  # the 2 m DEM fits (36 M cells), SMRF's 1 m grid does not (144 M)
     proc = skyfuse("terrain", str(cloud), "--crs", "EPSG:32633", "--resolution", "2", "--out", str(tmp_path / "o"))

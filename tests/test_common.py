@@ -101,8 +101,8 @@ def test_a_bad_config_file_is_named_with_the_field_and_the_reason(tmp_path):
 @pytest.mark.parametrize(
     ("name", "content", "reason"),
     [
-        ("outer.yaml", "inner: [unclosed\n", "cannot parse"),
-        ("outer.json", "{", "cannot parse"),
+        ("outer.yaml", "inner: [unclosed\n", "not valid YAML: .* at line 2 column 1"),
+        ("outer.json", "{", "not valid JSON: .* at line 1 column 2"),
         ("outer.yaml", "- 1\n- 2\n", "expected a mapping of settings, got list"),
         ("outer.toml", "name = 'x'\n", "expected a .json, .yaml or .yml file"),
     ],
@@ -113,6 +113,7 @@ def test_a_file_that_is_not_a_mapping_of_settings_is_named(tmp_path, name, conte
     with pytest.raises(ConfigError, match=reason) as caught:
         load_config(Outer, path)
     assert str(caught.value).startswith(f"{path}: ")
+    assert "\n" not in str(caught.value)  # one line, not PyYAML's several
 
 
 def test_a_missing_config_file_is_named(tmp_path):

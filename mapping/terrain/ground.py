@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import spsolve
 
@@ -37,6 +37,8 @@ class SMRFConfig(BaseModel):
 
     Lengths are metres and slopes rise over run.
     """
+
+    model_config = ConfigDict(extra="forbid")
 
     cell_m: float = Field(1.0, gt=0, description="minimum-surface cell size")
     slope: float = Field(0.15, gt=0, description="terrain slope tolerated by the opening (rise/run)")

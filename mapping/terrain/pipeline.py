@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage
 
 from mapping.cloud import GROUND_CLASS, CloudError, PointCloud
@@ -38,6 +38,8 @@ class OutlierConfig(BaseModel):
     needs only the low noise gone. Noisy clouds turn it on (see noise_adapted).
     """
 
+    model_config = ConfigDict(extra="forbid")
+
     low_noise: bool = True
     low_noise_cell_m: float = Field(10.0, gt=0)
     low_noise_threshold_m: float = Field(1.0, gt=0)
@@ -48,6 +50,8 @@ class OutlierConfig(BaseModel):
 
 class DBSCANGroundConfig(BaseModel):
     """The radar paper's ground segmentation: the largest DBSCAN cluster near the sensed ground level."""
+
+    model_config = ConfigDict(extra="forbid")
 
     # None: 1.5 × the median distance to the min_points-th neighbour, so the clusters follow the
     # cloud's density (the paper gives no value).
@@ -60,6 +64,8 @@ class DBSCANGroundConfig(BaseModel):
 
 
 class TerrainConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     resolution_m: float = Field(0.5, gt=0, description="DEM cell size in metres")
     ground: Literal["smrf", "dbscan"] = "smrf"
     # Vertical noise of the points, 1σ in metres. None: per point, the sensor's `sigma` attribute, else
