@@ -469,8 +469,11 @@ class MissionStore:
         return [_map_version(row) for row in self._read(query + " ORDER BY layer, version", args)]
 
     def latest_map(self, mission_id: str, layer: MapLayer) -> MapVersion | None:
-        versions = self.map_versions(mission_id, layer)
-        return versions[-1] if versions else None
+        """The highest version of one layer, or None before the first."""
+        self.mission(mission_id)
+        query = f"SELECT {_MAP_COLUMNS} FROM map_versions WHERE mission = ? AND layer = ? ORDER BY version DESC LIMIT 1"
+        row = self._read_one(query, (mission_id, layer))
+        return None if row is None else _map_version(row)
 
     def map_path(self, record: MapVersion) -> Path:
         """Where a map version's file lives: its relative name under maps_dir."""

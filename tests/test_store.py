@@ -373,6 +373,8 @@ def test_a_file_that_is_not_sqlite_is_a_store_error_naming_it(tmp_path):
     assert text.read_text().startswith("these are my notes")
     with pytest.raises(StoreError, match=f"cannot open the mission store {tmp_path / 'no' / 'such.db'}"):
         MissionStore(tmp_path / "no" / "such.db")
+    with pytest.raises(StoreError, match=f"cannot open the mission store {tmp_path}"):
+        MissionStore(tmp_path)  # a folder
 
 
 def test_a_sqlite_file_that_is_not_a_mission_store_is_refused(tmp_path):
