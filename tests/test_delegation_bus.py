@@ -147,8 +147,8 @@ def _finish(process: subprocess.Popen) -> float:
     return time.monotonic() - start
 
 
-def _allocation(broker) -> tuple[list[tuple[str, float]], list[tuple[str, str, str]]]:
-    """Delegate the Motala goal as `skyfuse plan` does: each scan leaf's (agent, area in m²), and the event log."""
+def _allocation(broker) -> tuple[list[tuple[str, float]], list[dict], list[tuple[str, str, str]]]:
+    """Delegate the Motala goal as `skyfuse plan` does: each scan leaf's (agent, area in m²) and params, the log."""
     goal = read_tst(GOAL)
     delegator = Delegator(broker, CONFIG.delegator, CONFIG.partition)
     context = DelegationContext(mission_start=default_mission_start(goal))
@@ -156,7 +156,8 @@ def _allocation(broker) -> tuple[list[tuple[str, float]], list[tuple[str, str, s
     assert outcome.ok, outcome.reason
     leaves = [node for _, node in outcome.node.walk() if node.kind == "scan-map-single"]
     shares = [(leaf.agent, outcome.frame.to_metric(leaf.params.region.to_shapely()).area) for leaf in leaves]
-    return shares, [(e.delegatee, e.node, e.outcome) for e in delegator.events]
+    params = [leaf.params.model_dump() for leaf in leaves]
+    return shares, params, [(e.delegatee, e.node, e.outcome) for e in delegator.events]
 
 
 def _local_broker() -> LocalBroker:
@@ -196,12 +197,13 @@ def test_the_motala_goal_is_allocated_over_zenoh_as_in_one_process(client, hosts
     broker = ZenohBroker(client, timeout_s=WAIT_S)
     _wait_for_agents(broker, ["fw0", "rmax0"])
 
-    over_bus, bus_events = _allocation(broker)
-    in_process, local_events = _allocation(_local_broker())
+    over_bus, bus_params, bus_events = _allocation(broker)
+    in_process, local_params, local_events = _allocation(_local_broker())
 
     assert [agent for agent, _ in over_bus] == [agent for agent, _ in in_process] == ["fw0", "rmax0"]
     assert [area for _, area in over_bus] == pytest.approx([area for _, area in in_process], abs=1e-6)
     assert bus_events == local_events
+    assert bus_params == local_params  # paths and all: JSON carries every float exactly
     for process in started:
         assert _finish(process) < 5
 
