@@ -42,7 +42,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, FiniteFloat, ValidationError, model_validator
 
-from services.bus.keys import KeyNameError, MapLayer, check_id
+from services.bus.keys import KeyNameError, MapLayer, check_id, check_mission_id
 from services.common import describe
 from tst.model import Node
 from tst.serialization import dumps, loads
@@ -642,12 +642,9 @@ def _check_relative(file: str) -> None:
 
 def _check_name(value: str, what: str) -> str:
     try:
-        check_id(value, what)
+        return check_mission_id(value) if what == "mission id" else check_id(value, what)
     except KeyNameError as exc:
         raise StoreError(str(exc)) from None
-    if what == "mission id" and value == "submit":  # missions/submit is the submit queryable (services.bus.keys)
-        raise StoreError("mission id 'submit' is reserved: missions/submit is the submit queryable")
-    return value
 
 
 def _time(at: datetime | str | None) -> str:

@@ -161,7 +161,7 @@ class Keys:
         """`missions/<mission>/<topic>`."""
         if topic not in get_args(MissionTopic):
             raise KeyNameError(f"unknown mission topic {topic!r}; known: {', '.join(get_args(MissionTopic))}")
-        return self._join("missions", _mission_id(mission), topic)
+        return self._join("missions", check_mission_id(mission), topic)
 
     def every_mission(self, topic: MissionTopic) -> str:
         """`missions/*/<topic>`: one queryable for every mission's abort, a watch on every status."""
@@ -191,7 +191,7 @@ class Keys:
         """One chunk of one agent's cloud; `seq` counts up from 0 per agent and mission."""
         if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
             raise KeyNameError(f"cloud seq must be an integer ≥ 0, got {seq!r}")
-        return self._join("clouds", _mission_id(mission), check_id(agent, "agent id"), str(seq))
+        return self._join("clouds", check_mission_id(mission), check_id(agent, "agent id"), str(seq))
 
     def clouds(self, mission: str | None = None, agent: str | None = None) -> str:
         """The wildcard over clouds: every mission's, one mission's, or one agent's in one mission."""
@@ -200,8 +200,8 @@ class Keys:
         if mission is None:
             return self._join("clouds", "**")
         if agent is None:
-            return self._join("clouds", _mission_id(mission), "**")
-        return self._join("clouds", _mission_id(mission), check_id(agent, "agent id"), "*")
+            return self._join("clouds", check_mission_id(mission), "**")
+        return self._join("clouds", check_mission_id(mission), check_id(agent, "agent id"), "*")
 
     # maps/<mid>/<layer>
 
@@ -209,11 +209,11 @@ class Keys:
         """A map layer of the mission, published on every new version."""
         if layer not in get_args(MapLayer):
             raise KeyNameError(f"unknown map layer {layer!r}; known: {', '.join(get_args(MapLayer))}")
-        return self._join("maps", _mission_id(mission), layer)
+        return self._join("maps", check_mission_id(mission), layer)
 
     def maps(self, mission: str) -> str:
         """Every layer of the mission's map."""
-        return self._join("maps", _mission_id(mission), "*")
+        return self._join("maps", check_mission_id(mission), "*")
 
     # parsing
 
@@ -232,11 +232,11 @@ class Keys:
             elif head == "missions" and tail == [_SUBMIT]:
                 return SubmitKey()
             elif head == "missions" and len(tail) == 2 and tail[1] in get_args(MissionTopic):
-                return MissionKey(_mission_id(tail[0]), tail[1])  # type: ignore[arg-type]
+                return MissionKey(check_mission_id(tail[0]), tail[1])  # type: ignore[arg-type]
             elif head == "clouds" and len(tail) == 3:
-                return CloudKey(_mission_id(tail[0]), check_id(tail[1], "agent id"), _seq(tail[2]))
+                return CloudKey(check_mission_id(tail[0]), check_id(tail[1], "agent id"), _seq(tail[2]))
             elif head == "maps" and len(tail) == 2 and tail[1] in get_args(MapLayer):
-                return MapKey(_mission_id(tail[0]), tail[1])  # type: ignore[arg-type]
+                return MapKey(check_mission_id(tail[0]), tail[1])  # type: ignore[arg-type]
         except KeyNameError as exc:
             raise KeyNameError(f"key {key!r}: {exc}") from None
         raise KeyNameError(f"key {key!r} is not in the key space under {self.prefix!r}")
@@ -258,7 +258,8 @@ class Keys:
         return "/".join((self.prefix, *chunks))
 
 
-def _mission_id(mission: str) -> str:
+def check_mission_id(mission: str) -> str:
+    """`mission` if it can be a mission id: a key chunk, and not `submit` (missions/submit is the queryable)."""
     check_id(mission, "mission id")
     if mission == _SUBMIT:
         raise KeyNameError(f"mission id {_SUBMIT!r} is reserved: missions/{_SUBMIT} is the submit queryable")
