@@ -30,7 +30,7 @@ from services.radar_cli import radar_app  # noqa: E402  (typer only; its command
 app.add_typer(radar_app, name="radar")
 from services.fly_cli import fly_command  # noqa: E402  (typer only; the command imports the agent)
 
-FLY_EXIT_CODES = "Exit codes: 0 done, 1 bad input or a failed flight, 2 bad usage, 130 interrupted (the vehicle RTLs)."
+FLY_EXIT_CODES = "Exit codes: 0 done, 1 bad input or a failed flight, 2 bad usage, 130 Ctrl-C, 143 SIGTERM (either way the vehicle RTLs and nothing is written)."
 app.command("fly", cls=command_for("agents.agent:AgentConfig"), epilog=FLY_EXIT_CODES)(fly_command)
 from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the command imports agents.sitl)
 

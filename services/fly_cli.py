@@ -16,6 +16,7 @@ Heavy modules are imported inside the command, so `skyfuse --help` is instant.
 from __future__ import annotations
 
 import enum
+import signal
 from pathlib import Path
 
 import typer
@@ -142,15 +143,14 @@ def fly_command(
         fail(str(exc))
     if out.exists() and not out.is_dir():
         fail(f"--out {out} exists and is not a directory")
+    stopped_by = _stop_on_sigterm()
     try:
         summary = _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout)
     except (AgentError, LinkError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
-        fail(
-            "interrupted: the flight was aborted (RTL) and nothing was written",
-            code=130,
-        )
+        name = signal.Signals(stopped_by[0]).name
+        fail(f"stopped by {name}: the flight was aborted (RTL) and nothing was written", code=128 + stopped_by[0])
     console().print(
         f"leaf {summary['leaf']}: {summary['items_reached']}/{summary['items_total']} items, "
         f"{summary['points']} points in {summary['chunks']} chunks → {out}"
@@ -165,6 +165,21 @@ def fly_command(
 
 def _value(choice: enum.Enum | None) -> str | None:
     return None if choice is None else choice.value
+
+
+def _stop_on_sigterm() -> list[int]:
+    """SIGTERM (what docker and systemd send) takes Ctrl-C's way out: abort to RTL, write nothing.
+
+    Returns the signal that stopped the flight, SIGINT unless SIGTERM came.
+    """
+    stopped_by = [signal.SIGINT.value]
+
+    def terminate(signum, _frame):
+        stopped_by[0] = signum
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, terminate)
+    return stopped_by
 
 
 def _fly(leaf, mavlink, config, bridge_config, out, merge, heartbeat_timeout) -> dict:

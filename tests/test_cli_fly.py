@@ -98,6 +98,36 @@ def test_fly_captures_a_leaf_from_skyfuse_sitl_and_writes_clouds_and_poses(tmp_p
     assert not list(tmp_path.glob(".out.*")), "the staging directory was left behind"
 
 
+def test_sigterm_aborts_the_flight_to_rtl_like_ctrl_c_and_writes_nothing(tmp_path):
+    """What docker and systemd send: the vehicle is told to come home, exit 143, no output."""
+    import signal
+    import subprocess
+
+    leaf_file = tmp_path / "leaf.json"
+    leaf_file.write_text(json.dumps(leaf()))
+    port = free_udp_port()
+    out = tmp_path / "out"
+    log = tmp_path / "sitl.log"
+    with peer_process(sitl_command(port, HOME), log):
+        fly = subprocess.Popen(
+            [skyfuse(), "fly", leaf_file, "--mavlink", f"udpin:127.0.0.1:{port}", "--out", out, "--timeout", "60"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert wait_until(lambda: "armed" in log.read_text(), 30.0, 0.1), log_tail(log)
+            fly.send_signal(signal.SIGTERM)
+            _, stderr = fly.communicate(timeout=30)
+        finally:
+            fly.kill()
+        rtl = wait_until(lambda: "mode RTL" in log.read_text().split("armed", 1)[-1], 15.0, 0.1)
+    assert fly.returncode == 128 + signal.SIGTERM, stderr
+    assert "stopped by SIGTERM" in stderr and "aborted (RTL)" in stderr and "Traceback" not in stderr, stderr
+    assert rtl, log_tail(log)
+    assert not out.exists() and not list(tmp_path.glob(".*staging*")), "a stopped flight left output behind"
+
+
 @pytest.mark.parametrize(
     "content, reason",
     [
