@@ -35,6 +35,11 @@ app.command("fly", cls=command_for("agents.agent:AgentConfig"), epilog=FLY_EXIT_
 from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the command imports agents.sitl)
 
 app.command("sitl", cls=command_for("agents.sitl:SitlConfig"), epilog=EXIT_CODES_HELP)(sitl_command)
+from services.agent_cli import agent_command  # noqa: E402  (typer only; the command imports the bus)
+from services.status_cli import status_command  # noqa: E402  (typer only; the command imports the bus)
+
+app.command("agent", cls=command_for(), epilog=EXIT_CODES_HELP)(agent_command)
+app.command("status", cls=command_for(), epilog=EXIT_CODES_HELP)(status_command)
 
 
 def _read_tst(path: Path):
