@@ -35,11 +35,6 @@ app.command("fly", cls=command_for("agents.agent:AgentConfig"), epilog=FLY_EXIT_
 from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the command imports agents.sitl)
 
 app.command("sitl", cls=command_for("agents.sitl:SitlConfig"), epilog=EXIT_CODES_HELP)(sitl_command)
-from services.agent_cli import agent_command  # noqa: E402  (typer only; the command imports the bus)
-from services.status_cli import status_command  # noqa: E402  (typer only; the command imports the bus)
-
-app.command("agent", cls=command_for(), epilog=EXIT_CODES_HELP)(agent_command)
-app.command("status", cls=command_for(), epilog=EXIT_CODES_HELP)(status_command)
 
 
 def _read_tst(path: Path):
@@ -417,6 +412,12 @@ def tst_show(file: Path = typer.Argument(..., metavar="FILE", help="TST file (.j
 
     typer.echo(render_tree(_read_tst(file)))
 
+
+from services.agent_cli import agent_command  # noqa: E402  (typer only; the commands import the bus)
+from services.status_cli import status_command  # noqa: E402
+
+app.command("agent", cls=command_for(), epilog=EXIT_CODES_HELP)(agent_command)
+app.command("status", cls=command_for(), epilog=EXIT_CODES_HELP)(status_command)
 
 if __name__ == "__main__":
     app()
