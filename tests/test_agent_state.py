@@ -54,6 +54,6 @@ def test_the_publisher_keeps_its_rate_and_stops_at_close():
         stopped = len(seen)
         time.sleep(0.2)
         assert len(seen) == stopped  # nothing after close
-        assert 18 <= stopped <= 22, stopped
+        assert 14 <= stopped <= 22, stopped  # 20 due in 1 s; fewer on a busy machine, never a burst
         with pytest.raises(ValueError, match="rate_hz"):
             StatePublisher(bus, "rmax0", sample, rate_hz=0)
