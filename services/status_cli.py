@@ -17,11 +17,20 @@ import threading
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from services.bus.flags import ConnectFlag, ListenFlag, ModeFlag, ZenohConfigFlag
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from delegation.profiles import AgentProfile
+    from services.agent_state import AgentState
+    from services.bus.codec import Payload
+    from services.bus.keys import Keys, ParsedKey
+    from services.bus.session import Bus
 
 OPERATOR = "operator"  # the service name the operator's token is under: services/operator/alive
 
@@ -29,8 +38,8 @@ OPERATOR = "operator"  # the service name the operator's token is under: service
 @dataclass
 class AgentRow:
     id: str
-    profile: Any = None  # delegation.profiles.AgentProfile, None when its profile did not come
-    state: Any = None  # services.agent_state.AgentState, None when none came in time
+    profile: AgentProfile | None = None  # None when its profile did not come
+    state: AgentState | None = None  # None when none came in time
 
 
 @dataclass
@@ -43,7 +52,7 @@ class Snapshot:
     taken: datetime = field(default_factory=lambda: datetime.now(UTC))
 
 
-def reachable(bus, timeout_s: float) -> bool:
+def reachable(bus: Bus, timeout_s: float) -> bool:
     """Whether the session reaches a router or a peer within `timeout_s`."""
     deadline = time.monotonic() + timeout_s
     while not (bus.session.info.routers_zid() or bus.session.info.peers_zid()):
@@ -53,7 +62,7 @@ def reachable(bus, timeout_s: float) -> bool:
     return True
 
 
-def take_snapshot(bus, timeout_s: float, state_wait_s: float) -> Snapshot:
+def take_snapshot(bus: Bus, timeout_s: float, state_wait_s: float) -> Snapshot:
     """Agents with profiles and states, services and (with an operator) missions, each query within `timeout_s`."""
     from services.agent_host import ProfileMessage
     from services.agent_state import STATES
@@ -62,10 +71,10 @@ def take_snapshot(bus, timeout_s: float, state_wait_s: float) -> Snapshot:
     from services.delegation_host import ZenohBroker
 
     keys = bus.keys
-    states: dict[str, Any] = {}
+    states: dict[str, AgentState] = {}
     lock = threading.Lock()
 
-    def on_state(key: str, state) -> None:
+    def on_state(key: str, state: AgentState) -> None:
         with lock:
             states[state.agent] = state
 
@@ -105,7 +114,7 @@ def take_snapshot(bus, timeout_s: float, state_wait_s: float) -> Snapshot:
         return Snapshot(agents, services, dict(missions) if operator else None)
 
 
-def print_snapshot(snapshot: Snapshot, out) -> None:
+def print_snapshot(snapshot: Snapshot, out: Console) -> None:
     """The agents as a table, then the services and missions."""
     from rich import box
     from rich.table import Table
@@ -118,7 +127,7 @@ def print_snapshot(snapshot: Snapshot, out) -> None:
         )
     for row in snapshot.agents:
         profile, state = row.profile, row.state
-        platform = str(getattr(profile.platform, "value", profile.platform)) if profile else "?"
+        platform = profile.platform if profile else "?"
         sensors = ", ".join(s.type for s in profile.sensors) if profile else "?"
         if state is None:
             table.add_row(row.id, platform, sensors, "", "", "", "no state yet", "", "", "")
@@ -137,7 +146,7 @@ def print_snapshot(snapshot: Snapshot, out) -> None:
             "unknown" if state.battery_fraction is None else f"{state.battery_fraction:.0%}",
         )
     out.print(table)
-    out.print("services alive: " + (", ".join(snapshot.services) if snapshot.services else "none"))
+    out.print("services alive: " + (", ".join(snapshot.services) if snapshot.services else "none"), markup=False)
     if snapshot.missions is None:
         out.print("missions: not shown, no operator on the bus (services/operator/alive)")
     elif not snapshot.missions:
@@ -145,7 +154,8 @@ def print_snapshot(snapshot: Snapshot, out) -> None:
     else:
         for mission, status in sorted(snapshot.missions.items()):
             message = status.get("message")
-            out.print(f"mission {mission}: {status.get('state', status['kind'])}" + (f", {message}" if message else ""))
+            line = f"mission {mission}: {status.get('state', status['kind'])}" + (f", {message}" if message else "")
+            out.print(line, markup=False)  # an operator's reason may hold [brackets]
 
 
 def status_command(
@@ -183,7 +193,7 @@ def status_command(
     print_snapshot(snapshot, console())
 
 
-def _parse(keys, key: str | None):
+def _parse(keys: Keys, key: str | None) -> ParsedKey | None:
     from services.bus.keys import KeyNameError
 
     try:
@@ -192,11 +202,11 @@ def _parse(keys, key: str | None):
         return None
 
 
-def _alive(bus, key: str, timeout_s: float) -> list[str]:
+def _alive(bus: Bus, key: str, timeout_s: float) -> list[str]:
     return [str(reply.ok.key_expr) for reply in bus.session.liveliness().get(key, timeout=timeout_s) if reply.ok]
 
 
-def _any_message(payload, encoding=None) -> dict:
+def _any_message(payload: Payload, encoding: Any = None) -> dict:
     """Any control message, as its JSON object: the operator's status model is not settled yet."""
     from services.bus.codec import JSON_ENCODING, MAX_CONTROL_BYTES, PayloadError
 

@@ -121,7 +121,7 @@ def test_status_lists_both_agents_with_their_platform_and_says_there_is_no_opera
 def test_status_shows_the_services_and_the_missions_an_operator_keeps(router, agents, broker):
     bus = broker.bus
     publisher = bus.latest_publisher(bus.keys.status("m1"), JSON_ENCODING)
-    status = {"kind": "status", "version": 1, "mission": "m1", "state": "planned", "message": "2 agents"}
+    status = {"kind": "status", "version": 1, "mission": "m1", "state": "planned", "message": "over [fw0, rmax0]"}
     publisher.put(json.dumps(status).encode())  # before status runs: it must come from the publisher's cache
     token = bus.token(bus.keys.service_alive("operator"))
     try:
@@ -131,7 +131,7 @@ def test_status_shows_the_services_and_the_missions_an_operator_keeps(router, ag
         publisher.undeclare()
     assert result.returncode == 0, result.stderr
     assert "services alive: operator" in result.stdout
-    assert "mission m1: planned, 2 agents" in result.stdout
+    assert "mission m1: planned, over [fw0, rmax0]" in result.stdout  # not read as rich markup
 
 
 def test_a_broker_collects_both_agents_bids_as_in_one_process(agents, broker):
