@@ -413,5 +413,11 @@ def tst_show(file: Path = typer.Argument(..., metavar="FILE", help="TST file (.j
     typer.echo(render_tree(_read_tst(file)))
 
 
+from services.agent_cli import agent_command  # noqa: E402  (typer only; the commands import the bus)
+from services.status_cli import status_command  # noqa: E402
+
+app.command("agent", cls=command_for(), epilog=EXIT_CODES_HELP)(agent_command)
+app.command("status", cls=command_for(), epilog=EXIT_CODES_HELP)(status_command)
+
 if __name__ == "__main__":
     app()
