@@ -35,6 +35,12 @@ app.command("fly", cls=command_for("agents.agent:AgentConfig"), epilog=FLY_EXIT_
 from services.sitl_cli import sitl_command  # noqa: E402  (typer only; the command imports agents.sitl)
 
 app.command("sitl", cls=command_for("agents.sitl:SitlConfig"), epilog=EXIT_CODES_HELP)(sitl_command)
+from services.serve_cli import SERVE_EXIT_CODES, serve_command  # noqa: E402  (typer only; the command opens the bus)
+
+app.command("serve", cls=command_for(), epilog=SERVE_EXIT_CODES)(serve_command)
+from services.submit_cli import SUBMIT_EXIT_CODES, submit_command  # noqa: E402  (typer only; the command opens the bus)
+
+app.command("submit", cls=command_for(), epilog=SUBMIT_EXIT_CODES)(submit_command)
 
 
 def _read_tst(path: Path):

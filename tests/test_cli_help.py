@@ -57,7 +57,8 @@ def test_no_short_flag_means_two_things_and_the_zenoh_ones_are_free():
 
     walk(get_command(app))
     assert {s: sorted(names) for s, names in longs.items() if len(names) > 1} == {}
-    assert not {"-m", "-e", "-l"} & set(longs)
+    zenoh = {"-m": {"--mode"}, "-e": {"--connect"}, "-l": {"--listen"}}  # serve and submit take them
+    assert {s: longs.get(s) for s in zenoh} == zenoh
     assert longs["-c"] == {"--config"}
 
 

@@ -1,0 +1,272 @@
+"""The operator gateway (issue 12): goals in on `missions/submit`, plans and status out on `missions/<mid>/...`.
+
+It holds no algorithm. A submit is decoded and its goal checked with the
+`tst` package; an invalid goal is answered with the errors (each naming the
+node's path and the field) and nothing is stored. A valid one is stored,
+answered with its mission id at once, and queued for delegation, which runs
+on the service's own worker thread (never in a Zenoh callback: the
+ZenohBroker's queries would wait on the callback's own thread):
+
+    submitted → delegating → planned, or failed with the reason
+
+Delegation is issue 2's Delegator behind a ZenohBroker on the same bus, so
+the `delegation` role lives inside this service for now. Each mission's
+status and plan go out through a latest publisher, so a client that
+subscribes after the reply still gets the latest at once.
+`missions/<mid>/abort` marks a mission aborted.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from delegation.context import DelegationContext
+from delegation.delegate import Delegator
+from delegation.intervals import interval_conflicts
+from delegation.plan import PlanConfig, default_mission_start
+from delegation.schedule import plan_network, with_windows
+from services.bus.codec import JSON_ENCODING, Encoded, Messages, PayloadError, encode_message
+from services.bus.keys import KeyNameError, Keys, MissionKey
+from services.bus.session import Bus
+from services.delegation_host import MAX_DELEGATION_BYTES, ZenohBroker
+from services.store import MissionState, MissionStore, StoreError
+from tst.model import Node
+from tst.serialization import to_data
+from tst.validate import TSTValidationError, parse_tst
+
+log = logging.getLogger(__name__)
+
+S = MissionState
+
+
+class Submit(BaseModel):
+    """A goal for the operator: the goal TST as a JSON object, or as JSON text."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["submit"] = "submit"
+    version: int = 1
+    goal: dict[str, Any] | str
+
+
+class Submitted(BaseModel):
+    """The operator's answer to a valid goal: the id of the mission it stored."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["submitted"] = "submitted"
+    version: int = 1
+    mission: str
+
+
+class Abort(BaseModel):
+    """A request to abort a mission, with the operator's reason."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["abort"] = "abort"
+    version: int = 1
+    reason: str = Field("aborted by the operator", max_length=1000)
+
+
+class Status(BaseModel):
+    """Where a mission stands: published on `missions/<mid>/status`, and the answer to an abort."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["status"] = "status"
+    version: int = 1
+    mission: str
+    state: MissionState
+    message: str = ""
+
+
+class PlanMessage(BaseModel):
+    """A version of a mission's plan TST, as JSON data: published on `missions/<mid>/plan`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["plan"] = "plan"
+    version: int = 1
+    mission: str
+    plan_version: int = Field(ge=1)
+    tst: dict[str, Any]
+
+
+SUBMITS = Messages(Submit)
+SUBMITTED = Messages(Submitted)
+ABORTS = Messages(Abort)
+STATUSES = Messages(Status)
+PLANS = Messages(PlanMessage, max_bytes=MAX_DELEGATION_BYTES)  # a plan carries every leaf's path
+
+
+class OperatorConfig(BaseModel):
+    """The operator's delegation: the plan's settings, and how long it waits for bids and for an award."""
+
+    model_config = ConfigDict(extra="forbid")
+    plan: PlanConfig = PlanConfig()
+    bid_timeout_s: float = Field(5.0, gt=0, description="how long an auction collects bids")
+    delegate_timeout_s: float = Field(30.0, gt=0, description="how long an award waits for the agent's answer")
+
+
+def goal_of(submit: Submit) -> Node:
+    """The goal TST of a submit, checked; TSTValidationError naming each node's path and field otherwise."""
+    data = submit.goal
+    if isinstance(data, str):
+        try:
+            data = json.loads(data)
+        except json.JSONDecodeError as exc:
+            raise PayloadError(f"goal: not JSON text ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    return parse_tst(data)
+
+
+class OperatorService:
+    """`missions/submit` and `missions/*/abort` on `bus`, missions in `store`; a context manager."""
+
+    def __init__(self, bus: Bus, store: MissionStore, config: OperatorConfig | None = None) -> None:
+        self.bus = bus
+        self.keys: Keys = bus.keys
+        self.store = store
+        self.config = config or OperatorConfig()
+        self._declared: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self._publishing = threading.Lock()  # the worker and an abort's callback both publish
+        self._jobs: queue.Queue[str | None] = queue.Queue()
+        self._worker: threading.Thread | None = None
+
+    def start(self) -> OperatorService:
+        """Start the delegation worker, answer submits and aborts, then show the service alive."""
+        if self._worker is not None:
+            raise RuntimeError("the operator is already started")
+        self._worker = threading.Thread(target=self._work, name="operator-delegation", daemon=True)
+        self._worker.start()
+        declare = self._declared.append
+        declare(self.bus.answer(self.keys.submit(), SUBMITS.decode, self._submit))
+        declare(self.bus.answer(self.keys.every_mission("abort"), ABORTS.decode, self._abort))
+        declare(self.bus.token(self.keys.service_alive("operator")))
+        return self
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop answering, then let the worker finish its current step (its queries have timeouts) and stop."""
+        declared, self._declared = self._declared, []
+        for entity in reversed(declared):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # gone with its session already
+                log.debug("undeclaring %r: %s", entity, exc)
+        if self._worker is not None:
+            self._jobs.put(None)
+            self._worker.join(timeout_s)  # a daemon: a delegation still waiting on a query cannot hold the exit
+            self._worker = None
+
+    def __enter__(self) -> OperatorService:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # queryables
+
+    def _submit(self, key: str, submit: Submit) -> Encoded:
+        try:
+            goal = goal_of(submit)
+        except TSTValidationError as exc:
+            raise PayloadError(str(exc)) from None
+        try:
+            mission = self.store.add_mission(goal)
+        except StoreError as exc:
+            log.error("cannot store a mission: %s", exc)
+            raise PayloadError(f"the operator cannot store the mission: {exc}") from None
+        log.info("mission %s submitted: %s", mission.id, goal.label)
+        self._jobs.put(mission.id)
+        return encode_message(Submitted(mission=mission.id))
+
+    def _abort(self, key: str, abort: Abort) -> Encoded:
+        try:
+            parsed = self.keys.parse(key)
+        except KeyNameError as exc:
+            raise PayloadError(str(exc)) from None
+        if not isinstance(parsed, MissionKey):
+            raise PayloadError(f"{key} is not a mission's abort key")
+        try:
+            mission = self.store.advance(parsed.mission, S.ABORTED, abort.reason)
+        except StoreError as exc:
+            raise PayloadError(str(exc)) from None
+        self._publish_status(Status(mission=mission.id, state=mission.state, message=mission.reason))
+        return encode_message(Status(mission=mission.id, state=mission.state, message=mission.reason))
+
+    # the worker
+
+    def _work(self) -> None:
+        while (mission_id := self._jobs.get()) is not None:
+            try:
+                self._delegate(mission_id)
+            except Exception:  # one mission's failure must not stop the next
+                log.exception("delegating mission %s failed", mission_id)
+                self._end(mission_id, S.FAILED, "the operator failed while delegating (see its log)")
+
+    def _delegate(self, mission_id: str) -> None:
+        """Delegate the mission's goal as `skyfuse plan` does, over the bus, and store and publish the plan."""
+        goal = self.store.mission(mission_id).goal
+        if not self._move(mission_id, S.DELEGATING, "delegating"):
+            return
+        if conflicts := interval_conflicts(goal):
+            self._end(mission_id, S.FAILED, "; ".join(conflicts))
+            return
+        plan_config = self.config.plan
+        broker = ZenohBroker(self.bus, self.keys, self.config.bid_timeout_s, self.config.delegate_timeout_s)
+        start = default_mission_start(goal)
+        delegator = Delegator(broker, plan_config.delegator, plan_config.partition)
+        outcome = delegator.delegate(
+            plan_config.operator, plan_config.delegator, goal, DelegationContext(mission_start=start)
+        )
+        if not outcome.ok:
+            self._end(mission_id, S.FAILED, f"the goal cannot be satisfied: {outcome.reason}")
+            return
+        stn = plan_network(outcome.node, start, outcome.durations, outcome.sequences.items()).check()
+        if not stn.consistent:
+            self._end(mission_id, S.FAILED, f"the goal cannot be satisfied: {stn.conflict.explain()}")
+            return
+        plan = with_windows(outcome.node, stn, start)
+        try:
+            with self.store.transaction():
+                if self.store.mission(mission_id).state != S.DELEGATING:
+                    return  # aborted while delegating: the plan is not wanted any more
+                stored = self.store.add_plan(mission_id, plan)
+                agents = sorted({n.agent for _, n in plan.walk() if n.kind == "scan-map-single" and n.agent})
+                message = f"planned over {', '.join(agents) or 'no agent'}"
+                self.store.advance(mission_id, S.PLANNED, message)
+        except StoreError as exc:
+            log.error("cannot store the plan of mission %s: %s", mission_id, exc)
+            self._end(mission_id, S.FAILED, f"cannot store the plan: {exc}")
+            return
+        self._publish(
+            self.keys.plan(mission_id), PlanMessage(mission=mission_id, plan_version=stored.version, tst=to_data(plan))
+        )
+        self._publish_status(Status(mission=mission_id, state=S.PLANNED, message=message))
+
+    def _move(self, mission_id: str, state: MissionState, message: str) -> bool:
+        """Advance and publish; False when the mission cannot move there (aborted meanwhile)."""
+        try:
+            self.store.advance(mission_id, state, message)
+        except StoreError as exc:
+            log.info("mission %s: %s", mission_id, exc)
+            return False
+        self._publish_status(Status(mission=mission_id, state=state, message=message))
+        return True
+
+    def _end(self, mission_id: str, state: MissionState, reason: str) -> None:
+        log.warning("mission %s %s: %s", mission_id, state.value, reason)
+        self._move(mission_id, state, reason)
+
+    def _publish_status(self, status: Status) -> None:
+        self._publish(self.keys.status(status.mission), status)
+
+    def _publish(self, key: str, message: BaseModel) -> None:
+        encoded = encode_message(message, MAX_DELEGATION_BYTES)
+        with self._publishing:
+            publisher = self._publishers.get(key)
+            if publisher is None:
+                publisher = self._publishers[key] = self.bus.latest_publisher(key, JSON_ENCODING)
+            publisher.put(encoded.payload, encoding=encoded.encoding)
