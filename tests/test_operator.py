@@ -13,10 +13,11 @@ from pathlib import Path
 import pytest
 from test_delegation_bus import FLEET_FILE, GOAL, HOSTS, _free_endpoint
 
-from services.bus.codec import JSON_ENCODING, Encoded, encode_message
+from services.bus.codec import JSON_ENCODING, Encoded, PayloadError, encode_message
 from services.bus.session import BusConfig, Mode, open_session
-from services.operator import ABORTS, STATUSES, SUBMITTED, Abort, Submit
+from services.operator import ABORTS, STATUSES, SUBMITTED, Abort, Submit, goal_of
 from services.store import MissionState, MissionStore
+from tst.validate import TSTValidationError
 
 ROOT = Path(__file__).resolve().parents[1]
 WAIT_S = 30.0  # generous on two shared cores; a hang still fails
@@ -177,3 +178,32 @@ def test_a_goal_no_agent_can_take_fails_with_the_reason(serve_all):
     with MissionStore(store_file) as store:
         assert store.mission(mission).state == MissionState.FAILED
         assert store.plan(mission) is None
+
+
+def test_without_an_operator_submit_says_so_at_once():
+    endpoint = _free_endpoint()
+    router = _start([sys.executable, "-m", "services.cli", "serve", "router", "-l", endpoint])
+    try:
+        _line(router, "serving router on")
+        started = time.monotonic()
+        done = _skyfuse("submit", str(GOAL), "--wait", "--timeout", str(WAIT_S), "-e", endpoint)
+        assert done.returncode == 1 and "no operator answered" in done.stderr, done.stderr
+        assert time.monotonic() - started < WAIT_S / 2  # the router answers that no queryable matches
+        router.send_signal(signal.SIGINT)
+        _, err = router.communicate(timeout=WAIT_S)
+        assert router.returncode == 0 and "stopped router" in err, err
+    finally:
+        if router.poll() is None:
+            router.kill()
+            router.communicate(timeout=WAIT_S)
+
+
+def test_a_goal_is_taken_as_json_data_or_text_and_bad_text_is_a_payload_error():
+    data = json.loads(GOAL.read_text())
+    from_data, from_text = goal_of(Submit(goal=data)), goal_of(Submit(goal=GOAL.read_text()))
+    assert from_data.label == from_text.label == "map-motala"
+    assert from_data.params == from_text.params and from_data.constraints == from_text.constraints
+    with pytest.raises(PayloadError, match="goal: not JSON text"):
+        goal_of(Submit(goal="{oops"))
+    with pytest.raises(TSTValidationError, match="a TST is an object"):
+        goal_of(Submit(goal="[1, 2]"))
