@@ -6,6 +6,7 @@ Heavy modules are imported inside the command so that `--help` is instant.
 from __future__ import annotations
 
 import enum
+import logging
 import signal
 import threading
 from contextlib import ExitStack
@@ -67,6 +68,8 @@ def serve_command(
     except ConfigError as exc:
         fail(str(exc), code=2)
 
+    # The services say what they refuse and why (a bad payload, a failed mission) in log lines, on stderr.
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
