@@ -141,6 +141,7 @@ class OperatorService:
             raise RuntimeError("the operator is already started")
         self._worker = threading.Thread(target=self._work, name="operator-delegation", daemon=True)
         self._worker.start()
+        self._resume()
         declare = self._declared.append
         declare(self.bus.answer(self.keys.submit(), SUBMITS.decode, self._submit))
         declare(self.bus.answer(self.keys.every_mission("abort"), ABORTS.decode, self._abort))
@@ -165,6 +166,15 @@ class OperatorService:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _resume(self) -> None:
+        """Missions an earlier run left behind: a submitted one is delegated now; one cut off while delegating fails,
+        since its auctions' bids and awards went with that run."""
+        for mission in self.store.missions(S.DELEGATING):
+            self._end(mission.id, S.FAILED, "the operator stopped while delegating it; submit the goal again")
+        for mission in self.store.missions(S.SUBMITTED):
+            log.info("mission %s was submitted before the operator restarted; delegating it now", mission.id)
+            self._jobs.put(mission.id)
 
     # queryables
 

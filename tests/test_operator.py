@@ -207,3 +207,24 @@ def test_a_goal_is_taken_as_json_data_or_text_and_bad_text_is_a_payload_error():
         goal_of(Submit(goal="{oops"))
     with pytest.raises(TSTValidationError, match="a TST is an object"):
         goal_of(Submit(goal="[1, 2]"))
+
+
+def test_a_restarted_operator_delegates_what_was_submitted_and_fails_what_was_cut_off(tmp_path):
+    from services.inputs import read_tst
+    from services.operator import OperatorService
+
+    goal = read_tst(GOAL)
+    with MissionStore(tmp_path / "missions.db") as store:
+        waiting = store.add_mission(goal).id
+        cut_off = store.add_mission(goal).id
+        store.advance(cut_off, MissionState.DELEGATING, "delegating")
+        with open_session(BusConfig(mode=Mode.router, listen=[_free_endpoint()])) as bus, OperatorService(bus, store):
+            deadline = time.monotonic() + WAIT_S
+            while store.mission(waiting).state in (MissionState.SUBMITTED, MissionState.DELEGATING):
+                assert time.monotonic() < deadline, "the submitted mission was not delegated"
+                time.sleep(0.05)
+        assert store.mission(cut_off).state == MissionState.FAILED
+        assert "stopped while delegating" in store.mission(cut_off).reason
+        # no agent is on this bus, so the delegation it resumed fails, with the delegator's reason
+        assert store.mission(waiting).state == MissionState.FAILED
+        assert "no agent can scan map-motala" in store.mission(waiting).reason
