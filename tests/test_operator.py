@@ -15,7 +15,7 @@ from test_delegation_bus import FLEET_FILE, GOAL, HOSTS, _free_endpoint
 
 from services.bus.codec import JSON_ENCODING, Encoded, PayloadError, encode_message
 from services.bus.session import BusConfig, Mode, open_session
-from services.operator import ABORTS, STATUSES, SUBMITTED, Abort, Submit, goal_of
+from services.operator import STATUSES, SUBMITTED, Abort, Submit, goal_of
 from services.store import MissionState, MissionStore
 from tst.validate import TSTValidationError
 
@@ -150,7 +150,11 @@ def test_a_malformed_submit_gets_an_error_and_the_service_keeps_working(system):
         answers = bus.ask(bus.keys.submit(), encode_message(Submit(goal=GOAL.read_text())), SUBMITTED.decode, WAIT_S)
         mission = answers[0].value.mission
         key = bus.keys.abort(mission)
-        assert bus.ask(key, Encoded(b"[]", JSON_ENCODING), ABORTS.decode, WAIT_S)[0].error
+        for payload in [Encoded(b"[]", JSON_ENCODING), Encoded(b'{"kind": "abort", "version": 2}', JSON_ENCODING)]:
+            payload_error = bus.ask(key, payload, STATUSES.decode, WAIT_S)
+            assert len(payload_error) == 1 and payload_error[0].error, payload_error
+        unknown = bus.ask(bus.keys.abort("nosuch"), encode_message(Abort()), STATUSES.decode, WAIT_S)
+        assert len(unknown) == 1 and "no mission 'nosuch'" in unknown[0].error, unknown
         status = bus.ask(key, encode_message(Abort(reason="test")), STATUSES.decode, WAIT_S)[0].value
         assert status.state == MissionState.ABORTED and status.message == "test"
         again = bus.ask(key, encode_message(Abort()), STATUSES.decode, WAIT_S)[0]
