@@ -134,6 +134,7 @@ class OperatorService:
         self._publishing = threading.Lock()  # the worker and an abort's callback both publish
         self._jobs: queue.Queue[str | None] = queue.Queue()
         self._worker: threading.Thread | None = None
+        self._stopping = threading.Event()  # the missions still queued stay submitted, for the next run to take
 
     def start(self) -> OperatorService:
         """Start the delegation worker, answer submits and aborts, then show the service alive."""
@@ -157,6 +158,7 @@ class OperatorService:
             except Exception as exc:  # gone with its session already
                 log.debug("undeclaring %r: %s", entity, exc)
         if self._worker is not None:
+            self._stopping.set()
             self._jobs.put(None)
             self._worker.join(timeout_s)  # a daemon: a delegation still waiting on a query cannot hold the exit
             self._worker = None
@@ -209,10 +211,12 @@ class OperatorService:
     # the worker
 
     def _work(self) -> None:
-        while (mission_id := self._jobs.get()) is not None:
+        while (mission_id := self._jobs.get()) is not None and not self._stopping.is_set():
             try:
                 self._delegate(mission_id)
             except Exception:  # one mission's failure must not stop the next
+                if self._stopping.is_set():
+                    break  # the bus or the store closed under it: the next run fails it as cut off
                 log.exception("delegating mission %s failed", mission_id)
                 self._end(mission_id, S.FAILED, "the operator failed while delegating (see its log)")
 

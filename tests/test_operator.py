@@ -232,3 +232,20 @@ def test_a_restarted_operator_delegates_what_was_submitted_and_fails_what_was_cu
         # no agent is on this bus, so the delegation it resumed fails, with the delegator's reason
         assert store.mission(waiting).state == MissionState.FAILED
         assert "no agent can scan map-motala" in store.mission(waiting).reason
+
+
+def test_missions_still_queued_at_close_stay_submitted_for_the_next_run(tmp_path):
+    from services.inputs import read_tst
+    from services.operator import OperatorService
+
+    with MissionStore(tmp_path / "missions.db") as store:
+        with open_session(BusConfig(mode=Mode.router, listen=[_free_endpoint()])) as bus:
+            operator = OperatorService(bus, store)
+            operator._stopping.set()  # closing: the worker takes nothing more
+            operator.start()
+            answers = bus.ask(
+                bus.keys.submit(), encode_message(Submit(goal=GOAL.read_text())), SUBMITTED.decode, WAIT_S
+            )
+            operator.close()
+        assert store.mission(answers[0].value.mission).state == MissionState.SUBMITTED
+        assert read_tst(GOAL).label == store.mission(answers[0].value.mission).goal.label
