@@ -20,7 +20,8 @@ from services.agent_state import STATES, AgentState, resting_state
 from services.bus.codec import JSON_ENCODING
 from services.bus.session import BusConfig, Mode, open_session
 from services.delegation_host import ZenohBroker
-from tests.test_delegation_bus import FLEET, FLEET_FILE, _call_for_proposals, _free_endpoint, _local_broker
+from tests.bus_peers import free_endpoint, router_session
+from tests.test_delegation_bus import FLEET, FLEET_FILE, _call_for_proposals, _local_broker
 
 ROOT = Path(__file__).resolve().parents[1]
 WAIT_S = 15.0  # generous on two shared cores; a hang still fails
@@ -45,9 +46,7 @@ def _next_line(process: subprocess.Popen) -> str:
 
 @pytest.fixture(scope="module")
 def router():
-    endpoint = _free_endpoint()
-    with open_session(BusConfig(mode=Mode.router, listen=[endpoint])) as bus:
-        bus.endpoint = endpoint
+    with router_session() as bus:
         yield bus
 
 
@@ -97,7 +96,7 @@ def test_an_unknown_id_fails_in_one_line_naming_the_fleets_ids():
 
 
 def test_status_without_a_router_fails_in_one_line():
-    endpoint = _free_endpoint()
+    endpoint = free_endpoint()
     result = _run("status", "-e", endpoint, "--timeout", "1")
     assert result.returncode == 1
     assert result.stderr.strip().splitlines() == [

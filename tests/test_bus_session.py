@@ -6,7 +6,6 @@ Every wait has a timeout, so a hang fails its test instead of the suite.
 import json
 import logging
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -27,6 +26,7 @@ from services.bus.codec import CLOUD_ENCODING, JSON_ENCODING, Encoded, Messages,
 from services.bus.flags import ConnectFlag, ListenFlag, ModeFlag, ZenohConfigFlag, bus_config
 from services.bus.session import Bus, BusConfig, BusError, Mode, open_session, zenoh_config
 from services.common import ConfigError
+from tests.bus_peers import free_endpoint, router_session
 
 ROOT = Path(__file__).resolve().parents[1]
 WAIT_S = 15.0  # generous on two shared cores; a hang still fails
@@ -113,18 +113,10 @@ def million_point_cloud() -> PointCloud:
     return PointCloud(xyz, "EPSG:32633", attributes={"intensity": rng.random(n), "sensor": np.full(n, 1)})
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
-
-
 @pytest.fixture
 def router():
     """A router session in this process, on its own loopback port."""
-    endpoint = _free_endpoint()
-    with open_session(BusConfig(mode=Mode.router, listen=[endpoint])) as bus:
-        bus.endpoint = endpoint
+    with router_session() as bus:
         yield bus
 
 
@@ -265,7 +257,7 @@ def test_every_command_gets_the_same_flags():
 
 
 def test_a_session_that_cannot_open_is_a_bus_error_naming_where():
-    endpoint = _free_endpoint()
+    endpoint = free_endpoint()
     with open_session(BusConfig(mode=Mode.router, listen=[endpoint])):
         with pytest.raises(BusError, match=f"cannot open a Zenoh session .*listen {endpoint}"):
             with open_session(BusConfig(mode=Mode.router, listen=[endpoint])):
@@ -409,7 +401,7 @@ def test_a_process_with_everything_declared_exits_promptly(router, peer):
 
 
 def test_bus_needs_no_open_session_to_be_built_but_closes_the_one_it_is_given():
-    session = zenoh.open(zenoh_config(BusConfig(mode=Mode.peer, listen=[_free_endpoint()])))
+    session = zenoh.open(zenoh_config(BusConfig(mode=Mode.peer, listen=[free_endpoint()])))
     bus = Bus(session)
     bus.close()
     assert session.is_closed()

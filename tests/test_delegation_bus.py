@@ -8,7 +8,6 @@ its test instead of the suite.
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -31,6 +30,7 @@ from services.bus.codec import JSON_ENCODING, Encoded, Messages, encode_message
 from services.bus.session import BusConfig, Mode, open_session
 from services.delegation_host import CALLS, REPLIES, ZenohBroker
 from services.inputs import read_model, read_tst
+from tests.bus_peers import router_session
 from tst.geojson import GeoPolygon
 from tst.model import ScanMapSingleNode, ScanMapSingleParams
 
@@ -66,18 +66,10 @@ HOSTS = textwrap.dedent(
 )
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
-
-
 @pytest.fixture
 def router():
     """A router session in this process, on its own loopback port."""
-    endpoint = _free_endpoint()
-    with open_session(BusConfig(mode=Mode.router, listen=[endpoint])) as bus:
-        bus.endpoint = endpoint
+    with router_session() as bus:
         yield bus
 
 

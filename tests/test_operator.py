@@ -11,12 +11,13 @@ import time
 from pathlib import Path
 
 import pytest
-from test_delegation_bus import FLEET_FILE, GOAL, HOSTS, _free_endpoint
+from test_delegation_bus import FLEET_FILE, GOAL, HOSTS
 
 from services.bus.codec import JSON_ENCODING, Encoded, PayloadError, encode_message
 from services.bus.session import BusConfig, Mode, open_session
 from services.operator import STATUSES, SUBMITTED, Abort, Submit, goal_of
 from services.store import MissionState, MissionStore
+from tests.bus_peers import free_endpoint
 from tst.validate import TSTValidationError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ def _skyfuse(*args: str) -> subprocess.CompletedProcess:
 @pytest.fixture
 def serve_all(tmp_path):
     """`skyfuse serve all` on its own port, with its store in tmp_path; SIGTERM must stop it promptly and cleanly."""
-    endpoint = _free_endpoint()
+    endpoint = free_endpoint()
     store = tmp_path / "missions.db"
     serve = _start([sys.executable, "-m", "services.cli", "serve", "all", "--store", str(store), "-l", endpoint])
     try:
@@ -168,7 +169,7 @@ def test_submit_checks_the_goal_file_before_sending_it(tmp_path):
     goal["params"]["overlap"] = 5
     bad = tmp_path / "goal.json"
     bad.write_text(json.dumps(goal))
-    done = _skyfuse("submit", str(bad), "--timeout", "1", "-e", _free_endpoint())
+    done = _skyfuse("submit", str(bad), "--timeout", "1", "-e", free_endpoint())
     assert done.returncode == 1
     assert "/ (goal): params.overlap: Input should be less than 1" in done.stderr, done.stderr
 
@@ -185,7 +186,7 @@ def test_a_goal_no_agent_can_take_fails_with_the_reason(serve_all):
 
 
 def test_without_an_operator_submit_says_so_at_once():
-    endpoint = _free_endpoint()
+    endpoint = free_endpoint()
     router = _start([sys.executable, "-m", "services.cli", "serve", "router", "-l", endpoint])
     try:
         _line(router, "serving router on")
@@ -222,7 +223,7 @@ def test_a_restarted_operator_delegates_what_was_submitted_and_fails_what_was_cu
         waiting = store.add_mission(goal).id
         cut_off = store.add_mission(goal).id
         store.advance(cut_off, MissionState.DELEGATING, "delegating")
-        with open_session(BusConfig(mode=Mode.router, listen=[_free_endpoint()])) as bus, OperatorService(bus, store):
+        with open_session(BusConfig(mode=Mode.router, listen=[free_endpoint()])) as bus, OperatorService(bus, store):
             deadline = time.monotonic() + WAIT_S
             while store.mission(waiting).state in (MissionState.SUBMITTED, MissionState.DELEGATING):
                 assert time.monotonic() < deadline, "the submitted mission was not delegated"
@@ -239,7 +240,7 @@ def test_missions_still_queued_at_close_stay_submitted_for_the_next_run(tmp_path
     from services.operator import OperatorService
 
     with MissionStore(tmp_path / "missions.db") as store:
-        with open_session(BusConfig(mode=Mode.router, listen=[_free_endpoint()])) as bus:
+        with open_session(BusConfig(mode=Mode.router, listen=[free_endpoint()])) as bus:
             operator = OperatorService(bus, store)
             operator._stopping.set()  # closing: the worker takes nothing more
             operator.start()
