@@ -85,3 +85,8 @@ def config_option(what: str, overridden_by: str = "the flags"):
     return typer.Option(
         None, "--config", "-c", metavar="FILE", help=f"{what} (.yaml/.json); {overridden_by} override it."
     )
+
+
+def choice_value(choice) -> str | None:
+    """A typer Enum choice as the plain value its model takes; None (not given) stays None."""
+    return None if choice is None else choice.value

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import typer
 
-from services.cli_help import config_option
+from services.cli_help import choice_value, config_option
 from services.common import console, fail
 
 
@@ -126,11 +126,11 @@ def fly_command(
 
     # Everything the user gave is checked before a socket is opened or a file written.
     flags = {
-        "sensor": _value(sensor),
+        "sensor": choice_value(sensor),
         "chunk_s": chunk_s,
         "flight_timeout_s": timeout,
         "seed": seed,
-        "pose_source": _value(pose_source),
+        "pose_source": choice_value(pose_source),
     }
     names = {"sensor": "--sensor", "chunk_s": "--chunk", "flight_timeout_s": "--timeout", "seed": "--seed",
              "pose_source": "--pose-source"}  # fmt: skip
@@ -161,10 +161,6 @@ def fly_command(
             f"[bold yellow]warning:[/] --on-complete {done['action']}: the vehicle answered {done['result']}; "
             "it holds where the mission ended"
         )
-
-
-def _value(choice: enum.Enum | None) -> str | None:
-    return None if choice is None else choice.value
 
 
 def _stop_on_sigterm() -> list[int]:

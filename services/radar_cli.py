@@ -13,7 +13,7 @@ from pathlib import Path
 
 import typer
 
-from services.cli_help import Group, command_for, config_option
+from services.cli_help import Group, choice_value, command_for, config_option
 from services.common import EXIT_CODES_HELP, console, fail
 
 radar_app = typer.Typer(
@@ -53,10 +53,6 @@ class IQOrder(str, enum.Enum):
 
     iq = "iq"
     qi = "qi"
-
-
-def _value(choice: enum.Enum | None) -> str | None:
-    return None if choice is None else choice.value
 
 
 def _read_cfg(path: Path):
@@ -201,7 +197,12 @@ def raw(
     from agents.radar.dca1000 import DCA1000Error, read_dca1000
     from services.common import ConfigError, describe, load_settings
 
-    flags = {"cfar_kind": _value(cfar), "mobf": mobf, "azel": azel, "doppler_window": _value(doppler_window)}
+    flags = {
+        "cfar_kind": choice_value(cfar),
+        "mobf": mobf,
+        "azel": azel,
+        "doppler_window": choice_value(doppler_window),
+    }
     try:
         overrides, source = load_settings(config_file, flags=flags)
         chain = RawChainConfig.from_radar_config(config, **overrides)
@@ -275,8 +276,8 @@ def simulate(
     from agents.radar.simulate import CaptureSimulation
     from services.common import ConfigError, load_config
 
-    flags = {"frames": frames, "snr_db": snr_db, "seed": seed, "adc_scale": adc_scale, "layout": _value(layout),
-             "iq_order": _value(iq_order)}  # fmt: skip
+    flags = {"frames": frames, "snr_db": snr_db, "seed": seed, "adc_scale": adc_scale, "layout": choice_value(layout),
+             "iq_order": choice_value(iq_order)}  # fmt: skip
     names = {"frames": "--frames", "snr_db": "--snr-db", "seed": "--seed", "adc_scale": "--adc-scale"}
     try:
         run = load_config(CaptureSimulation, config_file, flags=flags, flag_names=names)

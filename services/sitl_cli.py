@@ -15,7 +15,7 @@ from pathlib import Path
 
 import typer
 
-from services.cli_help import config_option
+from services.cli_help import choice_value, config_option
 from services.common import ConfigError, fail
 
 
@@ -32,10 +32,6 @@ class Autopilot(str, enum.Enum):
 
     px4 = "px4"
     ardupilot = "ardupilot"
-
-
-def _value(choice: enum.Enum | None) -> str | None:
-    return None if choice is None else choice.value
 
 
 def _floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ...]:
@@ -111,7 +107,7 @@ def sitl_command(
     from services.common import load_config
 
     flags: dict = {
-        "platform": _value(platform), "sysid": sysid, "connect": mavlink, "speedup": speedup, "autopilot": _value(autopilot),
+        "platform": choice_value(platform), "sysid": sysid, "connect": mavlink, "speedup": speedup, "autopilot": choice_value(autopilot),
         "telemetry_rate_hz": telemetry_rate, "raw_sensors": raw_sensors, "signing_key_hex": signing_key,
     }  # fmt: skip
     if home is not None:

@@ -26,7 +26,7 @@ from services.bus.codec import CLOUD_ENCODING, JSON_ENCODING, Encoded, Messages,
 from services.bus.flags import ConnectFlag, ListenFlag, ModeFlag, ZenohConfigFlag, bus_config
 from services.bus.session import Bus, BusConfig, BusError, Mode, open_session, zenoh_config
 from services.common import ConfigError
-from tests.bus_peers import free_endpoint, router_session
+from tests.bus_peers import expect_line, free_endpoint, router_session
 
 ROOT = Path(__file__).resolve().parents[1]
 WAIT_S = 15.0  # generous on two shared cores; a hang still fails
@@ -147,15 +147,7 @@ def peer():
 
 
 def _expect(process: subprocess.Popen, word: str) -> None:
-    """Read the peer's next line, which must be `word`, within the timeout."""
-    line: list[str] = []
-    reader = threading.Thread(target=lambda: line.append(process.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(WAIT_S)
-    if not line or line[0].strip() != word:
-        process.kill()
-        _, err = process.communicate(timeout=WAIT_S)
-        pytest.fail(f"peer said {line!r}, expected {word!r}; stderr:\n{err}")
+    expect_line(process, word, WAIT_S, "the peer")
 
 
 def _exits_promptly(process: subprocess.Popen, within_s: float = WAIT_S) -> float:

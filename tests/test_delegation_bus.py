@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 
@@ -30,7 +29,7 @@ from services.bus.codec import JSON_ENCODING, Encoded, Messages, encode_message
 from services.bus.session import BusConfig, Mode, open_session
 from services.delegation_host import CALLS, REPLIES, ZenohBroker
 from services.inputs import read_model, read_tst
-from tests.bus_peers import router_session
+from tests.bus_peers import expect_line, router_session
 from tst.geojson import GeoPolygon
 from tst.model import ScanMapSingleNode, ScanMapSingleParams
 
@@ -106,15 +105,7 @@ def hosts(router):
 
 
 def _expect(process: subprocess.Popen, word: str) -> None:
-    """Read the process's next line, which must be `word`, within the timeout."""
-    line: list[str] = []
-    reader = threading.Thread(target=lambda: line.append(process.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(WAIT_S)
-    if not line or line[0].strip() != word:
-        process.kill()
-        _, err = process.communicate(timeout=WAIT_S)
-        pytest.fail(f"the hosts said {line!r}, expected {word!r}; stderr:\n{err}")
+    expect_line(process, word, WAIT_S, "the hosts")
 
 
 def _wait_for_agents(broker: ZenohBroker, expected: list[str]) -> None:
