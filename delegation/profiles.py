@@ -94,6 +94,8 @@ class AgentProfile(BaseModel):
     turn_time_s: Annotated[float, Field(ge=0)] = 4.0  # stop-and-turn overhead per lane, hovering platforms
     reserve_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.2  # endurance kept back for contingencies
     keep_out_m: Annotated[float, Field(ge=0)] | None = None  # from no-fly zones; None: 30 m or the turn radius
+    # "rtk": RTK-grade positioning (bias ≤ 0.05 m), an absolute anchor that registration aligns the others to
+    positioning: Literal["gnss", "rtk"] = "gnss"
 
     @model_validator(mode="after")
     def _consistent(self) -> AgentProfile:

@@ -5,6 +5,7 @@ import pytest
 from services.bus.keys import (
     AgentKey,
     CloudKey,
+    RegisteredKey,
     KeyNameError,
     Keys,
     MapKey,
@@ -149,3 +150,16 @@ def test_built_keys_are_keys_zenoh_accepts_and_wildcards_match_them():
     assert not zenoh.KeyExpr(keys.every_agent("delegation/bid")).intersects(zenoh.KeyExpr(keys.delegate("uav1")))
     for key in (keys.submit(), keys.map("m1", "mesh"), keys.abort_delegation("a")):
         assert str(zenoh.KeyExpr(key)) == key
+
+
+def test_registered_chunks_and_corrections_have_keys_of_their_own():
+    keys = Keys()
+    assert keys.registered("m1", "uav1", 3) == "skyfuse/registered/m1/uav1/3"
+    assert keys.parse_registered(keys.registered("m1", "uav1", 3)) == RegisteredKey("m1", "uav1", 3)
+    assert keys.every_registered() == "skyfuse/registered/**"
+    assert keys.every_registered("m1") == "skyfuse/registered/m1/**"
+    assert keys.corrections("m1") == "skyfuse/missions/m1/corrections"
+    with pytest.raises(KeyNameError, match="registered chunk"):
+        keys.parse_registered(keys.cloud("m1", "uav1", 3))
+    with pytest.raises(KeyNameError, match="seq"):
+        keys.registered("m1", "uav1", -1)

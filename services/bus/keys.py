@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Literal, get_args
 
 AgentTopic = Literal["alive", "profile", "state", "delegation/bid", "delegation/delegate", "delegation/abort"]
-MissionTopic = Literal["goal", "plan", "status", "abort"]
+MissionTopic = Literal["goal", "plan", "status", "abort", "corrections"]
 MapLayer = Literal["cloud", "dem", "mesh"]
 
 DEFAULT_PREFIX = "skyfuse"
@@ -84,6 +84,15 @@ class CloudKey:
 
 
 @dataclass(frozen=True)
+class RegisteredKey:
+    """`registered/<mission>/<agent>/<seq>`: one agent's chunk after registration, for the map service."""
+
+    mission: str
+    agent: str
+    seq: int
+
+
+@dataclass(frozen=True)
 class MapKey:
     """`maps/<mission>/<layer>`."""
 
@@ -91,7 +100,7 @@ class MapKey:
     layer: MapLayer
 
 
-ParsedKey = AgentKey | ServiceKey | MissionKey | SubmitKey | CloudKey | MapKey
+ParsedKey = AgentKey | ServiceKey | MissionKey | SubmitKey | CloudKey | RegisteredKey | MapKey
 
 
 @dataclass(frozen=True)
@@ -203,6 +212,24 @@ class Keys:
             return self._join("clouds", check_mission_id(mission), "**")
         return self._join("clouds", check_mission_id(mission), check_id(agent, "agent id"), "*")
 
+    def corrections(self, mission: str) -> str:
+        """The registration service's per-agent correction transforms of the mission."""
+        return self.mission(mission, "corrections")
+
+    # registered/<mid>/<agent>/<seq>
+
+    def registered(self, mission: str, agent: str, seq: int) -> str:
+        """A cloud chunk after registration (the agent's correction applied): the same seq as the agent's chunk."""
+        if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+            raise KeyNameError(f"registered seq must be an integer ≥ 0, got {seq!r}")
+        return self._join("registered", check_mission_id(mission), check_id(agent, "agent id"), str(seq))
+
+    def every_registered(self, mission: str | None = None) -> str:
+        """Every registered chunk, of every mission or of one."""
+        if mission is None:
+            return self._join("registered", "**")
+        return self._join("registered", check_mission_id(mission), "**")
+
     # maps/<mid>/<layer>
 
     def map(self, mission: str, layer: MapLayer) -> str:
@@ -235,6 +262,8 @@ class Keys:
                 return MissionKey(check_mission_id(tail[0]), tail[1])  # type: ignore[arg-type]
             elif head == "clouds" and len(tail) == 3:
                 return CloudKey(check_mission_id(tail[0]), check_id(tail[1], "agent id"), _seq(tail[2]))
+            elif head == "registered" and len(tail) == 3:
+                return RegisteredKey(check_mission_id(tail[0]), check_id(tail[1], "agent id"), _seq(tail[2]))
             elif head == "maps" and len(tail) == 2 and tail[1] in get_args(MapLayer):
                 return MapKey(check_mission_id(tail[0]), tail[1])  # type: ignore[arg-type]
         except KeyNameError as exc:
@@ -246,6 +275,13 @@ class Keys:
         parsed = self.parse(key)
         if not isinstance(parsed, CloudKey):
             raise KeyNameError(f"key {key!r} is not a cloud chunk's (clouds/<mission>/<agent>/<seq>)")
+        return parsed
+
+    def parse_registered(self, key: str) -> RegisteredKey:
+        """The mission, agent and seq of a registered chunk's key."""
+        parsed = self.parse(key)
+        if not isinstance(parsed, RegisteredKey):
+            raise KeyNameError(f"key {key!r} is not a registered chunk's (registered/<mission>/<agent>/<seq>)")
         return parsed
 
     def _relative(self, key: str) -> str:
