@@ -27,7 +27,9 @@ def test_a_chunk_whose_header_is_not_a_chunk_meta_names_the_field():
     with pytest.raises(PayloadError, match="seq"):
         decode_chunk(*encoded)
     with pytest.raises(PayloadError, match="version"):
-        decode_chunk(*encode_cloud(_cloud(), {"kind": "cloud-chunk", "version": 2, "mission": "m", "agent": "a", "seq": 0}))
+        decode_chunk(
+            *encode_cloud(_cloud(), {"kind": "cloud-chunk", "version": 2, "mission": "m", "agent": "a", "seq": 0})
+        )
 
 
 def test_a_chunk_must_come_on_its_own_key():

@@ -5,11 +5,11 @@ import pytest
 from services.bus.keys import (
     AgentKey,
     CloudKey,
-    RegisteredKey,
     KeyNameError,
     Keys,
     MapKey,
     MissionKey,
+    RegisteredKey,
     ServiceKey,
     SubmitKey,
     check_id,

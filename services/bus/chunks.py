@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
 
 from mapping.cloud import PointCloud
 from services.bus.codec import MAX_BULK_BYTES, Bulk, Encoded, Payload, PayloadError, decode_cloud, encode_cloud
-from services.bus.keys import CloudKey, Keys, KeyNameError, RegisteredKey
+from services.bus.keys import CloudKey, KeyNameError, Keys, RegisteredKey
 from services.common import describe
 
 
