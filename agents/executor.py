@@ -257,6 +257,12 @@ class LeafFlight:
         if gen is not None:
             gen.close()  # runs the iteration's finally: cancel, join the worker, close the streams
 
+    def cancel(self) -> None:
+        """Abort the flight from another thread (an operator's abort): the bridge aborts (RTL or land) and returns,
+        and the iteration ends with what was captured, its last window included. `close` is the iterating
+        thread's way out; a generator cannot be closed from another thread while it runs."""
+        self._cancel.set()
+
     def join(self, timeout_s: float | None = None) -> None:
         """Wait for the worker (the bridge's fly_waypoints) to return."""
         if self._worker is not None:

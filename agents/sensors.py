@@ -1,4 +1,9 @@
-"""The simulated sensors an agent captures with (`make_sensor`), and the simulated world under a leaf they capture."""
+"""The simulated sensors an agent captures with (`make_sensor`), and the simulated world they capture.
+
+The world is under one leaf (`world_for_leaf`, `skyfuse fly`) or under a
+whole mission (`world_for_region`, `skyfuse agent`): every agent of a mission
+must capture the same world, or registration has nothing common to align.
+"""
 
 from __future__ import annotations
 
@@ -14,7 +19,10 @@ from services.common import describe
 from tst.model import ScanMapSingleNode
 
 if TYPE_CHECKING:
+    import shapely
+
     from agents.radar.filters import RadarPostFilterConfig
+    from tst.model import Node
 
 SensorKind = Literal["lidar", "camera", "radar"]
 SENSOR_KINDS: tuple[str, ...] = get_args(SensorKind)
@@ -122,3 +130,47 @@ def world_for_leaf(leaf: ScanMapSingleNode, home: LonLatAlt, *, seed: int = 0, m
     )
     corner_lon, corner_lat = utm2lonlat(x0, y0, crs)
     return World.generate(seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=alt0)
+
+
+def mission_region(plan: Node) -> shapely.Geometry:
+    """The lon/lat region a plan covers: its root's `region` when it has one, else the union of its scan leaves'.
+
+    A delegated plan's root is the scan's expansion (a `conc` of the parts,
+    no region of its own); the parts together are the scanned region.
+    """
+    import shapely
+
+    region = getattr(plan.params, "region", None)
+    if region is not None:
+        return region.to_shapely()
+    parts = [n.params.region.to_shapely() for _, n in plan.walk() if n.kind == "scan-map-single"]
+    if not parts:
+        raise AgentError(f"plan {plan.label} has no region and no scan-map-single leaf")
+    return shapely.union_all(parts)
+
+
+def world_for_region(region: shapely.Geometry, ground_alt_m: float, *, seed: int = 0, margin_m: float = 80.0):
+    """The simulated world (agents.sim.World.generate) under a lon/lat `region` plus `margin_m` of swath.
+
+    It depends on the region, the seed and the ground's altitude only (not on
+    any agent's home), so every agent of a mission builds the same one: give a
+    mission's vehicles one home altitude, since the world's ground is there
+    (`ground_alt_m`, metres AMSL, the vehicle's home altitude). The origin is
+    the south-west corner; the CRS is the region's UTM zone, the one the plan
+    was made in (`mapping.geo.utm_crs_for_bounds` of its bounds).
+    """
+    from agents.sim.world import World
+    from mapping.geo import geodetic2utm, utm2lonlat, utm_crs_for_bounds
+
+    lon_min, lat_min, lon_max, lat_max = (float(v) for v in region.bounds)
+    crs = utm_crs_for_bounds(lon_min, lat_min, lon_max, lat_max)
+    lon, lat = np.array([lon_min, lon_max, lon_min, lon_max]), np.array([lat_min, lat_min, lat_max, lat_max])
+    x, y, _ = geodetic2utm(lon, lat, np.zeros_like(lon), crs)
+    x0, y0 = float(np.min(x)) - margin_m, float(np.min(y)) - margin_m
+    size = (max(float(np.max(x)) + margin_m - x0, 240.0), max(float(np.max(y)) + margin_m - y0, 160.0))
+    corner_lon, corner_lat = utm2lonlat(x0, y0, crs)
+    world = World.generate(seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=float(ground_alt_m))
+    if world.crs == crs:
+        return world
+    # the corner fell in the next zone: the same scene, georeferenced in the region's (the plan's) zone
+    return World(world.site, world.origin_lonlat_alt, world.reflectors, world.reflectivity, crs=crs)

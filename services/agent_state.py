@@ -1,9 +1,14 @@
 """An agent's telemetry on `agents/<id>/state` (issue 12): the message, and a thread that publishes it at a rate.
 
-Until a MAVLink bridge is attached (a later part of `skyfuse agent`) an
-agent knows only its profile, so its state is where the fleet file puts it:
-the start, with no altitude, no leaf and no battery reading. `source` says
-which it is, so nobody mistakes a fleet file's start for a position fix.
+An agent without a vehicle (`skyfuse agent` with no `--mavlink`) knows only
+its profile, so its state is where the fleet file puts it: the start, with
+no altitude, no leaf and no battery reading. With a vehicle, the flight
+(`services.agent_flight`) fills it from the bridge: position, the leaf it
+flies and how far along, the chunks and points it has published, the
+battery. `source` says which it is, so nobody mistakes a fleet file's start
+for a position fix. The operator follows each mission's flight from these
+states (`leaf_state` for the mission named), so done and failed persist until
+the agent takes its next leaf.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from services.bus.session import Bus
 STATE_RATE_HZ = 2.0  # issue 12: agents/<id>/state at 2 Hz
 
 Fraction = Annotated[FiniteFloat, Field(ge=0, le=1)]
+LeafState = Literal["idle", "flying", "done", "failed"]
 
 
 class StatePosition(BaseModel):
@@ -46,7 +52,15 @@ class AgentState(BaseModel):
     source: Literal["fleet-start", "mavlink"] = Field(
         "fleet-start", description="fleet-start: the fleet file's start, no vehicle yet; mavlink: the bridge's fix"
     )
+    mission: str | None = Field(None, max_length=128, description="the mission of the leaf below; None: none yet")
+    leaf: str | None = Field(None, max_length=128, description="the scan-map-single leaf's id; None: none yet")
+    leaf_state: LeafState = Field(
+        "idle", description="idle: no leaf yet; flying; done or failed: the last leaf's end, until the next one"
+    )
     leaf_progress: Fraction | None = Field(None, description="share of the current leaf flown; None: no leaf")
+    chunks: int = Field(0, ge=0, description="cloud chunks published for the leaf so far")
+    points: int = Field(0, ge=0, description="points in those chunks")
+    message: str = Field("", max_length=1000, description="why a leaf failed, or what the agent is doing")
     battery_fraction: Fraction | None = Field(None, description="remaining charge; None: unknown")
 
 

@@ -21,6 +21,17 @@ def test_an_agent_without_a_vehicle_is_at_its_fleet_start_with_nothing_else_know
         "fleet-start", None, None, None
     )  # fmt: skip
     assert STATES.decode(encode_message(state).payload) == state
+    assert (state.mission, state.leaf, state.leaf_state, state.chunks, state.points, state.message) == (
+        None, None, "idle", 0, 0, ""
+    )  # fmt: skip
+
+
+def test_a_flying_state_round_trips_with_its_mission_leaf_and_counts():
+    state = resting_state(FLEET.get("rmax0")).model_copy(
+        update={"source": "mavlink", "mission": "m1", "leaf": "leaf-1", "leaf_state": "flying",
+                "leaf_progress": 0.25, "chunks": 3, "points": 1200, "battery_fraction": 0.8}
+    )  # fmt: skip
+    assert STATES.decode(encode_message(state).payload) == state
 
 
 @pytest.mark.parametrize(
@@ -30,6 +41,9 @@ def test_an_agent_without_a_vehicle_is_at_its_fleet_start_with_nothing_else_know
         ({"leaf_progress": -0.1}, "leaf_progress"),
         ({"time": "2026-12-21T12:00:00"}, "time"),  # a time without its zone is ambiguous on another machine
         ({"source": "guess"}, "source"),
+        ({"leaf_state": "landed"}, "leaf_state"),
+        ({"chunks": -1}, "chunks"),
+        ({"points": 1.5}, "points"),
         ({"speed": 3}, "speed"),
     ],
 )
