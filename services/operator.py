@@ -14,6 +14,12 @@ the `delegation` role lives inside this service for now. Each mission's
 status and plan go out through a latest publisher, so a client that
 subscribes after the reply still gets the latest at once.
 `missions/<mid>/abort` marks a mission aborted.
+
+It then follows the flight from the agents' states (`agents/*/state`) and
+tokens (`agents/*/alive`), for the agents the plan gives a leaf:
+
+    planned → flying (the first reports flying) → done (every one reports done),
+    or failed (one reports failed, or a flying one's token goes)
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import json
 import logging
 import queue
 import threading
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -31,8 +38,9 @@ from delegation.delegate import Delegator
 from delegation.intervals import interval_conflicts
 from delegation.plan import PlanConfig, default_mission_start
 from delegation.schedule import plan_network, with_windows
+from services.agent_state import STATES, AgentState
 from services.bus.codec import JSON_ENCODING, Encoded, Messages, PayloadError, encode_message
-from services.bus.keys import KeyNameError, Keys, MissionKey
+from services.bus.keys import AgentKey, KeyNameError, Keys, MissionKey
 from services.bus.session import Bus
 from services.delegation_host import MAX_DELEGATION_BYTES, ZenohBroker
 from services.store import MissionState, MissionStore, StoreError
@@ -110,6 +118,20 @@ class OperatorConfig(BaseModel):
     delegate_timeout_s: float = Field(30.0, gt=0, description="how long an award waits for the agent's answer")
 
 
+@dataclass
+class _Flight:
+    """A planned or flying mission the operator follows: its leaf agents, and what those that are done flew."""
+
+    agents: tuple[str, ...]
+    state: MissionState = MissionState.PLANNED
+    done: dict[str, tuple[int, int]] = field(default_factory=dict)  # agent → (chunks, points)
+
+
+def leaf_agents(plan: Node) -> tuple[str, ...]:
+    """The agents a plan gives a scan-map-single leaf, sorted."""
+    return tuple(sorted({n.agent for _, n in plan.walk() if n.kind == "scan-map-single" and n.agent}))
+
+
 def goal_of(submit: Submit) -> Node:
     """The goal TST of a submit, checked; TSTValidationError naming each node's path and field otherwise."""
     data = submit.goal
@@ -135,6 +157,8 @@ class OperatorService:
         self._jobs: queue.Queue[str | None] = queue.Queue()
         self._worker: threading.Thread | None = None
         self._stopping = threading.Event()  # the missions still queued stay submitted, for the next run to take
+        self._flights: dict[str, _Flight] = {}  # the missions followed, planned or flying
+        self._following = threading.Lock()  # the state and token callbacks, and the worker, update them
 
     def start(self) -> OperatorService:
         """Start the delegation worker, answer submits and aborts, then show the service alive."""
@@ -146,6 +170,8 @@ class OperatorService:
         declare = self._declared.append
         declare(self.bus.answer(self.keys.submit(), SUBMITS.decode, self._submit))
         declare(self.bus.answer(self.keys.every_mission("abort"), ABORTS.decode, self._abort))
+        declare(self.bus.subscribe(self.keys.every_agent("state"), STATES.decode, self._on_agent_state))
+        declare(self.bus.watch_alive(self.keys.every_agent("alive"), self._on_alive))
         declare(self.bus.token(self.keys.service_alive("operator")))
         return self
 
@@ -177,6 +203,11 @@ class OperatorService:
         for mission in self.store.missions(S.SUBMITTED):
             log.info("mission %s was submitted before the operator restarted; delegating it now", mission.id)
             self._jobs.put(mission.id)
+        for state in (S.PLANNED, S.FLYING):  # their agents' states say how the flight goes on
+            for mission in self.store.missions(state):
+                plan = self.store.plan(mission.id)
+                if plan is not None:
+                    self._follow(mission.id, leaf_agents(plan.tst), state)
 
     # queryables
 
@@ -248,17 +279,72 @@ class OperatorService:
                 if self.store.mission(mission_id).state != S.DELEGATING:
                     return  # aborted while delegating: the plan is not wanted any more
                 stored = self.store.add_plan(mission_id, plan)
-                agents = sorted({n.agent for _, n in plan.walk() if n.kind == "scan-map-single" and n.agent})
+                agents = leaf_agents(plan)
                 message = f"planned over {', '.join(agents) or 'no agent'}"
                 self.store.advance(mission_id, S.PLANNED, message)
         except StoreError as exc:
             log.error("cannot store the plan of mission %s: %s", mission_id, exc)
             self._end(mission_id, S.FAILED, f"cannot store the plan: {exc}")
             return
+        self._follow(mission_id, agents, S.PLANNED)  # before the plan goes out: the first states may come at once
         self._publish(
             self.keys.plan(mission_id), PlanMessage(mission=mission_id, plan_version=stored.version, tst=to_data(plan))
         )
         self._publish_status(Status(mission=mission_id, state=S.PLANNED, message=message))
+
+    # following the flight
+
+    def _follow(self, mission_id: str, agents: tuple[str, ...], state: MissionState) -> None:
+        if agents:
+            with self._following:
+                self._flights[mission_id] = _Flight(agents, state)
+
+    def _on_agent_state(self, key: str, state: AgentState) -> None:
+        """planned → flying at the first leaf agent flying; → done when all are done; → failed at one failed."""
+        if state.mission is None:
+            return
+        with self._following:
+            flight = self._flights.get(state.mission)
+            if flight is None or state.agent not in flight.agents:
+                return
+            moves: list[tuple[MissionState, str]] = []
+            if state.leaf_state == "failed":
+                moves.append((S.FAILED, f"agent {state.agent} failed: {state.message or 'no reason given'}"))
+            elif state.leaf_state in ("flying", "done") and flight.state == S.PLANNED:
+                moves.append((S.FLYING, f"{state.agent} started its leaf"))  # a done before any flying state still flew
+            if state.leaf_state == "done":
+                flight.done[state.agent] = (state.chunks, state.points)
+                if set(flight.done) == set(flight.agents):
+                    chunks = sum(c for c, _ in flight.done.values())
+                    points = sum(p for _, p in flight.done.values())
+                    moves.append((S.DONE, f"flown by {', '.join(flight.agents)}: {chunks} chunks, {points} points"))
+            self._advance_flight(state.mission, flight, moves)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        """A leaf agent of a flying mission, not done yet, whose token goes: the mission fails."""
+        if alive:
+            return
+        try:
+            parsed = self.keys.parse(key)
+        except KeyNameError:
+            return
+        if not isinstance(parsed, AgentKey):
+            return
+        with self._following:
+            for mission_id, flight in list(self._flights.items()):
+                if flight.state == S.FLYING and parsed.agent in flight.agents and parsed.agent not in flight.done:
+                    reason = f"agent {parsed.agent} left the bus while flying"
+                    self._advance_flight(mission_id, flight, [(S.FAILED, reason)])
+
+    def _advance_flight(self, mission_id: str, flight: _Flight, moves: list[tuple[MissionState, str]]) -> None:
+        """Make the moves in order (under `_following`); a final state, or one refused (aborted), ends following."""
+        for state, message in moves:
+            if state == S.FAILED:
+                log.warning("mission %s failed: %s", mission_id, message)
+            if not self._move(mission_id, state, message) or state.is_terminal:
+                self._flights.pop(mission_id, None)
+                return
+            flight.state = state
 
     def _move(self, mission_id: str, state: MissionState, message: str) -> bool:
         """Advance and publish; False when the mission cannot move there (aborted meanwhile)."""

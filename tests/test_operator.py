@@ -97,7 +97,7 @@ def system(serve_all):
 
 def test_a_submitted_goal_is_planned_over_both_agents_and_stored(system):
     endpoint, store_file = system
-    done = _skyfuse("submit", str(GOAL), "--wait", "--timeout", str(WAIT_S), "-e", endpoint)
+    done = _skyfuse("submit", str(GOAL), "--wait", "--until", "planned", "--timeout", str(WAIT_S), "-e", endpoint)
     assert done.returncode == 0, done.stderr
     mission = done.stdout.splitlines()[0].removeprefix("mission ")
     assert "scan-map-single" in done.stdout
@@ -250,3 +250,138 @@ def test_missions_still_queued_at_close_stay_submitted_for_the_next_run(tmp_path
             operator.close()
         assert store.mission(answers[0].value.mission).state == MissionState.SUBMITTED
         assert read_tst(GOAL).label == store.mission(answers[0].value.mission).goal.label
+
+
+# Following the flight: an operator in this process, its missions already planned in the store, and the agents'
+# states and tokens from other sessions, as `skyfuse agent --mavlink` would send them.
+
+REGION = {"type": "Polygon", "coordinates": [[[15.0, 58.5], [15.002, 58.5], [15.002, 58.5009], [15.0, 58.5]]]}
+
+
+def _planned(store: MissionStore, agents: list[str]) -> str:
+    from services.inputs import read_tst
+    from tst.model import node_from_dict
+
+    leaves = [{"kind": "scan-map-single", "agent": a, "params": {"region": REGION}} for a in agents]
+    mission = store.add_mission(read_tst(GOAL)).id
+    store.advance(mission, MissionState.DELEGATING, "delegating")
+    store.add_plan(mission, node_from_dict({"kind": "conc", "children": leaves}))
+    store.advance(mission, MissionState.PLANNED, f"planned over {', '.join(agents)}")
+    return mission
+
+
+class _Agents:
+    """Agents' states put from a session of their own, and the missions' statuses as a client sees them."""
+
+    def __init__(self, bus) -> None:
+        from services.bus.session import wait_for_subscribers
+
+        self.bus, self.seen, self.lock = bus, {}, threading.Lock()
+        self.publishers = {a: bus.publisher(bus.keys.state(a), JSON_ENCODING) for a in ("fw0", "rmax0")}
+        for publisher in self.publishers.values():
+            assert wait_for_subscribers(publisher, WAIT_S), "the operator does not subscribe to agents' states"
+        bus.subscribe_latest(bus.keys.every_mission("status"), STATUSES.decode, self._on_status)
+
+    def _on_status(self, key, status) -> None:
+        with self.lock:
+            self.seen[status.mission] = status
+
+    def status(self, mission: str):
+        with self.lock:
+            return self.seen.get(mission)
+
+    def report(self, agent: str, mission: str, leaf_state: str, until: MissionState | None = None, **fields):
+        """Put the agent's state at 10 Hz until the mission's status is `until` (once when None); that status."""
+        from services.agent_state import resting_state
+        from tests.test_delegation_bus import FLEET
+
+        state = resting_state(FLEET.get(agent)).model_copy(
+            update={"mission": mission, "leaf": "leaf", "leaf_state": leaf_state, **fields}
+        )
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            self.publishers[agent].put(encode_message(state).payload)
+            status = self.status(mission)
+            if until is None or (status is not None and status.state == until):
+                return status
+            assert time.monotonic() < deadline, f"mission {mission} is {status}, not {until}"
+            time.sleep(0.1)
+
+
+@pytest.fixture
+def following(tmp_path):
+    from services.operator import OperatorService
+    from tests.bus_peers import router_session
+
+    with MissionStore(tmp_path / "missions.db") as store:
+        missions = {name: _planned(store, agents) for name, agents in
+                    [("flown", ["fw0", "rmax0"]), ("left", ["rmax0"]), ("failed", ["fw0"])]}  # fmt: skip
+        with router_session() as router, OperatorService(router, store):  # it follows the planned ones it finds
+            with open_session(BusConfig(mode=Mode.client, connect=[router.endpoint])) as bus:
+                yield store, missions, _Agents(bus), router.endpoint
+
+
+def test_a_mission_goes_flying_at_its_first_agent_and_done_when_every_leaf_agent_is(following):
+    store, missions, agents, _ = following
+    mission = missions["flown"]
+    agents.report("rmax0", missions["left"], "idle")  # another mission's, or no leaf: nothing moves
+    flying = agents.report("fw0", mission, "flying", until=MissionState.FLYING, leaf_progress=0.2)
+    assert flying.message == "fw0 started its leaf"
+    agents.report("rmax0", mission, "done", chunks=3, points=100)
+    time.sleep(1.0)
+    assert agents.status(mission).state == MissionState.FLYING  # fw0 is still flying
+    done = agents.report("fw0", mission, "done", until=MissionState.DONE, chunks=2, points=50)
+    assert done.message == "flown by fw0, rmax0: 5 chunks, 150 points"
+    assert [s.state for s in store.status(mission)][-3:] == [MissionState.PLANNED, MissionState.FLYING,
+                                                             MissionState.DONE]  # fmt: skip
+    assert store.mission(missions["left"]).state == MissionState.PLANNED
+
+
+def test_a_flying_mission_fails_when_its_agent_leaves_the_bus_or_reports_a_failure(following):
+    store, missions, agents, endpoint = following
+    with open_session(BusConfig(mode=Mode.client, connect=[endpoint])) as rmax0:
+        rmax0.token(rmax0.keys.alive("rmax0"))
+        agents.report("rmax0", missions["left"], "flying", until=MissionState.FLYING)
+    deadline = time.monotonic() + WAIT_S
+    while (status := agents.status(missions["left"])).state != MissionState.FAILED:
+        assert time.monotonic() < deadline, status
+        time.sleep(0.05)
+    assert status.message == "agent rmax0 left the bus while flying"
+    failed = agents.report("fw0", missions["failed"], "failed", until=MissionState.FAILED, message="link lost")
+    assert failed.message == "agent fw0 failed: link lost"
+    assert store.mission(missions["failed"]).state == MissionState.FAILED
+    assert store.mission(missions["flown"]).state == MissionState.PLANNED  # fw0's failure was another mission's
+
+
+@pytest.mark.parametrize("ending", ["done", "failed"])
+def test_submit_wait_follows_the_flight_to_its_end_with_a_bar_per_agent(system, ending):
+    """The agents' states (sent from here, as flying agents would) move the mission; submit exits with its end."""
+    endpoint, store_file = system
+    submit = _start([sys.executable, "-m", "services.cli", "submit", str(GOAL), "--wait", "--timeout",
+                     str(2 * WAIT_S), "-e", endpoint])  # fmt: skip
+    try:
+        mission = _line(submit, "mission ").split()[1]
+        with open_session(BusConfig(mode=Mode.client, connect=[endpoint])) as bus:
+            agents = _Agents(bus)
+            agents.report("rmax0", mission, "flying", until=MissionState.FLYING, leaf_progress=0.5, chunks=1)
+            agents.report("rmax0", mission, "done", chunks=3, points=100, leaf_progress=1.0)
+            if ending == "done":
+                agents.report("fw0", mission, "done", until=MissionState.DONE, chunks=2, points=50, leaf_progress=1.0)
+            else:
+                agents.report("fw0", mission, "failed", until=MissionState.FAILED, message="no heartbeat")
+        out, err = submit.communicate(timeout=WAIT_S)
+    finally:
+        if submit.poll() is None:
+            submit.kill()
+            submit.communicate(timeout=WAIT_S)
+    assert "scan-map-single" in out and "/fw0 " in out, out  # the plan tree, once planned
+    assert "planned: planned over fw0, rmax0" in err and "flying: rmax0 started its leaf" in err, err
+    assert "rmax0 done" in err and "100 points" in err, err  # rmax0's bar, at its end
+    if ending == "done":
+        assert submit.returncode == 0, err
+        assert out.strip().splitlines()[-1] == f"mission {mission} done: flown by fw0, rmax0: 5 chunks, 150 points"
+    else:
+        assert submit.returncode == 1, err
+        assert f"error: mission {mission} failed: agent fw0 failed: no heartbeat" in err, err
+    with MissionStore(store_file) as store:
+        assert store.mission(mission).state == MissionState(ending)
