@@ -115,21 +115,29 @@ def world_for_leaf(leaf: ScanMapSingleNode, home: LonLatAlt, *, seed: int = 0, m
     The origin is the south-west corner in the home's UTM zone, at the home's
     altitude (so the vehicle takes off from about the world's ground).
     """
-    from agents.sim.world import World
-    from mapping.geo import geodetic2utm, utm2lonlat, utm_crs_for_bounds
+    from mapping.geo import utm_crs_for_bounds
 
     lon0, lat0, alt0 = (float(v) for v in home)
     crs = utm_crs_for_bounds(lon0, lat0, lon0, lat0)
     lon = np.array([w.lon for w in leaf.params.path] + [lon0])
     lat = np.array([w.lat for w in leaf.params.path] + [lat0])
+    return _world_around(lon, lat, crs, alt0, seed, margin_m)
+
+
+def _world_around(lon: np.ndarray, lat: np.ndarray, crs, ground_alt_m: float, seed: int, margin_m: float):
+    """World.generate over the points' bounds in `crs` plus `margin_m` (at least 240 × 160 m), its SW corner the
+    origin, its ground at `ground_alt_m`; georeferenced in `crs` even when the corner falls in the next zone."""
+    from agents.sim.world import World
+    from mapping.geo import geodetic2utm, utm2lonlat
+
     x, y, _ = geodetic2utm(lon, lat, np.zeros_like(lon), crs)
     x0, y0 = float(np.min(x)) - margin_m, float(np.min(y)) - margin_m
-    size = (
-        max(float(np.max(x)) + margin_m - x0, 240.0),
-        max(float(np.max(y)) + margin_m - y0, 160.0),
-    )
+    size = (max(float(np.max(x)) + margin_m - x0, 240.0), max(float(np.max(y)) + margin_m - y0, 160.0))
     corner_lon, corner_lat = utm2lonlat(x0, y0, crs)
-    return World.generate(seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=alt0)
+    world = World.generate(seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=float(ground_alt_m))
+    if world.crs == crs:
+        return world
+    return World(world.site, world.origin_lonlat_alt, world.reflectors, world.reflectivity, crs=crs)
 
 
 def mission_region(plan: Node) -> shapely.Geometry:
@@ -159,18 +167,9 @@ def world_for_region(region: shapely.Geometry, ground_alt_m: float, *, seed: int
     the south-west corner; the CRS is the region's UTM zone, the one the plan
     was made in (`mapping.geo.utm_crs_for_bounds` of its bounds).
     """
-    from agents.sim.world import World
-    from mapping.geo import geodetic2utm, utm2lonlat, utm_crs_for_bounds
+    from mapping.geo import utm_crs_for_bounds
 
     lon_min, lat_min, lon_max, lat_max = (float(v) for v in region.bounds)
     crs = utm_crs_for_bounds(lon_min, lat_min, lon_max, lat_max)
     lon, lat = np.array([lon_min, lon_max, lon_min, lon_max]), np.array([lat_min, lat_min, lat_max, lat_max])
-    x, y, _ = geodetic2utm(lon, lat, np.zeros_like(lon), crs)
-    x0, y0 = float(np.min(x)) - margin_m, float(np.min(y)) - margin_m
-    size = (max(float(np.max(x)) + margin_m - x0, 240.0), max(float(np.max(y)) + margin_m - y0, 160.0))
-    corner_lon, corner_lat = utm2lonlat(x0, y0, crs)
-    world = World.generate(seed, size, (float(corner_lon), float(corner_lat)), origin_alt_m=float(ground_alt_m))
-    if world.crs == crs:
-        return world
-    # the corner fell in the next zone: the same scene, georeferenced in the region's (the plan's) zone
-    return World(world.site, world.origin_lonlat_alt, world.reflectors, world.reflectivity, crs=crs)
+    return _world_around(lon, lat, crs, ground_alt_m, seed, margin_m)

@@ -95,6 +95,17 @@ def test_an_unknown_id_fails_in_one_line_naming_the_fleets_ids():
     assert result.stderr.strip().splitlines() == [f"error: --id 'ghost' is not in {FLEET_FILE}; its agents: rmax0, fw0"]
 
 
+def test_a_bad_agent_config_or_mavlink_url_fails_in_one_line_before_joining_the_bus(tmp_path):
+    config = tmp_path / "agent.yaml"
+    config.write_text("sensor: sonar\n")
+    result = _run("agent", "--fleet", str(FLEET_FILE), "--id", "rmax0", "-c", str(config), "--mavlink", "udpin:x")
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and len(lines) == 1 and "sensor" in lines[0] and str(config) in lines[0], lines
+    result = _run("agent", "--fleet", str(FLEET_FILE), "--id", "rmax0", "--mavlink", "carrier-pigeon:1")
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and len(lines) == 1 and "carrier-pigeon:1" in lines[0], lines
+
+
 def test_status_without_a_router_fails_in_one_line():
     endpoint = free_endpoint()
     result = _run("status", "-e", endpoint, "--timeout", "1")
