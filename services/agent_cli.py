@@ -61,6 +61,7 @@ def agent_command(
              skyfuse agent --fleet examples/motala/fleet.yaml --id rmax0 --mavlink udpin:127.0.0.1:14550
              -m client -e tcp/127.0.0.1:7447
     """
+    import logging
     import os
     import signal
     import threading
@@ -95,6 +96,8 @@ def agent_command(
         fail(f"--id {agent_id!r} is not in {fleet}; its agents: {', '.join(a.id for a in fleet_model.agents)}")
     module = DelegationModule(profile, plan_settings.coverage)
 
+    # the flights' lines (a leaf queued, flown, failed; a payload refused) on stderr, as `skyfuse serve` logs
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())  # leave through the `with` blocks, which take it off the bus

@@ -293,7 +293,7 @@ class AgentFlight:
         with self._lock:
             status = self._statuses.get(job.mission)
         if status is not None and status.state == MissionState.ABORTED:
-            failure = f"the mission was aborted ({status.message}); the vehicle returned to launch"
+            failure = f"the mission was aborted ({status.message}); the vehicle was sent home (RTL)"
         elif failure is None:
             failure = f"the flight did not complete: {report.abort_reason if report is not None else 'no report'}"
         return "failed", failure, tuple(published)

@@ -177,7 +177,7 @@ def test_an_aborted_mission_sends_the_vehicle_home_and_the_state_says_why(flying
     failed = wait_until(lambda: any(s.leaf_state == "failed" for s in operator.mission_states("m2")), WAIT_S, 0.1)
     assert failed, log_tail(agent_log)
     final = [s for s in operator.mission_states("m2") if s.leaf_state == "failed"][-1]
-    assert "aborted (operator says stop)" in final.message and "returned to launch" in final.message
+    assert "aborted (operator says stop)" in final.message and "sent home (RTL)" in final.message
     events = sitl_log.read_text()[len(flown_before) :]
     assert "mode RTL" in events, events
     chunks = operator.mission_chunks("m2")
@@ -206,6 +206,15 @@ def test_every_agent_of_a_mission_builds_the_same_world_from_the_plans_region():
     lon_min, lat_min, _, _ = region.bounds
     lon0, lat0, alt0 = worlds[0].origin_lonlat_alt
     assert lon0 < lon_min and lat0 < lat_min and alt0 == 100.0  # the margin is south-west of the region
+
+
+def test_a_region_by_a_zone_boundary_gets_its_own_zone_even_when_the_margin_crosses_it():
+    import shapely
+
+    region = shapely.box(18.0005, 58.5, 18.003, 58.501)  # UTM 34N; 80 m of margin reach back into 33N
+    world = world_for_region(region, 50.0)
+    assert world.crs.to_epsg() == 32634
+    assert world.origin_lonlat_alt[0] < 18.0  # the corner itself lies in 33N
 
 
 def test_the_sensor_is_the_config_files_else_the_profiles_first():
