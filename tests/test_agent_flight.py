@@ -185,6 +185,21 @@ def test_an_aborted_mission_sends_the_vehicle_home_and_the_state_says_why(flying
         assert wait_until(lambda: any(c.meta.last for c in operator.mission_chunks("m2")), 5.0)
 
 
+def test_sigterm_during_a_flight_sends_the_vehicle_home_and_exits_0(flying):
+    operator, sitl_log, agent_log, process = flying
+    flown_before = sitl_log.read_text()
+    operator.plan("m3", _plan())
+    started = wait_until(
+        lambda: any((s.leaf_progress or 0) > 0 for s in operator.mission_states("m3")), 2 * WAIT_S, 0.1
+    )  # the vehicle lands after the last test's abort first
+    assert started, log_tail(agent_log)
+    process.terminate()
+    assert process.wait(WAIT_S) == 0, log_tail(agent_log)
+    assert wait_until(lambda: "mode RTL" in sitl_log.read_text()[len(flown_before) :], 10.0), log_tail(sitl_log)
+    assert "agent q0 left the bus" in agent_log.read_text()
+    assert "Traceback" not in agent_log.read_text(), log_tail(agent_log)
+
+
 def test_without_a_vehicle_the_agent_fails_in_one_line():
     fleet = Path(__file__).parents[1] / "examples/motala/fleet.yaml"
     done = subprocess.run(
