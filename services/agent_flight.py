@@ -31,8 +31,6 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-import zenoh
-
 from agents.agent import Agent, AgentConfig
 from agents.errors import AgentError
 from agents.executor import FlightProgress, LeafFlight
@@ -328,14 +326,7 @@ class AgentFlight:
             sent_at=time.time(),
         )
         encoded = encode_chunk(chunk.cloud, meta)
-        # BLOCK whatever the size (Bus.put blocks only for big ones): a dropped chunk is a hole in the map,
-        # a dropped last chunk leaves the map never final
-        self.bus.session.put(
-            self.keys.cloud(mission, self.id, seq),
-            encoded.payload,
-            encoding=encoded.encoding,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        self.bus.put(self.keys.cloud(mission, self.id, seq), encoded)  # bulk: it blocks rather than drop
         published[0] += 1
         published[1] += len(chunk.cloud)
         self._set(chunks=base[0] + published[0], points=base[1] + published[1])

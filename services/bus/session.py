@@ -24,7 +24,16 @@ import zenoh
 import zenoh.ext
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
-from services.bus.codec import ERROR_REPLIES, Encoded, ErrorReply, Payload, PayloadError, encode_message
+from services.bus.codec import (
+    CLOUD_ENCODING,
+    ERROR_REPLIES,
+    GRID_ENCODING,
+    Encoded,
+    ErrorReply,
+    Payload,
+    PayloadError,
+    encode_message,
+)
 from services.bus.keys import DEFAULT_PREFIX, Keys, check_prefix
 from services.common import ConfigError
 
@@ -155,7 +164,7 @@ class Bus:
     # publishing
 
     def put(self, key: str, encoded: Encoded) -> None:
-        """One sample; a big one blocks when the network is congested instead of being dropped."""
+        """One sample; bulk data or a big one blocks when the network is congested instead of being dropped."""
         self.session.put(key, encoded.payload, encoding=encoded.encoding, congestion_control=_congestion(encoded))
 
     def publisher(self, key: str, encoding: zenoh.Encoding, big: bool = False) -> zenoh.Publisher:
@@ -352,7 +361,9 @@ def _error_text(error: zenoh.ReplyError | None) -> str:
 
 
 def _congestion(encoded: Encoded) -> zenoh.CongestionControl:
-    big = len(encoded.payload) >= BIG_PAYLOAD_BYTES
+    # Bulk data (a cloud chunk, a grid) blocks whatever its size: a dropped chunk is a hole in the map.
+    bulk = encoded.encoding in (CLOUD_ENCODING, GRID_ENCODING)
+    big = bulk or len(encoded.payload) >= BIG_PAYLOAD_BYTES
     return zenoh.CongestionControl.BLOCK if big else zenoh.CongestionControl.DROP
 
 
