@@ -77,21 +77,9 @@ def write_geotiff(
     crs, frame = _crs_and_frame(crs, frame)
     if layers is None:
         layers = {"elevation": dem.elevation, "variance": dem.variance, "count": dem.count, "filled": dem.filled}
-    if not layers:
-        raise ValueError("no layers to write")
-    outside = ~np.isfinite(dem.elevation)
-    bands = []
-    for name, layer in layers.items():
-        array = np.asarray(layer, dtype=np.float64)
-        if array.shape != dem.grid.shape:
-            raise ValueError(f"layer {name!r} has shape {array.shape}, the DEM's grid {dem.grid.shape}")
-        unknown = outside & ~(array == 0.0) if name in BLOCKED_WITHOUT_ELEVATION else outside
-        bands.append(np.where(unknown, np.nan, _to_crs_units(name, array, frame)).astype(np.float32))
-
-    grid, units = dem.grid, frame.units
-    pixel = grid.resolution / units.horizontal_m
-    west = frame.origin[0] + grid.x0 / units.horizontal_m
-    north = frame.origin[1] + grid.y0 / units.horizontal_m
+    bands = list(crs_bands(dem, layers, frame).values())
+    grid = dem.grid
+    west, pixel, _, north, _, _ = north_up_transform(dem, frame)
     profile = dict(
         driver="GTiff",
         width=grid.nx,
@@ -120,6 +108,31 @@ def write_geotiff(
                     tif.update_tags(index, meaning=BAND_MEANINGS[name])
             tif.update_tags(resolution_m=f"{grid.resolution:g}", nodata="NaN where the DEM has no elevation")
     return Path(path)
+
+
+def crs_bands(dem: DEM, layers: Mapping[str, np.ndarray], frame: MetricFrame) -> dict[str, np.ndarray]:
+    """`layers` as the GeoTIFF's float32 bands: in the CRS's units, NaN where the DEM has no elevation
+    (traversability keeps its 0 there: blocked, not unknown). The map service sends these on the bus."""
+    if not layers:
+        raise ValueError("no layers to write")
+    outside = ~np.isfinite(dem.elevation)
+    bands = {}
+    for name, layer in layers.items():
+        array = np.asarray(layer, dtype=np.float64)
+        if array.shape != dem.grid.shape:
+            raise ValueError(f"layer {name!r} has shape {array.shape}, the DEM's grid {dem.grid.shape}")
+        unknown = outside & ~(array == 0.0) if name in BLOCKED_WITHOUT_ELEVATION else outside
+        bands[name] = np.where(unknown, np.nan, _to_crs_units(name, array, frame)).astype(np.float32)
+    return bands
+
+
+def north_up_transform(dem: DEM, frame: MetricFrame) -> tuple[float, float, float, float, float, float]:
+    """GDAL's geotransform of the DEM's grid in the CRS: (west, pixel, 0, north, 0, −pixel)."""
+    grid, units = dem.grid, frame.units
+    pixel = grid.resolution / units.horizontal_m
+    west = float(frame.origin[0] + grid.x0 / units.horizontal_m)
+    north = float(frame.origin[1] + grid.y0 / units.horizontal_m)
+    return (west, pixel, 0.0, north, 0.0, -pixel)
 
 
 def write_mesh(path: os.PathLike | str, dem: DEM, frame: MetricFrame | None = None) -> Path:

@@ -242,6 +242,12 @@ class Keys:
         """Every layer of the mission's map."""
         return self._join("maps", check_mission_id(mission), "*")
 
+    def every_map(self, layer: MapLayer) -> str:
+        """`maps/*/<layer>`: one queryable for that layer of every mission's map."""
+        if layer not in get_args(MapLayer):
+            raise KeyNameError(f"unknown map layer {layer!r}; known: {', '.join(get_args(MapLayer))}")
+        return self._join("maps", "*", layer)
+
     # parsing
 
     def parse(self, key: str) -> ParsedKey:
