@@ -424,6 +424,9 @@ from services.status_cli import status_command  # noqa: E402
 
 app.command("agent", cls=command_for(), epilog=EXIT_CODES_HELP)(agent_command)
 app.command("status", cls=command_for(), epilog=EXIT_CODES_HELP)(status_command)
+from services.map_cli import map_app  # noqa: E402  (typer only; the commands open the bus)
+
+app.add_typer(map_app, name="map")
 
 if __name__ == "__main__":
     app()

@@ -17,6 +17,7 @@ import typer
 from services.bus.flags import ConnectFlag, ListenFlag, ModeFlag, ZenohConfigFlag
 from services.common import fail
 
+DEFAULT_STORE = Path("skyfuse-missions.db")
 SERVE_EXIT_CODES = (
     "Exit codes: 0 stopped by Ctrl-C or SIGTERM, 1 bad input (a store or a session that cannot open), 2 bad usage."
 )
@@ -28,6 +29,7 @@ class Role(str, enum.Enum):
     router = "router"
     operator = "operator"
     delegation = "delegation"
+    maps = "maps"
     all = "all"
 
 
@@ -35,11 +37,15 @@ def serve_command(
     roles: list[Role] = typer.Argument(
         ...,
         metavar="ROLE…",
-        help="router, operator, delegation or all. Delegation runs inside the operator for now: "
+        help="router, operator, delegation, maps or all. Delegation runs inside the operator for now: "
         "delegation alone is the operator.",
     ),
-    store: Path = typer.Option(
-        Path("skyfuse-missions.db"), "--store", metavar="FILE", help="The mission store (SQLite) of the operator."
+    store: Path | None = typer.Option(
+        None,
+        "--store",
+        metavar="FILE",
+        help=f"The mission store (SQLite) of the operator, default {DEFAULT_STORE}; the maps role records its "
+        "versions in the operator's store, or alone in this one when it is given.",
     ),
     mode: ModeFlag = None,
     connect: ConnectFlag = None,
@@ -58,7 +64,7 @@ def serve_command(
 
     wanted = set(roles)
     if Role.all in wanted:
-        wanted = {Role.router, Role.operator, Role.delegation}
+        wanted = {Role.router, Role.operator, Role.delegation, Role.maps}
     if Role.router in wanted and mode not in (None, Mode.router):
         fail(f"the router role runs a Zenoh router; --mode {mode.value} contradicts it", code=2)
     if Role.router in wanted:
@@ -77,9 +83,16 @@ def serve_command(
     try:
         with ExitStack() as running:
             session = running.enter_context(open_session(bus))
+            missions = None
             if wanted & {Role.operator, Role.delegation}:
-                missions = running.enter_context(MissionStore(store))
+                missions = running.enter_context(MissionStore(store or DEFAULT_STORE))
                 running.enter_context(OperatorService(session, missions))
+            if Role.maps in wanted:
+                from services.maps_service import MapsService
+
+                if missions is None and store is not None:  # alone, it keeps map versions only when asked
+                    missions = running.enter_context(MissionStore(store))
+                running.enter_context(MapsService(session, store=missions))
             where = ", ".join(bus.listen) or ", ".join(bus.connect) or "scouting"
             console().print(f"serving {names} on {where}", markup=False)
             while not stop.wait(0.5):  # a timed wait, so the signal handler runs promptly
