@@ -13,6 +13,7 @@ Heavy modules are imported inside the commands so that `--help` is instant.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -30,6 +31,10 @@ FOLLOW_EXIT_CODES = (
     "Exit codes: 0 a final version written, 1 the mission failed or was aborted, or bad input or failed work, "
     "2 bad usage, 3 no final version within --timeout, 130 Ctrl-C, 143 SIGTERM (versions already written stay)."
 )
+MissionArg = Annotated[str, typer.Argument(metavar="MISSION", help="The mission id, as submit printed it.")]
+OutOption = Annotated[
+    Path, typer.Option("--out", "-o", metavar="DIR", help="Folder for v<NNNN>/{dem.tif,cloud.laz,version.json}.")
+]
 ASK_TRIES = 3  # a new version may come out between the two layers' queries: ask again
 
 
@@ -41,10 +46,8 @@ def _reachable_bus(bus, timeout_s: float) -> None:
 
 
 def map_get_command(
-    mission: str = typer.Argument(..., metavar="MISSION", help="The mission id, as submit printed it."),
-    out: Path = typer.Option(
-        ..., "--out", "-o", metavar="DIR", help="Folder for v<NNNN>/{dem.tif,cloud.laz,version.json}."
-    ),
+    mission: MissionArg,
+    out: OutOption,
     bbox: str | None = typer.Option(
         None,
         "--bbox",
@@ -123,10 +126,8 @@ def _ask_layer(bus, key: str, request, decode, timeout_s: float):
 
 
 def map_follow_command(
-    mission: str = typer.Argument(..., metavar="MISSION", help="The mission id, as submit printed it."),
-    out: Path = typer.Option(
-        ..., "--out", "-o", metavar="DIR", help="Folder for v<NNNN>/{dem.tif,cloud.laz,version.json}."
-    ),
+    mission: MissionArg,
+    out: OutOption,
     timeout: float | None = typer.Option(
         None, "--timeout", metavar="S", min=0.1, help="Give up (exit 3) if no final version came in S seconds."
     ),

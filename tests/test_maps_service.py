@@ -397,3 +397,32 @@ def test_the_service_answers_a_query_for_every_mission_under_one_queryable(bus, 
     with open_session(BusConfig(mode=Mode.client, connect=[bus.endpoint])) as client:
         answers = client.ask(client.keys.map("nobody", "cloud"), None, decode_dem_layer, 10.0)
     assert [a.error for a in answers] == ["unknown mission nobody: this maps service has heard nothing of it"]
+
+
+@pytest.mark.parametrize("topic", ["plan", "status"])
+def test_bad_plans_and_statuses_are_dropped_with_a_log_line_and_the_next_valid_one_works(bus, maps, topic):
+    mission = f"fuzz-{topic}"
+    key = bus.keys.mission(mission, topic)
+    limit = 16 << 20 if topic == "plan" else 1 << 20
+    bad = {
+        "malformed": b"{not json",
+        "unknown kind": json.dumps({"kind": "plan-ish", "version": 1, "mission": mission}).encode(),
+        "wrong version": json.dumps({"kind": topic, "version": 9, "mission": mission}).encode(),
+        "oversized": json.dumps({"kind": topic, "version": 1, "mission": mission, "x": "y" * limit}).encode(),
+    }
+    before = maps.count(f"dropped a payload on {key}")
+    for payload in bad.values():
+        bus.put(key, Encoded(payload, JSON_ENCODING))
+    deadline = time.monotonic() + WAIT_S
+    while maps.count(f"dropped a payload on {key}") < before + len(bad):
+        assert time.monotonic() < deadline, "".join(maps.lines[-10:])
+        time.sleep(0.05)
+    valid = _plan(mission, ("uav-a",)) if topic == "plan" else Status(mission=mission, state=MissionState.PLANNED)
+    bus.put(key, encode_message(valid))
+    deadline = time.monotonic() + WAIT_S
+    while True:  # the service has heard of the mission: no map yet, not unknown
+        (answer,) = bus.ask(bus.keys.map(mission, "dem"), None, decode_dem_layer, 10.0)
+        if answer.error.startswith("no map yet") or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert answer.error == f"no map yet of mission {mission}: no version is built yet"
