@@ -247,3 +247,49 @@ def test_with_a_store_versions_are_recorded_and_numbering_continues_after_a_rest
         for record in stored:
             assert (store.maps_dir / record.file).is_file()
         assert stored[0].file == "m-store/v0001/cloud.laz" and stored[2].count > 0
+
+
+def test_map_get_with_no_maps_service_on_the_bus_says_so_and_writes_nothing(tmp_path):
+    with router_session() as router:
+        result = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "map",
+                "get",
+                "m1",
+                "--out",
+                str(tmp_path / "o"),
+                "-e",
+                router.endpoint,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=WAIT_S,
+        )
+    assert result.returncode == 1, result.stderr
+    assert "no maps service answered on skyfuse/maps/m1/cloud" in result.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_maps_store_of_its_own_records_the_mission_from_its_plan(tmp_path):
+    from services.bus.codec import JSON_ENCODING, encode_message
+    from services.operator import PlanMessage
+    from tst.serialization import to_data
+
+    root = read_tst(GOAL)  # a goal file names no ids: each read makes new ones
+    plan = PlanMessage(mission="m-own", plan_version=1, tst=to_data(root))
+    config = MapsServiceConfig(publish_interval_s=0.2)
+    with (
+        router_session() as router,
+        MissionStore(tmp_path / "maps.db") as store,
+        open_session(BusConfig(mode=Mode.client, connect=[router.endpoint])) as bus,
+        MapsService(bus, config, store) as service,
+    ):
+        router.latest_publisher(router.keys.plan("m-own"), JSON_ENCODING).put(encode_message(plan).payload)
+        time.sleep(0.5)
+        _send(router, "m-own", "a", 0, _lot())
+        _until(lambda: service.latest("m-own") is not None)
+        assert store.mission("m-own").goal.id == root.id
+        assert [(v.layer, v.version) for v in store.map_versions("m-own")] == [("cloud", 1), ("dem", 1)]

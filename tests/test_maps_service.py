@@ -426,3 +426,24 @@ def test_bad_plans_and_statuses_are_dropped_with_a_log_line_and_the_next_valid_o
             break
         time.sleep(0.1)
     assert answer.error == f"no map yet of mission {mission}: no version is built yet"
+
+
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_follow_stops_on_ctrl_c_or_sigterm_with_its_code_and_leaves_nothing_half_written(
+    bus, maps, tmp_path, signum, code
+):
+    mission = Mission(bus, f"lot-waiting-{code}")
+    mission.state(MissionState.FLYING)
+    follow = _start("map", "follow", mission.id, "--out", str(tmp_path / "robot"), "-e", bus.endpoint)
+    try:
+        expect_line(follow, f"following the map of mission {mission.id} into {tmp_path / 'robot'}", WAIT_S, "follow")
+        started = time.monotonic()
+        follow.send_signal(signum)
+        _, err = follow.communicate(timeout=WAIT_S)
+        assert follow.returncode == code, err
+        assert time.monotonic() - started < 10.0
+    finally:
+        if follow.poll() is None:
+            follow.kill()
+            follow.communicate()
+    assert not (tmp_path / "robot").exists()
