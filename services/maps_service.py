@@ -317,7 +317,7 @@ class MapsService:
         started = time.monotonic()
         try:
             fused = mission.builder.result().cloud
-            terrain = build_terrain(fused, self.config.terrain)
+            terrain = build_terrain(fused, self.config.terrain, aligned=True)  # versions share cells
         except (CloudError, GridSizeError, FusionError) as exc:
             log.warning("mission %s: no terrain from %d fused points yet: %s", mission.id, mission.points, exc)
             return None

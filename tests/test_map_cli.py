@@ -293,3 +293,17 @@ def test_a_maps_store_of_its_own_records_the_mission_from_its_plan(tmp_path):
         _until(lambda: service.latest("m-own") is not None)
         assert store.mission("m-own").goal.id == root.id
         assert [(v.layer, v.version) for v in store.map_versions("m-own")] == [("cloud", 1), ("dem", 1)]
+
+
+def test_aligned_terrain_puts_every_versions_cells_on_one_lattice():
+    from mapping.terrain.export import north_up_transform
+    from mapping.terrain.pipeline import TerrainConfig, build_terrain
+
+    xyz = _lot(20_000) + [0.37, 0.81, 0]  # a corner off the lattice
+    config = TerrainConfig(resolution_m=0.5)
+    for part in (xyz[xyz[:, 0] < 500_030.2], xyz):  # a growing map: half of it, then all
+        result = build_terrain(PointCloud(part, CRS), config, aligned=True)
+        west, _, _, north, _, _ = north_up_transform(result.dem, result.frame)
+        assert west % 0.5 == 0.0 and north % 0.5 == 0.0, (west, north)
+    unaligned = build_terrain(PointCloud(xyz, CRS), config)
+    assert north_up_transform(unaligned.dem, unaligned.frame)[0] % 0.5 != 0.0

@@ -228,6 +228,9 @@ def test_a_robot_follows_the_versions_up_to_the_final_map_and_a_late_robot_gets_
     for folder in folders:
         assert sorted(p.name for p in folder.iterdir()) == ["cloud.laz", "dem.tif", "version.json"]
     infos = [json.loads((f / "version.json").read_text()) for f in folders]
+    for folder in folders:  # every version's cells on one lattice: a robot can overlay them cell by cell
+        transform = _read_dem(folder / "dem.tif")[2]
+        assert transform.c % 0.5 == 0.0 and transform.f % 0.5 == 0.0, (folder.name, transform)
     assert [i["final"] for i in infos] == [False] * (len(infos) - 1) + [True]
     assert infos[0]["points"] < infos[-1]["points"]
 

@@ -278,9 +278,13 @@ def check_geographic(xyz: np.ndarray, crs) -> None:
 
 
 def build_terrain(
-    cloud: PointCloud, config: TerrainConfig | None = None, progress: Progress | None = None
+    cloud: PointCloud, config: TerrainConfig | None = None, progress: Progress | None = None, aligned: bool = False
 ) -> TerrainResult:
-    """Filter, segment, grid and score one cloud; see the module docstring for the steps."""
+    """Filter, segment, grid and score one cloud; see the module docstring for the steps.
+
+    `aligned` puts the cells on the CRS's lattice of `resolution_m` (edges at whole multiples of it), so the
+    DEMs of a growing cloud (the map service's versions) share their cells instead of following its corner.
+    """
     config = config or TerrainConfig()
     progress = progress or (lambda step: None)
     if len(cloud) == 0:
@@ -291,6 +295,10 @@ def build_terrain(
     with stopwatch.stage("project"):
         cloud = projected_cloud(cloud)
         frame = MetricFrame.for_cloud(cloud)
+        if aligned:
+            step = config.resolution_m / frame.units.horizontal_m
+            corner = np.floor(frame.origin[:2] / step) * step
+            frame = MetricFrame.for_cloud(cloud, np.array([*corner, frame.origin[2]]))
         xyz = frame.to_metric(cloud.world_xyz)
         # The DEM's size is known now: refuse a resolution too fine before the slow steps, not after.
         Grid.covering(xyz[:, 0], xyz[:, 1], config.resolution_m, config.dem.max_cells)
