@@ -201,10 +201,10 @@ def test_chunks_that_come_during_a_slow_build_are_all_fused_into_the_next_versio
     real_build = maps_service.build_terrain
     building = threading.Event()
 
-    def slow_build(cloud, config):
+    def slow_build(cloud, config, **options):
         building.set()
         time.sleep(1.5)
-        return real_build(cloud, config)
+        return real_build(cloud, config, **options)
 
     monkeypatch.setattr(maps_service, "build_terrain", slow_build)
     xyz = _lot()

@@ -450,3 +450,38 @@ def test_follow_stops_on_ctrl_c_or_sigterm_with_its_code_and_leaves_nothing_half
             follow.kill()
             follow.communicate()
     assert not (tmp_path / "robot").exists()
+
+
+def test_serve_maps_with_a_store_records_versions_and_numbers_on_after_a_restart(bus, tmp_path):
+    import re
+
+    from services.store import MissionStore
+
+    store = tmp_path / "maps.db"
+    mission = Mission(bus, "lot-stored")
+    strips = [xyz for _, _, xyz in _strips(_lot_cloud(seed=3), ("uav-a",), per_agent=10)]
+    seq, numbers = 0, []
+    for _ in range(2):
+        serve = _start("serve", "maps", "--store", str(store), "--mode", "client", "-e", bus.endpoint)
+        log = Lines(serve.stderr)
+        try:
+            expect_line(serve, "serving maps on " + bus.endpoint, WAIT_S, "serve maps --store")
+            deadline = time.monotonic() + WAIT_S
+            while not log.count(f"mission {mission.id}: map version"):  # until its subscription is up
+                assert time.monotonic() < deadline, "".join(log.lines)
+                mission.send("uav-a", seq, strips[seq % len(strips)])
+                seq += 1
+                time.sleep(1.0)
+            found = [re.search(r"map version (\d+)", line) for line in log.lines]
+            numbers.append([int(m.group(1)) for m in found if m])
+        finally:
+            serve.send_signal(signal.SIGTERM)
+            serve.wait(timeout=WAIT_S)
+        assert serve.returncode == 0, "".join(log.lines)
+    first, second = numbers
+    assert first[0] == 1 and second[0] == first[-1] + 1, numbers  # numbering went on after the restart
+    with MissionStore(store) as missions:
+        versions = missions.map_versions(mission.id)
+        stored = [v.version for v in versions if v.layer == "cloud"]
+        assert stored == first + second == [v.version for v in versions if v.layer == "dem"]
+        assert all((missions.maps_dir / v.file).is_file() for v in versions)
