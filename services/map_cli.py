@@ -38,6 +38,24 @@ OutOption = Annotated[
 ASK_TRIES = 3  # a new version may come out between the two layers' queries: ask again
 
 
+def _checked(mission: str, out: Path, bus_settings):
+    """The BusConfig `bus_settings()` makes, once the mission id and the --out folder are usable; else fail."""
+    from mapping.atomic import check_output_folder
+    from services.bus.keys import KeyNameError, check_mission_id
+    from services.common import ConfigError
+
+    try:
+        check_mission_id(mission)
+        settings = bus_settings()
+    except (KeyNameError, ConfigError) as exc:
+        fail(str(exc), code=2)
+    try:
+        check_output_folder(out)
+    except OSError as exc:
+        fail(f"--out {exc}")
+    return settings
+
+
 def _reachable_bus(bus, timeout_s: float) -> None:
     from services.status_cli import reachable
 
@@ -66,27 +84,16 @@ def map_get_command(
 
     Example: skyfuse map get 3f2a9c1d0b7e --out out/robot --bbox 500010,6480005,500040,6480030 -e tcp/127.0.0.1:7447
     """
-    from mapping.atomic import check_output_folder
     from services.bus.codec import PayloadError, encode_message
     from services.bus.flags import bus_config
-    from services.bus.keys import KeyNameError, check_mission_id
     from services.bus.session import BusError, open_session
-    from services.common import ConfigError
     from services.map_versions import MapQuery, decode_cloud_layer, decode_dem_layer, paired_version, parse_bbox
 
-    try:
-        check_mission_id(mission)
-        bus_settings = bus_config(mode, connect, listen, zenoh_config)
-    except (KeyNameError, ConfigError) as exc:
-        fail(str(exc), code=2)
     try:
         box = parse_bbox(bbox) if bbox is not None else None
     except ValueError as exc:
         fail(f"--bbox {exc}", code=2)
-    try:
-        check_output_folder(out)
-    except OSError as exc:
-        fail(f"--out {exc}")
+    bus_settings = _checked(mission, out, lambda: bus_config(mode, connect, listen, zenoh_config))
     request = None if box is None else encode_message(MapQuery(bbox=box))
 
     _logging()
@@ -145,24 +152,13 @@ def map_follow_command(
     import threading
     import time
 
-    from mapping.atomic import check_output_folder
     from services.bus.flags import bus_config
-    from services.bus.keys import KeyNameError, check_mission_id
     from services.bus.session import BusError, open_session
-    from services.common import ConfigError
     from services.map_versions import decode_cloud_layer, decode_dem_layer, paired_version
     from services.operator import STATUSES
     from services.store import MissionState
 
-    try:
-        check_mission_id(mission)
-        bus_settings = bus_config(mode, connect, listen, zenoh_config)
-    except (KeyNameError, ConfigError) as exc:
-        fail(str(exc), code=2)
-    try:
-        check_output_folder(out)
-    except OSError as exc:
-        fail(f"--out {exc}")
+    bus_settings = _checked(mission, out, lambda: bus_config(mode, connect, listen, zenoh_config))
 
     _logging()
     inbox: queue.Queue = queue.Queue()  # the callbacks only queue; files are written on this thread
