@@ -1,0 +1,228 @@
+"""The registration service (issue 12, flow step 5): agents' cloud chunks in, corrected chunks and corrections out.
+
+It subscribes `clouds/**`, decodes each chunk (`chunks.decode_chunk`, its key
+checked against its header), and hands it to the mission's
+`registration.incremental.IncrementalRegistrar`, which holds the map built so
+far and decides what goes in and with which correction. What comes back is
+published: each chunk, corrected, on `registered/<mid>/<agent>/<seq>` (the
+same header), and the mission's `CorrectionsMessage` on
+`missions/<mid>/corrections` through a latest publisher, so a late subscriber
+gets the corrections at once. With a store, each new correction is kept too.
+
+Registering takes about a second, so chunks are queued by the subscriber and
+registered on one worker thread: Zenoh's own threads only decode.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+
+from mapping.cloud import PointCloud
+from registration.incremental import AgentCorrection, IncrementalConfig, IncrementalRegistrar
+from services.bus.chunks import Chunk, check_chunk_key, decode_chunk, encode_chunk
+from services.bus.codec import JSON_ENCODING, MAX_BULK_BYTES, Messages, PayloadError, encode_message
+from services.bus.keys import Keys
+from services.bus.session import Bus
+from services.common import ConfigError
+from services.store import MissionStore, StoreError
+
+log = logging.getLogger("services.registration")
+
+
+class RegistrationServiceConfig(IncrementalConfig):
+    """The registration's method and thresholds (IncrementalConfig), the operator's reference, the chunk limit."""
+
+    reference: Path | None = Field(
+        None, description="a cloud file (LAS/LAZ/PLY) on this host that seeds every mission's map in its CRS"
+    )
+    max_chunk_bytes: int = Field(256 << 20, gt=0, le=MAX_BULK_BYTES, description="larger chunks are dropped")
+
+
+class AgentCorrectionEntry(BaseModel):
+    """One agent's correction on the wire: the matrix is world-from-agent in the map's CRS."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    state: Literal["anchor", "pending", "registered", "unregistered"]
+    matrix: list[list[FiniteFloat]] = Field(min_length=4, max_length=4)
+    translation_m: list[FiniteFloat] = Field(min_length=3, max_length=3, description="the shift at the overlap, m")
+    rotation_deg: FiniteFloat = 0.0
+    fitness: FiniteFloat | None = None
+    inlier_rmse_m: FiniteFloat | None = None
+    points: int = Field(0, ge=0, description="the agent's points so far")
+    reason: str = Field("", max_length=1000, description="why it is pending or unregistered, or how it registered")
+
+
+class CorrectionsMessage(BaseModel):
+    """`missions/<mid>/corrections`: every agent of the mission heard so far, with its correction."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["corrections"] = "corrections"
+    version: Literal[1] = 1
+    mission: str = Field(min_length=1, max_length=128)
+    agents: dict[str, AgentCorrectionEntry] = Field(default_factory=dict)
+
+
+CORRECTIONS = Messages(CorrectionsMessage)
+
+
+def corrections_message(mission: str, corrections: dict[str, AgentCorrection]) -> CorrectionsMessage:
+    """The wire form of a registrar's corrections."""
+    return CorrectionsMessage(
+        mission=mission,
+        agents={
+            agent: AgentCorrectionEntry(
+                state=c.state,
+                matrix=c.matrix.tolist(),
+                translation_m=[float(v) for v in c.translation_m],
+                rotation_deg=c.rotation_deg,
+                fitness=c.fitness,
+                inlier_rmse_m=c.inlier_rmse_m,
+                points=c.points,
+                reason=c.reason[:1000],
+            )
+            for agent, c in sorted(corrections.items())
+        },
+    )
+
+
+class RegistrationService:
+    """`clouds/**` in, `registered/**` and `missions/*/corrections` out, on `bus`; a context manager."""
+
+    def __init__(self, bus: Bus, config: RegistrationServiceConfig | None = None, store: MissionStore | None = None):
+        self.bus = bus
+        self.keys: Keys = bus.keys
+        self.config = config or RegistrationServiceConfig()
+        self.store = store
+        self._reference: PointCloud | None = None
+        self._missions: dict[str, IncrementalRegistrar] = {}
+        self._publishers: dict[str, Any] = {}
+        self._published: dict[str, str] = {}  # mission → the corrections last published, as JSON
+        self._stored: dict[tuple[str, str], list] = {}  # (mission, agent) → the matrix last stored
+        self._declared: list[Any] = []
+        self._chunks: queue.Queue[tuple[str, Chunk] | None] = queue.Queue()
+        self._worker: threading.Thread | None = None
+
+    def start(self) -> RegistrationService:
+        """Load the reference, start the worker, subscribe to every cloud chunk, then show the service alive."""
+        if self._worker is not None:
+            raise RuntimeError("the registration service is already started")
+        if self.config.reference is not None:
+            from mapping.io import read_cloud
+
+            try:
+                self._reference = read_cloud(self.config.reference)
+            except (OSError, ValueError) as exc:
+                raise ConfigError(f"reference cloud {self.config.reference}: {exc}") from None
+            log.info("reference cloud %s: %d points", self.config.reference, len(self._reference))
+        self._worker = threading.Thread(target=self._work, name="registration", daemon=True)
+        self._worker.start()
+        limit = self.config.max_chunk_bytes
+        declare = self._declared.append
+        declare(self.bus.subscribe(self.keys.clouds(), lambda p, e: decode_chunk(p, e, limit), self._receive))
+        declare(self.bus.token(self.keys.service_alive("registration")))
+        return self
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stop receiving, let the worker finish the chunk it is registering, and stop."""
+        declared, self._declared = self._declared, []
+        for entity in reversed(declared):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # gone with its session already
+                log.debug("undeclaring %r: %s", entity, exc)
+        if self._worker is not None:
+            self._chunks.put(None)
+            self._worker.join(timeout_s)  # a daemon: a registration still running cannot hold the exit
+            self._worker = None
+
+    def __enter__(self) -> RegistrationService:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def corrections(self, mission: str) -> dict[str, AgentCorrection]:
+        """The mission's corrections so far (empty for a mission not heard)."""
+        registrar = self._missions.get(mission)
+        return registrar.corrections if registrar else {}
+
+    # --- receiving --------------------------------------------------------------------------------------------
+
+    def _receive(self, key: str, chunk: Chunk) -> None:
+        try:
+            check_chunk_key(self.keys, key, chunk.meta)
+        except PayloadError as exc:
+            log.warning("dropped a chunk on %s: %s", key, exc)
+            return
+        self._chunks.put((key, chunk))
+
+    def _work(self) -> None:
+        while (job := self._chunks.get()) is not None:
+            key, chunk = job
+            try:
+                self._register(key, chunk)
+            except Exception:  # one bad chunk must not stop the service
+                log.exception("registering the chunk on %s failed", key)
+
+    def _register(self, key: str, chunk: Chunk) -> None:
+        from registration.api import RegistrationError
+
+        meta = chunk.meta
+        registrar = self._registrar(meta.mission, chunk.cloud)
+        try:
+            placed = registrar.add(meta.agent, meta.seq, chunk.cloud, anchor=meta.anchor, tag=meta)
+        except RegistrationError as exc:
+            log.warning("dropped the chunk on %s: %s", key, exc)
+            return
+        finally:
+            for note in registrar.notes:
+                log.info("mission %s: %s", meta.mission, note)
+            registrar.notes.clear()
+        for p in placed:
+            self.bus.put(self.keys.registered(meta.mission, p.agent, p.seq), encode_chunk(p.cloud, p.tag))
+        self._publish_corrections(meta.mission, registrar)
+
+    def _registrar(self, mission: str, first: PointCloud) -> IncrementalRegistrar:
+        registrar = self._missions.get(mission)
+        if registrar is None:
+            reference = self._reference
+            if reference is not None and not (first.crs is not None and first.crs.equals(reference.crs)):
+                log.warning("mission %s is not in the reference cloud's CRS; its map starts without it", mission)
+                reference = None
+            registrar = self._missions[mission] = IncrementalRegistrar(self.config, reference)
+        return registrar
+
+    # --- publishing -------------------------------------------------------------------------------------------
+
+    def _publish_corrections(self, mission: str, registrar: IncrementalRegistrar) -> None:
+        message = corrections_message(mission, registrar.corrections)
+        text = message.model_dump_json()
+        if self._published.get(mission) == text:
+            return
+        self._published[mission] = text
+        publisher = self._publishers.get(mission)
+        if publisher is None:
+            publisher = self._publishers[mission] = self.bus.latest_publisher(
+                self.keys.corrections(mission), JSON_ENCODING
+            )
+        encoded = encode_message(message)
+        publisher.put(encoded.payload, encoding=encoded.encoding)
+        self._store(mission, registrar.corrections)
+
+    def _store(self, mission: str, corrections: dict[str, AgentCorrection]) -> None:
+        if self.store is None:
+            return
+        for agent, c in corrections.items():
+            if c.state not in ("anchor", "registered") or self._stored.get((mission, agent)) == c.matrix.tolist():
+                continue
+            try:
+                self.store.add_correction(mission, agent, c.matrix, c.fitness or 1.0, c.inlier_rmse_m or 0.0)
+            except StoreError as exc:
+                log.warning("mission %s: the correction of %s is not stored: %s", mission, agent, exc)
+            self._stored[mission, agent] = c.matrix.tolist()
