@@ -197,7 +197,8 @@ class Delegator:
             except (KeepOutError, PartitionError) as exc:
                 return Outcome(False, node, context, f"cannot partition {node.label}: {exc}")
             with self.stopwatch.stage("expansion"):
-                parts = [GeoPolygon.from_shapely(frame.to_lonlat(p)) for p in partition.parts]
+                # The agents scan the parts grown into their neighbours, for registration's overlap band.
+                parts = [GeoPolygon.from_shapely(frame.to_lonlat(p)) for p in partition.scan_parts]
                 kept_out = margin_shares(partition.parts, lost, margin)
                 order = np.argsort(-partition.areas, kind="stable")  # auction the big parts first
                 expansion = concurrent_scan(node, [parts[i] for i in order], [float(kept_out[i]) for i in order])

@@ -58,6 +58,10 @@ whose areas are proportional to the agents' weights (sweep rates):
    the bounding box, so parts never overlap and their union is the region. A
    part that still comes out in pieces keeps its largest; the others join the
    neighbouring part they share most boundary with.
+9. **Overlap.** Each part is grown by ``part_overlap_m`` into its
+   neighbours, within the region (``scan_parts``): neighbouring agents then
+   map a common band, on which registration aligns their clouds (issue 12).
+   The balance and compactness figures are those of the tiling.
 
 The result carries its own quality figures: area errors and Polsby-Popper
 compactness ``4 pi A / P^2`` (Polsby & Popper, Yale Law Policy Rev. 9, 1991).
@@ -78,7 +82,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-__all__ = ["PartitionConfig", "PartitionError", "PartitionResult", "partition_region"]
+__all__ = ["PartitionConfig", "PartitionError", "PartitionResult", "overlapping_parts", "partition_region"]
 
 _BLOCK = 8  # cells per side of the coarse blocks used to classify the grid
 _SIDE_SAMPLES = 8  # points probed along a shared side for a passage
@@ -94,6 +98,9 @@ _EXCHANGE_PASSES = 24  # boundary-cell exchange passes after the last round
 _EXCHANGE_PATIENCE = 4  # passes without improvement before the exchange stops
 _MIN_EXCHANGE = 0.25  # smallest flow, in cells, still worth moving a cell for
 _STRAY_PASSES = 8  # stray components are merged in at most this many passes
+# Two parts grown by 15 m share a 30 m band; registration erodes 6 m off its edges and needs walls and roofs in it
+# to pin a horizontal shift (registration.incremental): measured in the README, registration on the bus.
+PART_OVERLAP_M = 15.0
 
 
 class PartitionError(ValueError):
@@ -116,6 +123,12 @@ class PartitionConfig(BaseModel):
     balance_tolerance: float = Field(0.002, gt=0, description="relative area error that stops balancing")
     max_balance_iterations: int = Field(400, ge=1, description="assignments per balancing run")
     lloyd_iterations: int = Field(4, ge=0, description="site re-centring rounds")
+    part_overlap_m: float = Field(
+        PART_OVERLAP_M,
+        ge=0,
+        description="each part grows this far into its neighbours (within the region), so neighbouring agents "
+        "map a common band that registration aligns them on",
+    )
 
     @model_validator(mode="after")
     def _cell_bounds_ordered(self) -> PartitionConfig:
@@ -137,6 +150,9 @@ class PartitionResult:
     iterations: int  # balancing iterations: assignments plus exchange passes, all rounds
     sites: np.ndarray  # (n, 2) m, a point of the cell each part grew from; inside its part
     n_cells: int  # graph nodes: grid cells covering the region, cut cells counted per piece
+    # Each part grown by part_overlap_m into its neighbours, within the region: what its agent scans. The parts
+    # above tile the region; these overlap, so neighbouring agents map a common band. The figures are the tiles'.
+    scan_parts: list[shapely.Polygon] = dataclasses.field(default_factory=list)
 
     @property
     def max_area_error(self) -> float:
@@ -179,7 +195,25 @@ def partition_region(
     result = _partition_with(polygon, grid, graph, fractions, starts, anchored, cfg)
     if anchored.any() and result.max_area_error > cfg.anchor_max_error:
         result = _partition_with(polygon, grid, graph, fractions, starts, np.zeros(n, bool), cfg)
-    return result
+    return dataclasses.replace(result, scan_parts=overlapping_parts(result.parts, polygon, cfg.part_overlap_m))
+
+
+def overlapping_parts(parts: Sequence[shapely.Polygon], region: shapely.Polygon, overlap_m: float) -> list:
+    """Each of `parts` (a tiling of `region`) grown by `overlap_m` into its neighbours, never out of the region.
+
+    The growth is a mitred buffer (a grid part's square corners stay square)
+    cut to the region; where the region is concave the buffer can reach
+    across a notch into ground not next to the part, so only the piece that
+    holds the part is kept.
+    """
+    if overlap_m <= 0:
+        return list(parts)
+    grown = []
+    for part in parts:
+        reach = shapely.intersection(shapely.buffer(part, overlap_m, join_style="mitre"), region)
+        pieces = _polygons_of(reach)
+        grown.append(max(pieces, key=lambda piece: shapely.area(shapely.intersection(piece, part))))
+    return grown
 
 
 def _partition_with(polygon, grid, graph, fractions, starts, anchored, cfg) -> PartitionResult:

@@ -14,6 +14,7 @@ from delegation.context import DelegationContext
 from delegation.delegate import Delegator, rank
 from delegation.messages import Bid, DelegateReply
 from delegation.module import DelegationModule
+from delegation.partition import PART_OVERLAP_M
 from delegation.plan import plan_mission
 from delegation.profiles import AgentProfile, Fleet
 from services.inputs import read_model, read_tst
@@ -279,8 +280,14 @@ def test_the_example_parts_tile_the_region_minus_the_no_fly_zone_and_its_margin(
     parts = [utm(leaf.params.region.to_shapely(), crs) for leaf in leaves(example_plan.plan)]
     union = shapely.union_all(parts)
     assert union.symmetric_difference(clear).area < 1e-3 * clear.area
-    assert parts[0].intersection(parts[1]).area < 1e-6 * free.area
     assert example_plan.kept_out_m2 == pytest.approx(free.area - union.area, rel=1e-6)
+    # The partition's tiles do not overlap; the leaves' parts are the tiles grown by part_overlap_m into each
+    # other (issue 12), so they share a band about twice that wide along the tiles' common boundary.
+    tiles = example_plan.partitions[0].parts
+    assert tiles[0].intersection(tiles[1]).area < 1e-6 * free.area
+    boundary = tiles[0].intersection(tiles[1]).length
+    band = parts[0].intersection(parts[1]).area
+    assert 1.5 * PART_OVERLAP_M * boundary < band < 2.5 * PART_OVERLAP_M * boundary
 
 
 def test_every_point_of_the_example_region_is_within_half_a_swath_of_a_path(example_plan):

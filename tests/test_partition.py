@@ -276,3 +276,41 @@ def test_small_shares_crowding_one_start_still_balance():
     result = partition_region(square, weights, starts)
     assert result.max_area_error < 0.01
     assert all(isinstance(p, shapely.Polygon) and p.is_valid for p in result.parts)
+
+
+# --- the overlap band (issue 12: neighbouring agents map a common band for registration) -----------------------
+
+
+def test_each_scan_part_grows_by_the_overlap_into_its_neighbours_and_stays_in_the_region():
+    result = partition_region(U_FIELD, [1.0, 1.0, 1.0], U_STARTS, PartitionConfig(part_overlap_m=15.0))
+    tiles, grown = result.parts, result.scan_parts
+    assert_tiles(result, U_FIELD)  # the tiles themselves are unchanged
+    for i, (tile, part) in enumerate(zip(tiles, grown)):
+        assert isinstance(part, Polygon) and part.is_valid
+        assert part.covers(tile) and U_FIELD.buffer(1e-6).covers(part)
+        for j, other in enumerate(tiles):
+            if i != j and tile.intersection(other).length > 0:  # a neighbour: the band reaches 15 m into it
+                band = part.intersection(other)
+                assert band.area == pytest.approx(15.0 * tile.intersection(other).length, rel=0.2)
+                assert band.within(other.buffer(1e-6))
+                assert band.within(tile.buffer(15.0 * 2**0.5 + 1e-6, join_style="mitre"))  # a mitre reaches √2 further
+    # The figures are the tiling's: the balance does not count the band twice.
+    np.testing.assert_allclose(result.areas, [t.area for t in tiles])
+
+
+def test_no_overlap_leaves_the_scan_parts_the_tiles():
+    result = partition_region(SQUARE, [1.0, 1.0], SQUARE_CORNERS[:2], PartitionConfig(part_overlap_m=0.0))
+    assert all(a.equals(b) for a, b in zip(result.parts, result.scan_parts))
+    assert PartitionConfig().part_overlap_m == 15.0
+
+
+def test_the_band_does_not_jump_a_notch_to_ground_that_is_not_next_to_the_part():
+    # Two arms 10 m apart across a notch: a 15 m buffer of the left arm's tile reaches the right arm's tile,
+    # which touches it only at the far end, through the base.
+    notch = Polygon([(0, 0), (210, 0), (210, 300), (110, 300), (110, 40), (100, 40), (100, 300), (0, 300)])
+    tiles = [box(0, 0, 100, 300).intersection(notch), notch.difference(box(0, 0, 100, 300))]
+    from delegation.partition import overlapping_parts
+
+    grown = overlapping_parts(tiles, notch, 15.0)
+    assert all(isinstance(g, Polygon) for g in grown)
+    assert grown[0].intersection(box(110, 40, 210, 300)).area < 15.0 * 260  # only the base, no strip up the arm
