@@ -39,9 +39,10 @@ from services.common import describe
 
 AgentState = Literal["anchor", "pending", "registered", "unregistered"]
 
-# GICP on 1 m voxels with a 5 m pairing distance: it recovered a 2.3 m GNSS bias of a camera cloud against a LiDAR
-# anchor to 0.1 m in 1 s (README, registration on the bus); IPDA and ICP were further off or slower on that case.
-DEFAULT_METHOD_CONFIG: dict[str, Any] = {"leaf_size": 1.0, "max_correspondence_distance": 5.0, "max_iterations": 100}
+# GICP with a 5 m pairing distance on random subsets of the overlap (README, registration on the bus): it recovered
+# a 2.2 m GNSS bias of a camera cloud against a LiDAR anchor to within 0.05 m; IPDA and ICP were further off or
+# slower there, and a voxel grid (leaf_size) pulls the estimate towards whole voxels (0.1–0.3 m off at 1 m).
+DEFAULT_METHOD_CONFIG: dict[str, Any] = {"max_correspondence_distance": 5.0, "max_iterations": 100, "history": False}
 
 CONSTRAINT_VOXEL_M = 1.0
 _ROW = np.int64(1) << 32  # a cell key is row·2³² + (column + 2³¹): one int64 per XY cell
@@ -69,6 +70,8 @@ class IncrementalConfig(BaseModel):
         ge=0,
         description="the target band reaches this far past the overlap: the largest position error expected, m",
     )
+    max_source_points: int = Field(30_000, ge=100, description="a random subset of the agent's overlap, at most")
+    max_target_points: int = Field(100_000, ge=100, description="a random subset of the map's band, at most")
     min_overlap_points: int = Field(5_000, ge=1, description="agent points over the map needed before registering")
     min_constraint: float = Field(
         120.0,
@@ -259,6 +262,10 @@ class IncrementalRegistrar:
         """One registration of the agent's overlap to the map's; its correction updated if accepted."""
         cfg, frame = self.config, self._frame
         correction = state.correction
+        # Random subsets rather than a voxel grid: the same grid over both clouds would pull them into step with it.
+        rng = np.random.default_rng(0)
+        source = _subset(source, cfg.max_source_points, rng)
+        target = _subset(target, cfg.max_target_points, rng)
         try:
             result = register(
                 PointCloud(frame.to_world(source), frame.crs),
@@ -290,7 +297,9 @@ class IncrementalRegistrar:
         correction.rotation_deg = _rotation_deg(matrix)
         correction.fitness = float(result.fitness)
         correction.inlier_rmse_m = float(result.inlier_rmse)
-        correction.reason = f"registered on {len(source)} overlap points by {cfg.method}"
+        correction.reason = (
+            f"registered on {correction.overlap_points} overlap points ({len(source)} used) by {cfg.method}"
+        )
         return True
 
     def _reject(self, agent: str, correction: AgentCorrection, reason: str) -> bool:
@@ -400,6 +409,12 @@ def weakest_constraint(metric: np.ndarray, voxel_m: float = CONSTRAINT_VOXEL_M, 
     values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", around, around))
     normals = vectors[values[:, 1] > 3.0 * values[:, 0], :, 0]
     return float(np.linalg.eigvalsh(normals.T @ normals)[0])
+
+
+def _subset(points: np.ndarray, most: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) <= most:
+        return points
+    return points[np.sort(rng.choice(len(points), most, replace=False))]
 
 
 def _check_cloud(cloud: PointCloud, what: str) -> None:
