@@ -29,6 +29,7 @@ class Role(str, enum.Enum):
     router = "router"
     operator = "operator"
     delegation = "delegation"
+    registration = "registration"
     maps = "maps"
     all = "all"
 
@@ -37,15 +38,27 @@ def serve_command(
     roles: list[Role] = typer.Argument(
         ...,
         metavar="ROLE…",
-        help="router, operator, delegation, maps or all. Delegation runs inside the operator for now: "
+        help="router, operator, delegation, registration, maps or all. Delegation runs inside the operator for now: "
         "delegation alone is the operator.",
     ),
     store: Path | None = typer.Option(
         None,
         "--store",
         metavar="FILE",
-        help=f"The mission store (SQLite) of the operator, default {DEFAULT_STORE}; the maps role records its "
-        "versions in the operator's store, or alone in this one when it is given.",
+        help=f"The mission store (SQLite) of the operator, default {DEFAULT_STORE}; registration keeps its "
+        "corrections and maps its versions in the operator's store, or alone in this one when it is given.",
+    ),
+    registration_config: Path | None = typer.Option(
+        None,
+        "--registration-config",
+        metavar="FILE",
+        help="The registration's RegistrationServiceConfig (.yaml/.json): method, thresholds, reference cloud.",
+    ),
+    maps_config: Path | None = typer.Option(
+        None,
+        "--maps-config",
+        metavar="FILE",
+        help="The maps role's MapsServiceConfig (.yaml/.json): publish interval, final grace, fusion, terrain.",
     ),
     mode: ModeFlag = None,
     connect: ConnectFlag = None,
@@ -55,22 +68,32 @@ def serve_command(
     """Run services on the bus until Ctrl-C or SIGTERM; `all` is every role around an embedded router.
 
     Example: skyfuse serve all --store missions.db -l tcp/0.0.0.0:7447
+
+    Example: skyfuse serve registration -e tcp/10.0.0.1:7447 --registration-config registration.yaml
     """
     from services.bus.flags import bus_config
     from services.bus.session import BusError, Mode, open_session
-    from services.common import ConfigError, console
+    from services.common import ConfigError, console, load_config
     from services.operator import OperatorService
     from services.store import MissionStore, StoreError
 
     wanted = set(roles)
     if Role.all in wanted:
-        wanted = {Role.router, Role.operator, Role.delegation, Role.maps}
+        wanted = {Role.router, Role.operator, Role.delegation, Role.registration, Role.maps}
     if Role.router in wanted and mode not in (None, Mode.router):
         fail(f"the router role runs a Zenoh router; --mode {mode.value} contradicts it", code=2)
     if Role.router in wanted:
         mode = Mode.router
     try:
         bus = bus_config(mode, connect, listen, zenoh_config)
+        if Role.registration in wanted:
+            from services.registration_service import RegistrationServiceConfig
+
+            registering = load_config(RegistrationServiceConfig, registration_config)
+        if Role.maps in wanted:
+            from services.maps_service import MapsServiceConfig
+
+            mapping = load_config(MapsServiceConfig, maps_config)
     except ConfigError as exc:
         fail(str(exc), code=2)
 
@@ -87,12 +110,16 @@ def serve_command(
             if wanted & {Role.operator, Role.delegation}:
                 missions = running.enter_context(MissionStore(store or DEFAULT_STORE))
                 running.enter_context(OperatorService(session, missions))
+            if missions is None and store is not None and wanted & {Role.registration, Role.maps}:
+                missions = running.enter_context(MissionStore(store))  # alone, they keep records only when asked
+            if Role.registration in wanted:
+                from services.registration_service import RegistrationService
+
+                running.enter_context(RegistrationService(session, registering, missions))
             if Role.maps in wanted:
                 from services.maps_service import MapsService
 
-                if missions is None and store is not None:  # alone, it keeps map versions only when asked
-                    missions = running.enter_context(MissionStore(store))
-                running.enter_context(MapsService(session, store=missions))
+                running.enter_context(MapsService(session, mapping, store=missions))
             where = ", ".join(bus.listen) or ", ".join(bus.connect) or "scouting"
             console().print(f"serving {names} on {where}", markup=False)
             while not stop.wait(0.5):  # a timed wait, so the signal handler runs promptly
