@@ -3,17 +3,20 @@
 It holds no algorithm. A submit is decoded and its goal checked with the
 `tst` package; an invalid goal is answered with the errors (each naming the
 node's path and the field) and nothing is stored. A valid one is stored,
-answered with its mission id at once, and queued for delegation, which runs
-on the service's own worker thread (never in a Zenoh callback: the
-ZenohBroker's queries would wait on the callback's own thread):
+answered with its mission id at once, and handed to delegation, which is a
+service of its own (`services.delegation_service`, maybe on another
+machine): the operator publishes the goal on `missions/<mid>/goal`, and the
+delegation service answers on `missions/<mid>/plan` with the plan or the
+reason it failed. Only the operator writes the store and publishes status:
 
     submitted → delegating → planned, or failed with the reason
 
-Delegation is issue 2's Delegator behind a ZenohBroker on the same bus, so
-the `delegation` role lives inside this service for now. Each mission's
-status and plan go out through a latest publisher, so a client that
-subscribes after the reply still gets the latest at once.
-`missions/<mid>/abort` marks a mission aborted.
+A mission waits for its outcome as long as a delegation service is on the
+bus (`services/delegation/alive`); with none for `delegation_wait_s`, it
+fails saying so. Each mission's goal, status and plan go out through a
+latest publisher, so a client (or a delegation service) that subscribes
+later still gets the latest at once. `missions/<mid>/abort` marks a mission
+aborted.
 
 It then follows the flight from the agents' states (`agents/*/state`) and
 tokens (`agents/*/alive`), for the agents the plan gives a leaf:
@@ -28,21 +31,17 @@ import json
 import logging
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from delegation.context import DelegationContext
-from delegation.delegate import Delegator
-from delegation.intervals import interval_conflicts
-from delegation.plan import PlanConfig, default_mission_start
-from delegation.schedule import plan_network, with_windows
 from services.agent_state import STATES, AgentState
-from services.bus.codec import JSON_ENCODING, Encoded, Messages, PayloadError, encode_message
+from services.bus.codec import JSON_ENCODING, MAX_CONTROL_BYTES, Encoded, Messages, PayloadError, encode_message
 from services.bus.keys import AgentKey, KeyNameError, Keys, MissionKey
 from services.bus.session import Bus
-from services.delegation_host import MAX_DELEGATION_BYTES, ZenohBroker
+from services.delegation_host import MAX_DELEGATION_BYTES
 from services.store import MissionState, MissionStore, StoreError
 from tst.model import Node
 from tst.serialization import to_data
@@ -51,6 +50,10 @@ from tst.validate import TSTValidationError, parse_tst
 log = logging.getLogger(__name__)
 
 S = MissionState
+# A goal as JSON data: a submit holds up to 1 MiB of it, and its data with every default filled in is bigger.
+MAX_GOAL_BYTES = 4 * MAX_CONTROL_BYTES
+_TICK = ""  # the worker's job when none came: check the waits
+_CHECK_S = 0.5  # how often a delegating mission's wait is checked, and the liveliness query's bound
 
 
 class Submit(BaseModel):
@@ -102,20 +105,44 @@ class PlanMessage(BaseModel):
     tst: dict[str, Any]
 
 
+class GoalMessage(BaseModel):
+    """A mission's goal TST, as JSON data, for the delegation service: published on `missions/<mid>/goal`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["goal"] = "goal"
+    version: int = 1
+    mission: str
+    tst: dict[str, Any]
+
+
+class PlanFailure(BaseModel):
+    """The delegation service's word that a mission's goal cannot be planned, and why: on `missions/<mid>/plan`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["plan-failed"] = "plan-failed"
+    version: int = 1
+    mission: str
+    reason: str = Field(max_length=4000)
+
+
 SUBMITS = Messages(Submit)
 SUBMITTED = Messages(Submitted)
 ABORTS = Messages(Abort)
 STATUSES = Messages(Status)
 PLANS = Messages(PlanMessage, max_bytes=MAX_DELEGATION_BYTES)  # a plan carries every leaf's path
+# What the operator reads on the plan key: a plan, or the delegation service's failure. PLANS stays plans only,
+# for the agents and clients that read a plan's tree.
+PLAN_OUTCOMES = Messages(PlanMessage, PlanFailure, max_bytes=MAX_DELEGATION_BYTES)
+GOALS = Messages(GoalMessage, max_bytes=MAX_GOAL_BYTES)
 
 
 class OperatorConfig(BaseModel):
-    """The operator's delegation: the plan's settings, and how long it waits for bids and for an award."""
+    """How long a mission waits for a delegation service when none is on the bus."""
 
     model_config = ConfigDict(extra="forbid")
-    plan: PlanConfig = PlanConfig()
-    bid_timeout_s: float = Field(5.0, gt=0, description="how long an auction collects bids")
-    delegate_timeout_s: float = Field(30.0, gt=0, description="how long an award waits for the agent's answer")
+    delegation_wait_s: float = Field(
+        10.0, gt=0, description="a delegating mission fails once no delegation service was on the bus this long"
+    )
 
 
 @dataclass
@@ -153,30 +180,33 @@ class OperatorService:
         self.config = config or OperatorConfig()
         self._declared: list[Any] = []
         self._publishers: dict[str, Any] = {}
-        self._publishing = threading.Lock()  # the worker and an abort's callback both publish
-        self._jobs: queue.Queue[str | None] = queue.Queue()
+        self._publishing = threading.Lock()  # the worker and the callbacks all publish
+        self._jobs: queue.Queue[str | PlanMessage | PlanFailure | None] = queue.Queue()
         self._worker: threading.Thread | None = None
         self._stopping = threading.Event()  # the missions still queued stay submitted, for the next run to take
+        self._waiting: dict[str, float] = {}  # delegating missions (worker only) → when they began to wait, monotonic
+        self._delegation_seen = 0.0  # when a delegation service was last on the bus, monotonic (worker only)
         self._flights: dict[str, _Flight] = {}  # the missions followed, planned or flying
         self._following = threading.Lock()  # the state and token callbacks, and the worker, update them
 
     def start(self) -> OperatorService:
-        """Start the delegation worker, answer submits and aborts, then show the service alive."""
+        """Start the worker, answer submits and aborts, take delegation's outcomes, then show the service alive."""
         if self._worker is not None:
             raise RuntimeError("the operator is already started")
-        self._worker = threading.Thread(target=self._work, name="operator-delegation", daemon=True)
+        self._worker = threading.Thread(target=self._work, name="operator-missions", daemon=True)
         self._worker.start()
         self._resume()
         declare = self._declared.append
         declare(self.bus.answer(self.keys.submit(), SUBMITS.decode, self._submit))
         declare(self.bus.answer(self.keys.every_mission("abort"), ABORTS.decode, self._abort))
+        declare(self.bus.subscribe_latest(self.keys.every_mission("plan"), PLAN_OUTCOMES.decode, self._on_outcome))
         declare(self.bus.subscribe(self.keys.every_agent("state"), STATES.decode, self._on_agent_state))
         declare(self.bus.watch_alive(self.keys.every_agent("alive"), self._on_alive))
         declare(self.bus.token(self.keys.service_alive("operator")))
         return self
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Stop answering, then let the worker finish its current step (its queries have timeouts) and stop."""
+        """Stop answering, then let the worker finish its current step and stop."""
         declared, self._declared = self._declared, []
         for entity in reversed(declared):
             try:
@@ -186,7 +216,7 @@ class OperatorService:
         if self._worker is not None:
             self._stopping.set()
             self._jobs.put(None)
-            self._worker.join(timeout_s)  # a daemon: a delegation still waiting on a query cannot hold the exit
+            self._worker.join(timeout_s)  # a daemon: a step blocked on the bus cannot hold the exit
             self._worker = None
 
     def __enter__(self) -> OperatorService:
@@ -196,13 +226,13 @@ class OperatorService:
         self.close()
 
     def _resume(self) -> None:
-        """Missions an earlier run left behind: a submitted one is delegated now; one cut off while delegating fails,
-        since its auctions' bids and awards went with that run."""
-        for mission in self.store.missions(S.DELEGATING):
-            self._end(mission.id, S.FAILED, "the operator stopped while delegating it; submit the goal again")
-        for mission in self.store.missions(S.SUBMITTED):
-            log.info("mission %s was submitted before the operator restarted; delegating it now", mission.id)
-            self._jobs.put(mission.id)
+        """Missions an earlier run left behind: a submitted one goes to delegation now; a delegating one is offered
+        again (the delegation service runs on, maybe elsewhere: its outcome, or its redone delegation, comes back)."""
+        for state in (S.DELEGATING, S.SUBMITTED):
+            for mission in self.store.missions(state):
+                log.info("mission %s was %s before the operator restarted; offering it to delegation", mission.id,
+                         state.value)  # fmt: skip
+                self._jobs.put(mission.id)
         for state in (S.PLANNED, S.FLYING):  # their agents' states say how the flight goes on
             for mission in self.store.missions(state):
                 plan = self.store.plan(mission.id)
@@ -239,45 +269,85 @@ class OperatorService:
         self._publish_status(Status(mission=mission.id, state=mission.state, message=mission.reason))
         return encode_message(Status(mission=mission.id, state=mission.state, message=mission.reason))
 
-    # the worker
+    def _on_outcome(self, key: str, outcome: PlanMessage | PlanFailure) -> None:
+        """The delegation service's plan or failure (or this operator's own plan, back): the worker takes it."""
+        try:
+            parsed = self.keys.parse(key)
+        except KeyNameError as exc:
+            log.warning("dropped an outcome: %s", exc)
+            return
+        if not isinstance(parsed, MissionKey) or parsed.mission != outcome.mission:
+            log.warning("dropped an outcome on %s for mission %r", key, outcome.mission)
+            return
+        self._jobs.put(outcome)
+
+    # the worker: goals out, outcomes in, and the wait for a delegation service, one step at a time
 
     def _work(self) -> None:
-        while (mission_id := self._jobs.get()) is not None and not self._stopping.is_set():
+        while not self._stopping.is_set():
             try:
-                self._delegate(mission_id)
+                job = self._jobs.get(timeout=_CHECK_S)
+            except queue.Empty:
+                job = _TICK
+            if job is None or self._stopping.is_set():
+                break
+            mission_id = job if isinstance(job, str) else job.mission
+            try:
+                if isinstance(job, (PlanMessage, PlanFailure)):
+                    self._take(job)
+                elif job is not _TICK:
+                    self._offer(job)
+                self._check_waiting()
             except Exception:  # one mission's failure must not stop the next
                 if self._stopping.is_set():
-                    break  # the bus or the store closed under it: the next run fails it as cut off
-                log.exception("delegating mission %s failed", mission_id)
-                self._end(mission_id, S.FAILED, "the operator failed while delegating (see its log)")
+                    break  # the bus or the store closed under it: the next run offers it again
+                log.exception("mission %s: the operator failed", mission_id or "?")
+                if mission_id:
+                    self._waiting.pop(mission_id, None)
+                    self._end(mission_id, S.FAILED, "the operator failed while delegating (see its log)")
 
-    def _delegate(self, mission_id: str) -> None:
-        """Delegate the mission's goal as `skyfuse plan` does, over the bus, and store and publish the plan."""
-        goal = self.store.mission(mission_id).goal
-        if not self._move(mission_id, S.DELEGATING, "delegating"):
+    def _offer(self, mission_id: str) -> None:
+        """Publish the mission's goal for the delegation service, the mission delegating; then wait for its outcome."""
+        mission = self.store.mission(mission_id)
+        try:
+            goal = encode_message(GoalMessage(mission=mission_id, tst=to_data(mission.goal)), MAX_GOAL_BYTES)
+        except PayloadError as exc:
+            self._end(mission_id, S.FAILED, f"the goal cannot go to delegation: {exc}")
             return
-        if conflicts := interval_conflicts(goal):
-            self._end(mission_id, S.FAILED, "; ".join(conflicts))
+        if mission.state == S.SUBMITTED:
+            if not self._move(mission_id, S.DELEGATING, "delegating"):
+                return
+        elif mission.state == S.DELEGATING:  # since an earlier run: this run's publisher says so again
+            self._publish_status(Status(mission=mission_id, state=S.DELEGATING, message=mission.reason))
+        else:
+            return  # aborted while queued
+        self._waiting[mission_id] = time.monotonic()
+        self._put(self.keys.goal(mission_id), goal)
+
+    def _take(self, outcome: PlanMessage | PlanFailure) -> None:
+        """Store the plan and publish it and the status (planned), or fail the mission with the reason."""
+        mission_id = outcome.mission
+        self._waiting.pop(mission_id, None)
+        try:
+            state = self.store.mission(mission_id).state
+        except StoreError:
+            log.info("dropped an outcome for mission %s, which this operator does not know", mission_id)
             return
-        plan_config = self.config.plan
-        broker = ZenohBroker(self.bus, self.keys, self.config.bid_timeout_s, self.config.delegate_timeout_s)
-        start = default_mission_start(goal)
-        delegator = Delegator(broker, plan_config.delegator, plan_config.partition)
-        outcome = delegator.delegate(
-            plan_config.operator, plan_config.delegator, goal, DelegationContext(mission_start=start)
-        )
-        if not outcome.ok:
-            self._end(mission_id, S.FAILED, f"the goal cannot be satisfied: {outcome.reason}")
+        if state != S.DELEGATING:  # planned already (this is its plan, back), or aborted meanwhile
+            log.debug("mission %s is %s; its outcome is not wanted", mission_id, state.value)
             return
-        stn = plan_network(outcome.node, start, outcome.durations, outcome.sequences.items()).check()
-        if not stn.consistent:
-            self._end(mission_id, S.FAILED, f"the goal cannot be satisfied: {stn.conflict.explain()}")
+        if isinstance(outcome, PlanFailure):
+            self._end(mission_id, S.FAILED, outcome.reason)
             return
-        plan = with_windows(outcome.node, stn, start)
+        try:
+            plan = parse_tst(outcome.tst)
+        except TSTValidationError as exc:
+            self._end(mission_id, S.FAILED, f"the delegation service sent an invalid plan: {exc}")
+            return
         try:
             with self.store.transaction():
                 if self.store.mission(mission_id).state != S.DELEGATING:
-                    return  # aborted while delegating: the plan is not wanted any more
+                    return  # aborted meanwhile: the plan is not wanted any more
                 stored = self.store.add_plan(mission_id, plan)
                 agents = leaf_agents(plan)
                 message = f"planned over {', '.join(agents) or 'no agent'}"
@@ -286,11 +356,35 @@ class OperatorService:
             log.error("cannot store the plan of mission %s: %s", mission_id, exc)
             self._end(mission_id, S.FAILED, f"cannot store the plan: {exc}")
             return
-        self._follow(mission_id, agents, S.PLANNED)  # before the plan goes out: the first states may come at once
-        self._publish(
-            self.keys.plan(mission_id), PlanMessage(mission=mission_id, plan_version=stored.version, tst=to_data(plan))
-        )
+        self._follow(mission_id, agents, S.PLANNED)  # before the status goes out: the first states may come at once
+        # Published again from here too, so it stays on the bus when the delegation service restarts.
+        plan_message = PlanMessage(mission=mission_id, plan_version=stored.version, tst=to_data(plan))
+        self._put(self.keys.plan(mission_id), encode_message(plan_message, MAX_DELEGATION_BYTES))
         self._publish_status(Status(mission=mission_id, state=S.PLANNED, message=message))
+
+    def _check_waiting(self) -> None:
+        """Fail the missions that waited `delegation_wait_s` with no delegation service on the bus."""
+        if not self._waiting:
+            return
+        now = time.monotonic()
+        if self._delegation_alive():
+            self._delegation_seen = now
+            return
+        wait = self.config.delegation_wait_s
+        for mission_id, since in list(self._waiting.items()):
+            if now - max(since, self._delegation_seen) >= wait:
+                del self._waiting[mission_id]
+                self._end(
+                    mission_id,
+                    S.FAILED,
+                    f"no delegation service on the bus for {wait:g} s ({self.keys.service_alive('delegation')}); "
+                    "start one: skyfuse serve delegation",
+                )
+
+    def _delegation_alive(self) -> bool:
+        """Whether a delegation service's token is up: a liveliness query, right at once (two services, one key)."""
+        key = self.keys.service_alive("delegation")
+        return any(reply.ok is not None for reply in self.bus.session.liveliness().get(key, timeout=_CHECK_S))
 
     # following the flight
 
@@ -361,10 +455,10 @@ class OperatorService:
         self._move(mission_id, state, reason)
 
     def _publish_status(self, status: Status) -> None:
-        self._publish(self.keys.status(status.mission), status)
+        self._put(self.keys.status(status.mission), encode_message(status))
 
-    def _publish(self, key: str, message: BaseModel) -> None:
-        encoded = encode_message(message, MAX_DELEGATION_BYTES)
+    def _put(self, key: str, encoded: Encoded) -> None:
+        """Put `encoded` through the key's latest publisher, declared at its first use."""
         with self._publishing:
             publisher = self._publishers.get(key)
             if publisher is None:

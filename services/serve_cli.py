@@ -35,8 +35,8 @@ def serve_command(
     roles: list[Role] = typer.Argument(
         ...,
         metavar="ROLE…",
-        help="router, operator, delegation or all. Delegation runs inside the operator for now: "
-        "delegation alone is the operator.",
+        help="router, operator, delegation or all. Each may run in its own process, on its own machine; "
+        "operator and delegation in one process share its session.",
     ),
     store: Path = typer.Option(
         Path("skyfuse-missions.db"), "--store", metavar="FILE", help="The mission store (SQLite) of the operator."
@@ -53,6 +53,7 @@ def serve_command(
     from services.bus.flags import bus_config
     from services.bus.session import BusError, Mode, open_session
     from services.common import ConfigError, console
+    from services.delegation_service import DelegationService
     from services.operator import OperatorService
     from services.store import MissionStore, StoreError
 
@@ -77,7 +78,9 @@ def serve_command(
     try:
         with ExitStack() as running:
             session = running.enter_context(open_session(bus))
-            if wanted & {Role.operator, Role.delegation}:
+            if Role.delegation in wanted:
+                running.enter_context(DelegationService(session))
+            if Role.operator in wanted:
                 missions = running.enter_context(MissionStore(store))
                 running.enter_context(OperatorService(session, missions))
             where = ", ".join(bus.listen) or ", ".join(bus.connect) or "scouting"

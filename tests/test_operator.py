@@ -214,7 +214,10 @@ def test_a_goal_is_taken_as_json_data_or_text_and_bad_text_is_a_payload_error():
         goal_of(Submit(goal="[1, 2]"))
 
 
-def test_a_restarted_operator_delegates_what_was_submitted_and_fails_what_was_cut_off(tmp_path):
+def test_a_restarted_operator_offers_what_was_submitted_or_delegating_to_delegation_again(tmp_path):
+    """Delegation is a service of its own now: an operator's restart cuts no delegation off, so a mission left
+    delegating is offered again, as a submitted one is (here to a delegation service on the same session)."""
+    from services.delegation_service import DelegationService
     from services.inputs import read_tst
     from services.operator import OperatorService
 
@@ -223,16 +226,17 @@ def test_a_restarted_operator_delegates_what_was_submitted_and_fails_what_was_cu
         waiting = store.add_mission(goal).id
         cut_off = store.add_mission(goal).id
         store.advance(cut_off, MissionState.DELEGATING, "delegating")
-        with open_session(BusConfig(mode=Mode.router, listen=[free_endpoint()])) as bus, OperatorService(bus, store):
-            deadline = time.monotonic() + WAIT_S
-            while store.mission(waiting).state in (MissionState.SUBMITTED, MissionState.DELEGATING):
-                assert time.monotonic() < deadline, "the submitted mission was not delegated"
-                time.sleep(0.05)
-        assert store.mission(cut_off).state == MissionState.FAILED
-        assert "stopped while delegating" in store.mission(cut_off).reason
-        # no agent is on this bus, so the delegation it resumed fails, with the delegator's reason
-        assert store.mission(waiting).state == MissionState.FAILED
-        assert "no agent can scan map-motala" in store.mission(waiting).reason
+        with open_session(BusConfig(mode=Mode.router, listen=[free_endpoint()])) as bus:
+            with DelegationService(bus), OperatorService(bus, store):
+                deadline = time.monotonic() + WAIT_S
+                while {store.mission(m).state for m in (waiting, cut_off)} & {MissionState.SUBMITTED,
+                                                                               MissionState.DELEGATING}:  # fmt: skip
+                    assert time.monotonic() < deadline, "the missions were not delegated"
+                    time.sleep(0.05)
+        # no agent is on this bus, so both delegations fail, with the delegator's reason
+        for mission in (waiting, cut_off):
+            assert store.mission(mission).state == MissionState.FAILED
+            assert "no agent can scan map-motala" in store.mission(mission).reason
 
 
 def test_missions_still_queued_at_close_stay_submitted_for_the_next_run(tmp_path):
