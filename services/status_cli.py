@@ -3,7 +3,9 @@
 One look, not a watch: it joins the bus, waits until it reaches a router
 or a peer, then asks. Agents are the liveliness tokens on `agents/*/alive`,
 their profiles one query on `agents/*/profile`, their states what
-`agents/*/state` brings within one state period or two. Services are the
+`agents/*/state` brings within one state period or two: position and
+battery in the table, then a line per agent for its leaf (leaf state,
+mission, leaf, progress, chunks, points, message). Services are the
 tokens on `services/*/alive`. Missions are the latest `missions/*/status`
 each operator keeps (a latest publisher's cache), shown only when an
 operator's token is up; any control message there is shown by its `state`
@@ -146,6 +148,9 @@ def print_snapshot(snapshot: Snapshot, out: Console) -> None:
             "unknown" if state.battery_fraction is None else f"{state.battery_fraction:.0%}",
         )
     out.print(table)
+    for row in snapshot.agents:
+        if row.state is not None:
+            out.print(f"agent {row.id}: {leaf_line(row.state)}", markup=False)  # an agent's message may hold [brackets]
     out.print("services alive: " + (", ".join(snapshot.services) if snapshot.services else "none"), markup=False)
     if snapshot.missions is None:
         out.print("missions: not shown, no operator on the bus (services/operator/alive)")
@@ -156,6 +161,18 @@ def print_snapshot(snapshot: Snapshot, out: Console) -> None:
             message = status.get("message")
             line = f"mission {mission}: {status.get('state', status['kind'])}" + (f", {message}" if message else "")
             out.print(line, markup=False)  # an operator's reason may hold [brackets]
+
+
+def leaf_line(state: AgentState) -> str:
+    """Where the agent's leaf stands: its state, the mission and leaf, how far along, what it published, why."""
+    if state.mission is None and state.leaf is None and state.leaf_state == "idle":
+        line = "idle, no leaf yet"
+    else:
+        line = f"{state.leaf_state}, mission {state.mission or '?'}, leaf {state.leaf or '?'}"
+        if state.leaf_progress is not None:
+            line += f", {state.leaf_progress:.0%}"
+        line += f", {state.chunks} chunks, {state.points} points"
+    return line + (f": {state.message}" if state.message else "")
 
 
 def status_command(
@@ -169,7 +186,8 @@ def status_command(
 ) -> None:
     """Show who is on the bus: agents alive with their profile and latest state, services, missions.
 
-    Missions are shown when an operator is up to ask (services/operator/alive).
+    Each agent's leaf: flying, done or failed, for which mission, how far, its chunks and points.
+    Services are their tokens (services/operator/alive, services/delegation/alive, ...). Missions are shown when an operator is up to ask (services/operator/alive).
 
     Example: skyfuse status -m client -e tcp/127.0.0.1:7447
     """
