@@ -43,7 +43,16 @@ from services.bus.codec import JSON_ENCODING, Encoded, PayloadError, encode_mess
 from services.bus.keys import KeyNameError, Keys, MissionKey
 from services.bus.session import Bus
 from services.delegation_host import MAX_DELEGATION_BYTES, ZenohBroker
-from services.operator import GOALS, PLAN_OUTCOMES, STATUSES, GoalMessage, PlanFailure, PlanMessage, Status
+from services.operator import (
+    GOALS,
+    PLAN_OUTCOMES,
+    STATUSES,
+    GoalMessage,
+    PlanFailure,
+    PlanMessage,
+    Status,
+    undeclare_all,
+)
 from services.store import MissionState
 from tst.model import Node
 from tst.serialization import to_data
@@ -94,11 +103,7 @@ class DelegationService:
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop hearing goals, then let the worker finish its current step (its queries have timeouts) and stop."""
         declared, self._declared = self._declared, []
-        for entity in reversed(declared):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # gone with its session already
-                log.debug("undeclaring %r: %s", entity, exc)
+        undeclare_all(declared)
         if self._worker is not None:
             self._stopping.set()
             self._jobs.put(None)

@@ -159,6 +159,15 @@ def leaf_agents(plan: Node) -> tuple[str, ...]:
     return tuple(sorted({n.agent for _, n in plan.walk() if n.kind == "scan-map-single" and n.agent}))
 
 
+def undeclare_all(declared: list[Any]) -> None:
+    """Undeclare a service's subscribers, queryables and token, newest first, before its session closes."""
+    for entity in reversed(declared):
+        try:
+            entity.undeclare()
+        except Exception as exc:  # gone with its session already
+            log.debug("undeclaring %r: %s", entity, exc)
+
+
 def goal_of(submit: Submit) -> Node:
     """The goal TST of a submit, checked; TSTValidationError naming each node's path and field otherwise."""
     data = submit.goal
@@ -208,11 +217,7 @@ class OperatorService:
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop answering, then let the worker finish its current step and stop."""
         declared, self._declared = self._declared, []
-        for entity in reversed(declared):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # gone with its session already
-                log.debug("undeclaring %r: %s", entity, exc)
+        undeclare_all(declared)
         if self._worker is not None:
             self._stopping.set()
             self._jobs.put(None)
@@ -238,6 +243,9 @@ class OperatorService:
                 plan = self.store.plan(mission.id)
                 if plan is not None:
                     self._follow(mission.id, leaf_agents(plan.tst), state)
+                    # On the bus again from this run's publishers: an agent or a client that joins now needs them.
+                    self._publish_plan(mission.id, plan.version, plan.tst)
+                    self._publish_status(Status(mission=mission.id, state=state, message=mission.reason))
 
     # queryables
 
@@ -357,9 +365,7 @@ class OperatorService:
             self._end(mission_id, S.FAILED, f"cannot store the plan: {exc}")
             return
         self._follow(mission_id, agents, S.PLANNED)  # before the status goes out: the first states may come at once
-        # Published again from here too, so it stays on the bus when the delegation service restarts.
-        plan_message = PlanMessage(mission=mission_id, plan_version=stored.version, tst=to_data(plan))
-        self._put(self.keys.plan(mission_id), encode_message(plan_message, MAX_DELEGATION_BYTES))
+        self._publish_plan(mission_id, stored.version, plan)  # from here too: it stays when delegation restarts
         self._publish_status(Status(mission=mission_id, state=S.PLANNED, message=message))
 
     def _check_waiting(self) -> None:
@@ -453,6 +459,10 @@ class OperatorService:
     def _end(self, mission_id: str, state: MissionState, reason: str) -> None:
         log.warning("mission %s %s: %s", mission_id, state.value, reason)
         self._move(mission_id, state, reason)
+
+    def _publish_plan(self, mission_id: str, version: int, plan: Node) -> None:
+        message = PlanMessage(mission=mission_id, plan_version=version, tst=to_data(plan))
+        self._put(self.keys.plan(mission_id), encode_message(message, MAX_DELEGATION_BYTES))
 
     def _publish_status(self, status: Status) -> None:
         self._put(self.keys.status(status.mission), encode_message(status))

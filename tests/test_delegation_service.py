@@ -311,3 +311,27 @@ def _operator_alone(endpoint_router: str, tmp_path: Path) -> None:
             assert aborted.value is not None and aborted.value.state == S.ABORTED, aborted.error
     finally:
         assert operator.stop() == 0, operator.text()
+
+
+def test_a_restarted_operator_puts_its_planned_missions_plan_and_status_back_on_the_bus(tmp_path):
+    """With the delegation service gone too, the plan a late agent needs comes from the operator's store."""
+    from tst.model import node_from_dict
+
+    region = {"type": "Polygon", "coordinates": [[[15.0, 58.5], [15.002, 58.5], [15.002, 58.5009], [15.0, 58.5]]]}
+    leaf = {"kind": "scan-map-single", "agent": "rmax0", "params": {"region": region}}
+    with MissionStore(tmp_path / "missions.db") as store, router_session() as bus:
+        mission = store.add_mission(read_tst(GOAL)).id
+        store.advance(mission, S.DELEGATING, "delegating")
+        store.add_plan(mission, node_from_dict({"kind": "conc", "children": [leaf]}))
+        store.advance(mission, S.PLANNED, "planned over rmax0")
+        with OperatorService(bus, store), open_session(BusConfig(mode=Mode.client, connect=[bus.endpoint])) as late:
+            heard: dict[str, object] = {}
+            late.subscribe_latest(
+                late.keys.plan(mission), PLAN_OUTCOMES.decode, lambda k, m: heard.setdefault("plan", m)
+            )
+            late.subscribe_latest(
+                late.keys.status(mission), STATUSES.decode, lambda k, m: heard.setdefault("status", m)
+            )
+            _wait_until(lambda: len(heard) == 2, f"a late subscriber heard {heard}")
+    assert heard["plan"].plan_version == 1 and heard["plan"].tst["children"][0]["agent"] == "rmax0"
+    assert heard["status"].state == S.PLANNED and heard["status"].message == "planned over rmax0"
