@@ -38,8 +38,8 @@ def serve_command(
     roles: list[Role] = typer.Argument(
         ...,
         metavar="ROLE…",
-        help="router, operator, delegation, registration, maps or all. Delegation runs inside the operator for now: "
-        "delegation alone is the operator.",
+        help="router, operator, delegation, registration, maps or all. Each may run in its own process, on its own "
+        "machine; the roles of one process share its session.",
     ),
     store: Path | None = typer.Option(
         None,
@@ -74,6 +74,7 @@ def serve_command(
     from services.bus.flags import bus_config
     from services.bus.session import BusError, Mode, open_session
     from services.common import ConfigError, console, load_config
+    from services.delegation_service import DelegationService
     from services.operator import OperatorService
     from services.store import MissionStore, StoreError
 
@@ -107,7 +108,9 @@ def serve_command(
         with ExitStack() as running:
             session = running.enter_context(open_session(bus))
             missions = None
-            if wanted & {Role.operator, Role.delegation}:
+            if Role.delegation in wanted:
+                running.enter_context(DelegationService(session))
+            if Role.operator in wanted:
                 missions = running.enter_context(MissionStore(store or DEFAULT_STORE))
                 running.enter_context(OperatorService(session, missions))
             if missions is None and store is not None and wanted & {Role.registration, Role.maps}:
