@@ -40,7 +40,7 @@ from delegation.profiles import AgentProfile
 from services.agent_state import AgentState, LeafState, StatePosition, resting_state
 from services.bus.chunks import ChunkMeta, encode_chunk
 from services.bus.session import Bus
-from services.operator import PLANS, STATUSES, PlanMessage, Status
+from services.operator import STATUSES, PlanMessage, Status, plans_only
 from services.store import MissionState
 from tst.model import Node, ScanMapSingleNode
 from tst.validate import TSTValidationError, parse_tst
@@ -126,7 +126,7 @@ class AgentFlight:
         self._worker = threading.Thread(target=self._work, name=f"flight-{self.id}", daemon=True)
         self._worker.start()
         self.bus.subscribe_latest(self.keys.every_mission("status"), STATUSES.decode, self._on_status)
-        self.bus.subscribe_latest(self.keys.every_mission("plan"), PLANS.decode, self._on_plan)
+        self.bus.subscribe_latest(self.keys.every_mission("plan"), plans_only, self._on_plan)
         return self
 
     def close(self) -> None:
@@ -191,7 +191,9 @@ class AgentFlight:
         if job is not None:
             self._queue(job)
 
-    def _on_plan(self, key: str, message: PlanMessage) -> None:
+    def _on_plan(self, key: str, message: PlanMessage | None) -> None:
+        if message is None:
+            return  # delegation failed: nothing to fly
         try:
             plan = parse_tst(message.tst)
         except TSTValidationError as exc:

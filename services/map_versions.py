@@ -197,19 +197,21 @@ class MapVersion:
 
 
 def is_final(
-    done: bool, leaf_agents: frozenset[str], finished_agents: frozenset[str], done_for_s: float, grace_s: float
+    done: bool, leaf_agents: frozenset[str], finished_agents: frozenset[str], quiet_for_s: float, grace_s: float
 ) -> bool:
     """Whether the next version is the mission's last (flow step 6).
 
     Once the mission is done, every leaf agent's last registered chunk is in
-    (or, should one be lost, `grace_s` passed since done). A plan not heard
-    names no leaf agents: then only the grace ends the wait.
+    (or, should one be lost, nothing came for `grace_s` since done and since
+    the last chunk: registration may still be working through a backlog when
+    the agents land). A plan not heard names no leaf agents: then only the
+    grace ends the wait.
     """
     if not done:
         return False
     if leaf_agents and leaf_agents <= finished_agents:
         return True
-    return done_for_s >= grace_s
+    return quiet_for_s >= grace_s
 
 
 def publish_due(now: float, last_publish: float | None, interval_s: float, new_points: bool, final_ready: bool) -> bool:

@@ -15,8 +15,9 @@ slow build never runs on Zenoh's threads and never drops a chunk: chunks
 that come during a build wait in the (unbounded) inbox and are fused, all
 together, before the next one. Versions count from 1 (from the store's
 latest + 1 with a store) and only increase. The version built once the
-mission is done and every leaf agent's last chunk is in (or `final_grace_s`
-after done) is `final`; later chunks are ignored with a log line.
+mission is done and every leaf agent's last chunk is in (or no chunk came for
+`final_grace_s` since done and since the last one) is `final`; later chunks are
+ignored with a log line.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from services.map_versions import (
     publish_due,
     terrain_raster,
 )
-from services.operator import PLANS, STATUSES, PlanMessage, Status
+from services.operator import STATUSES, PlanMessage, Status, plans_only
 from services.store import Bounds, MissionState, MissionStore, StoreError
 from tst.model import node_from_dict
 
@@ -63,7 +64,9 @@ class MapsServiceConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     publish_interval_s: float = Field(2.0, gt=0, description="at most one version per this many seconds")
-    final_grace_s: float = Field(15.0, ge=0, description="after done, how long to wait for missing last chunks")
+    final_grace_s: float = Field(
+        15.0, ge=0, description="after done, how long no chunk may come before missing last chunks are given up"
+    )
     fusion: FusionConfig = FusionConfig()
     terrain: TerrainConfig = TerrainConfig()
 
@@ -81,6 +84,7 @@ class MissionMap:
     plan_version: int = 0
     finished: set[str] = field(default_factory=set)  # agents whose last chunk came
     done_at: float | None = None  # monotonic time the mission was seen done
+    last_chunk_at: float | None = None  # monotonic time of the last chunk fused
     ended: MissionState | None = None  # failed or aborted: no final version
     last_publish: float | None = None
     final_sent: bool = False
@@ -114,7 +118,7 @@ class MapsService:
         self._worker.start()
         keys, declare = self.keys, self._declared.append
         declare(self.bus.subscribe(keys.every_registered(), decode_chunk, self._on_chunk))
-        declare(self.bus.subscribe_latest(keys.every_mission("plan"), PLANS.decode, self._on_plan))
+        declare(self.bus.subscribe_latest(keys.every_mission("plan"), plans_only, self._on_plan))
         declare(self.bus.subscribe_latest(keys.every_mission("status"), STATUSES.decode, self._on_status))
         for layer in LAYERS:
             declare(self.bus.answer(keys.every_map(layer), decode_query, self._responder(layer)))
@@ -156,7 +160,9 @@ class MapsService:
         self._heard(chunk.meta.mission)
         self._inbox.put(("chunk", chunk))
 
-    def _on_plan(self, key: str, plan: PlanMessage) -> None:
+    def _on_plan(self, key: str, plan: PlanMessage | None) -> None:
+        if plan is None:
+            return  # delegation failed: there is no plan to map
         self._heard(plan.mission)
         self._inbox.put(("plan", plan))
 
@@ -266,6 +272,7 @@ class MapsService:
         if mission.final_sent:
             log.warning("mission %s: ignored %d chunk(s) after its final map version", mission.id, len(chunks))
             return
+        mission.last_chunk_at = time.monotonic()
         groups: dict[tuple[str, str], list[PointCloud]] = {}
         for chunk in chunks:
             groups.setdefault((chunk.meta.agent, chunk.meta.sensor), []).append(chunk.cloud)
@@ -289,12 +296,12 @@ class MapsService:
     def _maybe_publish(self, mission: MissionMap, now: float) -> None:
         if mission.final_sent or mission.ended is not None:
             return
-        done_for = 0.0 if mission.done_at is None else now - mission.done_at
+        quiet_for = 0.0 if mission.done_at is None else now - max(mission.done_at, mission.last_chunk_at or 0.0)
         final = is_final(
             mission.done_at is not None,
             mission.leaf_agents,
             frozenset(mission.finished),
-            done_for,
+            quiet_for,
             self.config.final_grace_s,
         )
         if not publish_due(now, mission.last_publish, self.config.publish_interval_s, mission.new_points, final):

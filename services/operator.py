@@ -129,10 +129,17 @@ SUBMITS = Messages(Submit)
 SUBMITTED = Messages(Submitted)
 ABORTS = Messages(Abort)
 STATUSES = Messages(Status)
-PLANS = Messages(PlanMessage, max_bytes=MAX_DELEGATION_BYTES)  # a plan carries every leaf's path
-# What the operator reads on the plan key: a plan, or the delegation service's failure. PLANS stays plans only,
-# for the agents and clients that read a plan's tree.
+# What comes on the plan key: a plan (it carries every leaf's path), or the delegation service's failure.
 PLAN_OUTCOMES = Messages(PlanMessage, PlanFailure, max_bytes=MAX_DELEGATION_BYTES)
+
+
+def plans_only(payload, encoding=None) -> PlanMessage | None:
+    """The decoder for readers of a plan's tree (agents, maps, submit): a plan, or None for a delegation failure,
+    which is not theirs to act on (the operator turns it into the mission's status) and not a bad payload."""
+    outcome = PLAN_OUTCOMES.decode(payload, encoding)
+    return outcome if isinstance(outcome, PlanMessage) else None
+
+
 GOALS = Messages(GoalMessage, max_bytes=MAX_GOAL_BYTES)
 
 

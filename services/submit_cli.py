@@ -108,7 +108,7 @@ def _follow(session, mission: str, until: Until, deadline: float, timeout: float
 
     from services.agent_state import STATES
     from services.common import console
-    from services.operator import PLANS, STATUSES, leaf_agents
+    from services.operator import STATUSES, leaf_agents, plans_only
     from services.store import MissionState
     from tst.render import render_tree
     from tst.validate import parse_tst
@@ -121,6 +121,8 @@ def _follow(session, mission: str, until: Until, deadline: float, timeout: float
 
     def keep(name: str):
         def handler(key: str, message) -> None:
+            if message is None:
+                return  # a delegation failure on the plan key: the status says it
             with changed:
                 seen[name] = message
                 if name == "status" and (not statuses or statuses[-1] != message):
@@ -136,7 +138,7 @@ def _follow(session, mission: str, until: Until, deadline: float, timeout: float
                 changed.notify_all()
 
     session.subscribe(session.keys.every_agent("state"), STATES.decode, keep_state)
-    session.subscribe_latest(session.keys.plan(mission), PLANS.decode, keep("plan"))
+    session.subscribe_latest(session.keys.plan(mission), plans_only, keep("plan"))
     session.subscribe_latest(session.keys.status(mission), STATUSES.decode, keep("status"))
     out, err = console(), console(stderr=True)
     ends = {MissionState.DONE, MissionState.FAILED, MissionState.ABORTED}

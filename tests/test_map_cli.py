@@ -55,7 +55,7 @@ def test_a_version_is_final_once_done_and_every_leaf_agents_last_chunk_came():
     assert not is_final(False, agents, agents, 0.0, 10.0)  # all chunks in, but not done
     assert not is_final(True, agents, frozenset({"a"}), 1.0, 10.0)  # done, b's last chunk missing
     assert is_final(True, agents, agents, 0.0, 10.0)
-    assert is_final(True, agents, frozenset({"a"}), 10.0, 10.0)  # b's last chunk lost: the grace ends the wait
+    assert is_final(True, agents, frozenset({"a"}), 10.0, 10.0)  # b's last chunk lost: 10 s quiet end the wait
     assert not is_final(True, frozenset(), frozenset({"a"}), 1.0, 10.0)  # no plan heard: only the grace
     assert is_final(True, frozenset(), frozenset(), 10.0, 10.0)
 
