@@ -65,7 +65,10 @@ class MapsServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     publish_interval_s: float = Field(2.0, gt=0, description="at most one version per this many seconds")
     final_grace_s: float = Field(
-        15.0, ge=0, description="after done, how long no chunk may come before missing last chunks are given up"
+        60.0,
+        ge=0,
+        description="after done, how long no chunk may come before missing last chunks are given up (registration "
+        "may be minutes into an agent's backlog)",
     )
     fusion: FusionConfig = FusionConfig()
     terrain: TerrainConfig = TerrainConfig()
