@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict
 from delegation.messages import CallForProposals, DelegateRequest
 from delegation.module import DelegationModule
 from delegation.profiles import AgentProfile
-from services.bus.codec import Encoded, Payload, PayloadError, encode_message
+from services.bus.codec import Encoded, PayloadError, encode_message, no_payload
 from services.bus.keys import Keys
 from services.bus.session import Bus
 from services.delegation_host import CALLS, MAX_DELEGATION_BYTES, REQUESTS
@@ -39,12 +39,6 @@ class ProfileMessage(BaseModel):
     kind: Literal["profile"] = "profile"
     version: int = 1
     profile: AgentProfile
-
-
-def no_payload(payload: Payload, encoding: Any = None) -> None:
-    """The decoder of a query that takes no payload (the profile's): anything sent is refused, not ignored."""
-    if len(payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload):
-        raise PayloadError("this query takes no payload")
 
 
 class AgentHost:

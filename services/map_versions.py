@@ -48,6 +48,9 @@ class MapVersionMeta(BaseModel):
     points: int = Field(ge=0)
 
 
+MAP_VERSIONS = Messages(MapVersionMeta)  # the answer of `maps/<mid>/version`
+
+
 def version_meta(meta: dict[str, Any]) -> MapVersionMeta:
     """A bulk payload's meta as a MapVersionMeta; PayloadError naming the field otherwise."""
     try:

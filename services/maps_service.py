@@ -36,8 +36,8 @@ from mapping.terrain.dem import GridSizeError
 from mapping.terrain.pipeline import TerrainConfig, build_terrain
 from registration.fusion import FusedMapBuilder, FusionConfig, FusionError
 from services.bus.chunks import Chunk, check_chunk_key, decode_chunk
-from services.bus.codec import Encoded, PayloadError, encode_cloud, encode_raster
-from services.bus.keys import KeyNameError, MapKey, MapLayer
+from services.bus.codec import Encoded, PayloadError, encode_cloud, encode_message, encode_raster, no_payload
+from services.bus.keys import KeyNameError, MapKey, MapLayer, MapVersionKey
 from services.bus.session import Bus
 from services.map_versions import (
     NO_MAP_YET,
@@ -125,6 +125,7 @@ class MapsService:
         declare(self.bus.subscribe_latest(keys.every_mission("status"), STATUSES.decode, self._on_status))
         for layer in LAYERS:
             declare(self.bus.answer(keys.every_map(layer), decode_query, self._responder(layer)))
+        declare(self.bus.answer(keys.every_map_version(), no_payload, self._answer_version))
         declare(self.bus.token(keys.service_alive("maps")))
         return self
 
@@ -178,6 +179,21 @@ class MapsService:
             self._known.add(mission)
 
     # queryables
+
+    def _answer_version(self, key: str, _: None) -> Encoded | None:
+        """The latest version's meta of the mission asked (`maps/<mid>/version`); `maps/*/version` gets every one."""
+        try:
+            parsed = self.keys.parse(key)
+        except KeyNameError as exc:
+            raise PayloadError(str(exc)) from None
+        if not isinstance(parsed, MapVersionKey):
+            raise PayloadError(f"{key} is not a map version's key")
+        with self._lock:
+            latest, known = self._latest.get(parsed.mission), parsed.mission in self._known
+        if latest is None:
+            what = NO_MAP_YET if known else UNKNOWN_MISSION
+            raise PayloadError(f"{what}: mission {parsed.mission}")
+        return encode_message(latest.meta)
 
     def _responder(self, layer: MapLayer):
         def respond(key: str, query: MapQuery | None) -> Encoded:

@@ -9,7 +9,9 @@ mission, leaf, progress, chunks, points, message). Services are the
 tokens on `services/*/alive`. Missions are the latest `missions/*/status`
 each operator keeps (a latest publisher's cache), shown only when an
 operator's token is up; any control message there is shown by its `state`
-and `message` fields, so this command need not import the operator.
+and `message` fields, so this command need not import the operator. With a
+maps service up (`services/maps/alive`), each mission's latest map version
+is one query on `maps/<mid>/version`.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ class Snapshot:
     services: list[str] = field(default_factory=list)
     missions: dict[str, dict] | None = None
     taken: datetime = field(default_factory=lambda: datetime.now(UTC))
+    maps: dict[str, dict] = field(default_factory=dict)  # mission → its latest map version's meta, when one is up
 
 
 def reachable(bus: Bus, timeout_s: float) -> bool:
@@ -113,7 +116,9 @@ def take_snapshot(bus: Bus, timeout_s: float, state_wait_s: float) -> Snapshot:
     with lock:
         for row in agents:
             row.profile, row.state = profiles.get(row.id), states.get(row.id)
-        return Snapshot(agents, services, dict(missions) if operator else None)
+        known = dict(missions) if operator else None
+    maps = _map_versions(bus, sorted(known or ()), timeout_s) if "maps" in services else {}
+    return Snapshot(agents, services, known, maps=maps)
 
 
 def print_snapshot(snapshot: Snapshot, out: Console) -> None:
@@ -161,6 +166,9 @@ def print_snapshot(snapshot: Snapshot, out: Console) -> None:
             message = status.get("message")
             line = f"mission {mission}: {status.get('state', status['kind'])}" + (f", {message}" if message else "")
             out.print(line, markup=False)  # an operator's reason may hold [brackets]
+            if (version := snapshot.maps.get(mission)) is not None:
+                final = ", final" if version.get("final") else ""
+                out.print(f"  map version {version.get('map_version')}{final}, {version.get('points', 0):,} points")
 
 
 def leaf_line(state: AgentState) -> str:
@@ -184,10 +192,10 @@ def status_command(
     listen: ListenFlag = None,
     zenoh_config: ZenohConfigFlag = None,
 ) -> None:
-    """Show who is on the bus: agents alive with their profile and latest state, services, missions.
+    """Show who is on the bus: agents alive with their profile and latest state, services, missions, map versions.
 
     Each agent's leaf: flying, done or failed, for which mission, how far, its chunks and points.
-    Services are their tokens (services/operator/alive, services/delegation/alive, ...). Missions are shown when an operator is up to ask (services/operator/alive).
+    Services are their tokens (services/operator/alive, services/delegation/alive, ...). Missions are shown when an operator is up to ask (services/operator/alive), each with its latest map version when a maps service has one (maps/<mid>/version).
 
     Example: skyfuse status -m client -e tcp/127.0.0.1:7447
     """
@@ -218,6 +226,16 @@ def _parse(keys: Keys, key: str | None) -> ParsedKey | None:
         return None if key is None else keys.parse(key)
     except KeyNameError:
         return None
+
+
+def _map_versions(bus: Bus, missions: list[str], timeout_s: float) -> dict[str, dict]:
+    """Each mission's latest map version (`maps/<mid>/version`), for those the maps service has one of."""
+    versions = {}
+    for mission in missions:
+        for answer in bus.ask(bus.keys.map_version(mission), None, _any_message, timeout_s):
+            if answer.value is not None:
+                versions[mission] = answer.value
+    return versions
 
 
 def _alive(bus: Bus, key: str, timeout_s: float) -> list[str]:

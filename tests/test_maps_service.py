@@ -26,7 +26,7 @@ from mapping.sim import ParkingLot
 from services.bus.chunks import ChunkMeta, encode_chunk
 from services.bus.codec import CLOUD_ENCODING, JSON_ENCODING, Encoded, encode_message
 from services.bus.session import BusConfig, Mode, open_session
-from services.map_versions import decode_dem_layer
+from services.map_versions import MAP_VERSIONS, decode_dem_layer
 from services.operator import PlanMessage, Status
 from services.store import MissionState
 from tests.bus_peers import expect_line, router_session
@@ -258,6 +258,12 @@ def test_a_robot_follows_the_versions_up_to_the_final_map_and_a_late_robot_gets_
     latest = tmp_path / "late" / folders[-1].name
     assert json.loads((latest / "version.json").read_text())["final"] is True
     assert (latest / "dem.tif").read_bytes()[:4] in (b"II*\x00", b"MM\x00*")
+
+    # `maps/<mid>/version` says which version is the latest without its data (what `skyfuse status` shows).
+    (answer,) = bus.ask(bus.keys.map_version(mission.id), None, MAP_VERSIONS.decode, 10.0)
+    assert answer.value.map_version == numbers[-1] and answer.value.final, answer
+    (unknown,) = bus.ask(bus.keys.map_version("nobody"), None, MAP_VERSIONS.decode, 10.0)
+    assert unknown.error == "unknown mission: mission nobody", unknown
 
 
 def test_a_bbox_query_returns_only_what_lies_inside(bus, maps, tmp_path):

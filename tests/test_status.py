@@ -36,3 +36,21 @@ def test_an_agent_with_no_leaf_yet_is_idle():
     assert leaf_line(_state("rmax0")) == "idle, no leaf yet"
     done = _state("rmax0", mission="m1", leaf="l1", leaf_state="done", leaf_progress=1.0, chunks=9, points=10)
     assert leaf_line(done) == "done, mission m1, leaf l1, 100%, 9 chunks, 10 points"
+
+
+def test_a_mission_with_a_map_shows_its_latest_version():
+    snapshot = Snapshot(
+        [],
+        ["maps", "operator"],
+        {
+            "m1": {"kind": "status", "state": "done", "message": "flown by a"},
+            "m2": {"kind": "status", "state": "flying"},
+        },
+        maps={"m1": {"kind": "map-version", "map_version": 7, "final": True, "points": 452098}},
+    )
+    out = Console(record=True, width=120)
+    print_snapshot(snapshot, out)
+    lines = out.export_text().splitlines()
+    at = lines.index("mission m1: done, flown by a")
+    assert lines[at + 1] == "  map version 7, final, 452,098 points"
+    assert lines[at + 2] == "mission m2: flying"  # no map of m2 yet: no map line

@@ -123,6 +123,12 @@ class Messages(Generic[M]):
             raise PayloadError(f"{kind}: {describe(exc)}") from None
 
 
+def no_payload(payload: Payload, encoding: zenoh.Encoding | None = None) -> None:
+    """The decoder of a query that takes no payload (a profile, a map version): anything sent is refused."""
+    if len(payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload):
+        raise PayloadError("this query takes no payload")
+
+
 def encode_message(message: BaseModel, max_bytes: int = MAX_CONTROL_BYTES) -> Encoded:
     """`message` as JSON bytes; refused here when a receiver would refuse it for its size."""
     _default(type(message), "kind", str)

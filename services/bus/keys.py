@@ -93,6 +93,13 @@ class RegisteredKey:
 
 
 @dataclass(frozen=True)
+class MapVersionKey:
+    """`maps/<mission>/version`: what the mission's latest map version is, without its data."""
+
+    mission: str
+
+
+@dataclass(frozen=True)
 class MapKey:
     """`maps/<mission>/<layer>`."""
 
@@ -100,7 +107,7 @@ class MapKey:
     layer: MapLayer
 
 
-ParsedKey = AgentKey | ServiceKey | MissionKey | SubmitKey | CloudKey | RegisteredKey | MapKey
+ParsedKey = AgentKey | ServiceKey | MissionKey | SubmitKey | CloudKey | RegisteredKey | MapKey | MapVersionKey
 
 
 @dataclass(frozen=True)
@@ -248,6 +255,14 @@ class Keys:
             raise KeyNameError(f"unknown map layer {layer!r}; known: {', '.join(get_args(MapLayer))}")
         return self._join("maps", "*", layer)
 
+    def map_version(self, mission: str) -> str:
+        """The queryable that answers the mission's latest map version (number, final, points), not its data."""
+        return self._join("maps", check_mission_id(mission), "version")
+
+    def every_map_version(self) -> str:
+        """`maps/*/version`: one query for every mission's latest map version."""
+        return self._join("maps", "*", "version")
+
     # parsing
 
     def parse(self, key: str) -> ParsedKey:
@@ -270,6 +285,8 @@ class Keys:
                 return CloudKey(check_mission_id(tail[0]), check_id(tail[1], "agent id"), _seq(tail[2]))
             elif head == "registered" and len(tail) == 3:
                 return RegisteredKey(check_mission_id(tail[0]), check_id(tail[1], "agent id"), _seq(tail[2]))
+            elif head == "maps" and tail[1:] == ["version"]:
+                return MapVersionKey(check_mission_id(tail[0]))
             elif head == "maps" and len(tail) == 2 and tail[1] in get_args(MapLayer):
                 return MapKey(check_mission_id(tail[0]), tail[1])  # type: ignore[arg-type]
         except KeyNameError as exc:
