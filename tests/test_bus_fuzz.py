@@ -1,0 +1,371 @@
+"""Every queryable and every subscribed key of the running services, fuzzed (issue 12).
+
+The services run as separate OS processes on loopback: `skyfuse serve all`
+(the router, the operator with delegation) and a `skyfuse agent`. Each key
+gets four bad payloads: a malformed one, an unknown `kind`, a wrong
+`version`, and one a byte over the key's size limit. A queryable must answer
+each with the service's own error reply (never a timeout, never "the service
+failed") and log the refusal; a subscriber must drop it with a log line on
+its process's stderr. After each, the process is still running and a valid
+message on the same key works. No traceback may reach any stderr.
+
+A key is one line of QUERIED or SUBSCRIBED: the key, a valid message, what
+the valid answer or effect must show, and the key's size limit. The harness
+does the rest. Keys of roles `serve` does not run in this checkout yet are
+skipped with the reason, and run once the role is there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from test_delegation_bus import FLEET_FILE, GOAL, _call_for_proposals, _delegate_request
+
+from delegation.messages import Bid, DelegateReply
+from services.agent_host import ProfileMessage
+from services.bus.codec import JSON_ENCODING, MAX_CONTROL_BYTES, Encoded, Messages, encode_message
+from services.bus.session import Bus, BusConfig, Mode, open_session
+from services.delegation_host import BIDS, MAX_DELEGATION_BYTES, REPLIES
+from services.operator import STATUSES, SUBMITTED, Abort, Submit
+from services.serve_cli import Role
+from services.store import MissionState
+from tests.bus_peers import free_endpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+WAIT_S = 30.0  # generous on two shared cores; a hang still fails
+AGENT = "rmax0"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+FUZZES = ("malformed", "unknown kind", "wrong version", "oversized")
+# What the refusal must say for each fuzz: the codec's words for JSON and for bulk (cloud, grid) payloads.
+REASONS = {
+    "malformed": r"is not JSON|truncated",
+    "unknown kind": r"unknown kind|got kind",
+    "wrong version": r"version 999 is not supported",
+    "oversized": r"over the limit",
+}
+
+
+# --- the running system ---------------------------------------------------------------------------
+
+
+@dataclass
+class Service:
+    """A service process whose stdout and stderr go to files, so the test can read its log while it runs."""
+
+    name: str
+    process: subprocess.Popen
+    stdout: Path
+    stderr: Path
+
+    def log(self) -> str:
+        return self.stderr.read_text(errors="replace")
+
+    def check_running(self) -> None:
+        if self.process.poll() is not None:
+            pytest.fail(f"{self.name} exited with {self.process.returncode}; stderr:\n{self.log()[-4000:]}")
+
+    def wait_for(self, pattern: str, stream: str = "stderr", after: int = 0, timeout_s: float = WAIT_S) -> str:
+        """The first line of the stream, from character `after` on, matching `pattern`; fails after the timeout."""
+        path = self.stderr if stream == "stderr" else self.stdout
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for line in path.read_text(errors="replace")[after:].splitlines():
+                if re.search(pattern, line):
+                    return line
+            self.check_running()
+            if time.monotonic() > deadline:
+                pytest.fail(f"{self.name} wrote no line matching {pattern!r}; stderr:\n{self.log()[-4000:]}")
+            time.sleep(0.05)
+
+
+@dataclass
+class System:
+    """The running services, a client session of their router, and the missions submitted so far."""
+
+    endpoint: str
+    bus: Bus
+    services: dict[str, Service]
+    missions: list[str] = field(default_factory=list)
+
+    def submit(self) -> str:
+        """A new mission of the Motala goal: an abort ends its mission, so each abort gets its own."""
+        answers = self.bus.ask(self.bus.keys.submit(), _submit(), SUBMITTED.decode, WAIT_S)
+        assert len(answers) == 1 and answers[0].value is not None, answers
+        self.missions.append(answers[0].value.mission)
+        return self.missions[-1]
+
+
+def _start(name: str, args: list[str], folder: Path) -> Service:
+    stdout, stderr = folder / f"{name}.out", folder / f"{name}.err"
+    with stdout.open("w") as out, stderr.open("w") as err:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *args],
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=err,
+            env=ENV,
+            cwd=ROOT,
+        )
+    return Service(name, process, stdout, stderr)
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    """`skyfuse serve all` and `skyfuse agent` as processes; at the end both must stop cleanly on SIGTERM."""
+    folder = tmp_path_factory.mktemp("fuzz")
+    endpoint = free_endpoint()
+    services: dict[str, Service] = {}
+    try:
+        serve = services["serve"] = _start(
+            "serve", ["serve", "all", "--store", str(folder / "m.db"), "-l", endpoint], folder
+        )
+        serve.wait_for(r"^serving ", stream="stdout")
+        agent = services["agent"] = _start(
+            "agent", ["agent", "--fleet", str(FLEET_FILE), "--id", AGENT, "-m", "client", "-e", endpoint], folder
+        )
+        agent.wait_for(rf"^agent {AGENT} ready", stream="stdout")
+        with open_session(BusConfig(mode=Mode.client, connect=[endpoint])) as bus:
+            _wait_for_token(bus, bus.keys.alive(AGENT))
+            yield System(endpoint, bus, services)
+        for service in services.values():
+            service.check_running()
+            service.process.send_signal(signal.SIGTERM)
+            service.process.wait(WAIT_S)
+            assert service.process.returncode == 0, f"{service.name} exited with {service.process.returncode}"
+            assert "Traceback" not in service.log(), f"{service.name}'s stderr:\n{service.log()[-4000:]}"
+    finally:
+        for service in services.values():
+            if service.process.poll() is None:
+                service.process.kill()
+                service.process.wait(WAIT_S)
+
+
+def _wait_for_token(bus: Bus, key: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not list(bus.session.liveliness().get(key, timeout=WAIT_S)):
+        assert time.monotonic() < deadline, f"no liveliness token on {key}"
+        time.sleep(0.1)
+
+
+# --- the fuzzed payloads --------------------------------------------------------------------------
+
+
+def fuzzed(valid: Encoded | None, fuzz: str, limit: int) -> Encoded:
+    """`valid` spoiled one way: cut short, another kind, version 999, or padded a byte past `limit`."""
+    if valid is None or not valid.payload:  # a query that takes no payload: any of these is one too many
+        encoding = JSON_ENCODING
+        payload = b'{"kind": "profile", "version": 1}'
+    else:
+        encoding, payload = valid.encoding, valid.payload
+    if fuzz == "malformed":
+        return Encoded(payload[: len(payload) // 2], encoding)
+    if fuzz == "oversized":
+        return _padded(payload, encoding, limit + 1)
+    changes = {"kind": "no-such-kind"} if fuzz == "unknown kind" else {"version": 999}
+    return Encoded(_with_header(payload, encoding, changes), encoding)
+
+
+def _with_header(payload: bytes, encoding: zenoh.Encoding, changes: dict[str, Any]) -> bytes:
+    """`payload` with `changes` made to its JSON: the whole message, or a bulk payload's header (codec's layout)."""
+    if str(encoding) == str(JSON_ENCODING):
+        return json.dumps({**json.loads(payload), **changes}).encode()
+    (length,) = struct.unpack_from("<I", payload, 4)
+    header = json.dumps({**json.loads(payload[8 : 8 + length]), **changes}).encode()
+    body = payload[_aligned(8 + length) :]
+    return (
+        b"SKYB" + struct.pack("<I", len(header)) + header + b"\0" * (_aligned(8 + len(header)) - 8 - len(header)) + body
+    )
+
+
+def _padded(payload: bytes, encoding: zenoh.Encoding, size: int) -> Encoded:
+    """`payload` grown to `size` bytes: JSON with trailing spaces (still valid JSON), bulk with trailing zeros."""
+    fill = b" " if str(encoding) == str(JSON_ENCODING) else b"\0"
+    return Encoded(payload + fill * (size - len(payload)), encoding)
+
+
+def _aligned(offset: int) -> int:
+    return -(-offset // 8) * 8
+
+
+# --- the keys -------------------------------------------------------------------------------------
+
+
+def _submit() -> Encoded:
+    return encode_message(Submit(goal=json.loads(GOAL.read_text())))
+
+
+@dataclass(frozen=True)
+class Queried:
+    """A queryable: the process answering it, the key to ask, a valid request, and its answer's decoder and check.
+
+    `role`: the `serve` role it needs, when `serve all` must run that role for the key to exist.
+    """
+
+    name: str
+    service: str
+    key: Callable[[System], str]
+    valid: Callable[[System], Encoded | None]
+    answer: Callable
+    check: Callable[[System, Any], None]
+    limit: int = MAX_CONTROL_BYTES
+    role: str | None = None
+    reasons: dict[str, str] = field(default_factory=lambda: REASONS)
+
+
+def _no_payload_reasons() -> dict[str, str]:
+    return dict.fromkeys(FUZZES, "takes no payload")
+
+
+def _submitted(system: System, submitted) -> None:
+    system.missions.append(submitted.mission)
+    assert submitted.mission
+
+
+def _aborted(system: System, status) -> None:
+    assert status.state == MissionState.ABORTED, status
+
+
+def _profile(system: System, message: ProfileMessage) -> None:
+    assert message.profile.id == AGENT
+
+
+def _bid(system: System, bid: Bid) -> None:
+    assert bid.agent == AGENT and (bid.ok or bid.reasons), bid  # rmax0 alone cannot take all of Motala: it says why
+
+
+def _delegate_reply(system: System, reply: DelegateReply) -> None:
+    assert reply.agent == AGENT, reply
+
+
+QUERIED = [
+    Queried(
+        "missions/submit", "serve", lambda s: s.bus.keys.submit(), lambda s: _submit(), SUBMITTED.decode, _submitted
+    ),
+    Queried(
+        "missions/<mid>/abort",
+        "serve",
+        lambda s: s.bus.keys.abort(s.submit()),
+        lambda s: encode_message(Abort(reason="fuzz")),
+        STATUSES.decode,
+        _aborted,
+    ),
+    Queried(
+        "agents/<id>/profile",
+        "agent",
+        lambda s: s.bus.keys.profile(AGENT),
+        lambda s: None,
+        Messages(ProfileMessage).decode,
+        _profile,
+        reasons=_no_payload_reasons(),
+    ),
+    Queried(
+        "agents/<id>/delegation/bid",
+        "agent",
+        lambda s: s.bus.keys.bid(AGENT),
+        lambda s: encode_message(_call_for_proposals()),
+        BIDS.decode,
+        _bid,
+    ),
+    Queried(
+        "agents/<id>/delegation/delegate",
+        "agent",
+        lambda s: s.bus.keys.delegate(AGENT),
+        lambda s: encode_message(_delegate_request(AGENT), MAX_DELEGATION_BYTES),
+        REPLIES.decode,
+        _delegate_reply,
+        limit=MAX_DELEGATION_BYTES,
+    ),
+]
+
+
+@dataclass(frozen=True)
+class Subscribed:
+    """A subscribed key: the process subscribing, the key to put on, a valid sample, and the key its effect
+    appears on with that effect's decoder and check (e.g. a chunk on clouds/… comes out on registered/…)."""
+
+    name: str
+    service: str
+    key: Callable[[System], str]
+    valid: Callable[[System], Encoded]
+    effect_key: Callable[[System], str]
+    effect: Callable
+    check: Callable[[System, Any], None]
+    limit: int = MAX_CONTROL_BYTES
+    role: str | None = None
+    reasons: dict[str, str] = field(default_factory=lambda: REASONS)
+
+
+# The keys the services of this checkout subscribe to: none yet; registration's clouds/** and maps'
+# registered/** (roles `registration` and `maps` of `serve all`) go here, one line each.
+SUBSCRIBED: list[Subscribed] = []
+
+
+def _needs_role(role: str | None) -> None:
+    if role is not None and role not in Role.__members__:
+        pytest.skip(f"`skyfuse serve all` runs no {role} role in this checkout yet")
+
+
+# --- the harness ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", QUERIED, ids=[case.name for case in QUERIED])
+def test_a_queryable_refuses_each_bad_payload_with_an_error_and_then_answers_a_valid_one(system, case):
+    _needs_role(case.role)
+    service = system.services[case.service]
+    for fuzz in FUZZES:
+        key = case.key(system)
+        logged_from = len(service.log())
+        answers = system.bus.ask(key, fuzzed(case.valid(system), fuzz, case.limit), case.answer, WAIT_S)
+        assert len(answers) == 1, f"{fuzz} on {key}: {answers}"
+        [refusal] = answers
+        assert refusal.value is None and refusal.error, f"{fuzz} on {key} was taken: {refusal}"
+        assert re.search(case.reasons[fuzz], refusal.error), f"{fuzz} on {key}: {refusal.error}"
+        assert "the service failed" not in refusal.error, refusal.error
+        service.wait_for(rf"refused a query on {re.escape(key)}: ", after=logged_from)
+        service.check_running()
+
+        key = case.key(system)
+        answers = system.bus.ask(key, case.valid(system), case.answer, WAIT_S)
+        assert len(answers) == 1 and answers[0].value is not None, f"valid after {fuzz} on {key}: {answers}"
+        case.check(system, answers[0].value)
+
+
+@pytest.mark.parametrize("case", SUBSCRIBED, ids=[case.name for case in SUBSCRIBED])
+def test_a_subscriber_drops_each_bad_payload_with_a_log_line_and_then_takes_a_valid_one(system, case):
+    _needs_role(case.role)
+    service = system.services[case.service]
+    for fuzz in FUZZES:
+        key = case.key(system)
+        logged_from = len(service.log())
+        system.bus.put(key, fuzzed(case.valid(system), fuzz, case.limit))
+        line = service.wait_for(rf"dropped a payload on {re.escape(key)}: ", after=logged_from)
+        assert re.search(case.reasons[fuzz], line), f"{fuzz} on {key}: {line}"
+        service.check_running()
+
+        effects: list[Any] = []
+        subscriber = system.bus.subscribe(
+            case.effect_key(system), case.effect, lambda _, value, e=effects: e.append(value)
+        )
+        try:
+            system.bus.put(case.key(system), case.valid(system))
+            deadline = time.monotonic() + WAIT_S
+            while not effects:
+                assert time.monotonic() < deadline, f"a valid sample on {key} after {fuzz} had no effect"
+                service.check_running()
+                time.sleep(0.05)
+            case.check(system, effects[0])
+        finally:
+            subscriber.undeclare()
