@@ -24,6 +24,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/registration_table.py --runs 3
 	$(BIN)/python benchmarks/radar_pipeline.py
 	$(BIN)/python benchmarks/estimation_accuracy.py
+	$(BIN)/python benchmarks/bus.py --runs 5
 
 # open3d links against libusb-1.0 on Linux; install it when the loader lacks it.
 system-deps:

@@ -73,3 +73,15 @@ def test_sensor_terrain_quick_scores_every_sensor_against_the_worlds_ground_and_
     assert any(line.startswith("scale") and "points:" in line for line in lines)
     lidar = next(line for line in lines if line.startswith("lidar") and "skyfuse " in line and "no sigma" not in line)
     assert float(lidar.split()[3]) < 0.15  # the LiDAR DEM is within its goal even on 30 s of flight
+
+
+def test_bus_quick_delivers_the_map_and_runs_the_auction_against_their_peers():
+    lines = run_benchmark("bus.py", "--quick")
+    rows = {line[:47].strip(): line[47:].split() for line in lines if line.startswith(("map ", "auction "))}
+    delivery = rows["map      bus: put → decoded, other process"]
+    assert delivery[:2] == ["20,000", "pts"] and 0 < float(delivery[2]) < 5.0, delivery
+    laz = rows["map      LAZ write_cloud + read_cloud (peer)"]
+    assert float(laz[2]) > 0 and laz[4].endswith("×"), laz  # the peer's time and its ratio
+    auction = rows["auction  ZenohBroker, 2 processes"]
+    assert auction[:2] == ["6", "bids"] and 0 < float(auction[2]) < 5.0, auction
+    assert rows["auction  LocalBroker, in-process (baseline)"][4].endswith("×")
