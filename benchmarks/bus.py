@@ -19,6 +19,17 @@ delegator sends it) through `ZenohBroker.call_for_proposals`, answered by 100
 the same auction through the in-process `LocalBroker` over the same agents'
 delegation modules. Goal: < 1 s.
 
+Registration lag: three agents in their own processes publish cloud chunks
+in real time to `skyfuse serve registration` (a fourth process): the Motala
+fleet's LiDAR at 25 Hz scans (an RTK anchor), camera at 1 Hz images and
+radar at 10 Hz frames (each with a GNSS bias of 1–2 m), the points per scan,
+image and frame taken from the simulated sensors' configs, one chunk per
+`AgentConfig.chunk_s` (2 s) as a flight yields them, all over one line so
+their clouds overlap. The lag is from a chunk's `sent_at` to its arrival on
+`registered/<mid>/<agent>/<seq>`, per agent; the service keeps up when every
+chunk comes out and the lag does not grow. Skipped, saying so, where `serve`
+has no registration role.
+
     python benchmarks/bus.py                # full sizes, 5 runs each
     python benchmarks/bus.py --quick        # small sizes, 2 runs (a smoke test)
 """
@@ -26,14 +37,17 @@ delegation modules. Goal: < 1 s.
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import statistics
 import sys
 import tempfile
 import time
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -300,6 +314,246 @@ def auction_section(n_agents: int, n_processes: int, runs: int) -> list[Row]:
     ]
 
 
+# --- registration lag -----------------------------------------------------------------------------
+
+
+class Flyer(NamedTuple):
+    """One agent of the registration run: its sensor, at the real rate, flying one shared line back and forth.
+
+    `per_capture`: points per LiDAR scan, camera image or radar frame, from the simulated sensors' configs.
+    """
+
+    agent: str
+    sensor: str
+    rate_hz: float
+    per_capture: int
+    speed_mps: float
+    swath_m: float
+    noise_m: float
+    anchor: bool
+    bias_m: tuple[float, float, float]
+
+
+def flyers() -> list[Flyer]:
+    """The Motala fleet's three sensors at their rates (fleet-radar.yaml); the LiDAR agent has RTK, the others a
+    GNSS bias of 1–2 m for registration to find."""
+    from agents.radar.config import RadarConfig
+    from agents.sim.camera import CameraConfig
+    from agents.sim.lidar import LidarConfig
+    from agents.sim.radar import RadarSensorConfig
+    from delegation.profiles import Fleet
+    from services.inputs import read_model
+
+    fleet = {agent.sensors[0].type: agent for agent in read_model(MOTALA_FLEET, Fleet).agents}
+    lidar, camera, radar = LidarConfig(), CameraConfig(), RadarSensorConfig()
+    beams = int(round(lidar.fov_deg / lidar.angular_resolution_deg)) + 1
+    pixels = (camera.image_width_px // camera.pixels_per_point) * (camera.image_height_px // camera.pixels_per_point)
+    frame_hz = 1.0 / RadarConfig().frame_period_s
+    return [
+        Flyer(fleet["lidar"].id, "lidar", fleet["lidar"].sensors[0].rate_hz, beams, 6.0, 60.0, 0.03, True, (0, 0, 0)),
+        Flyer(
+            fleet["camera"].id,
+            "camera",
+            1.0 / camera.image_interval_s,
+            pixels,
+            12.0,
+            120.0,
+            0.10,
+            False,
+            (1.5, -1.0, 0.6),
+        ),
+        Flyer(
+            fleet["radar"].id, "radar", frame_hz, radar.max_points_per_frame, 4.0, 30.0, 0.15, False, (-1.2, 0.8, -0.4)
+        ),
+    ]
+
+
+TRACK_M = 300.0  # the line every agent flies back and forth, so their clouds overlap from the start
+
+
+def ground(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Hills that vary along and across the track, and a few 6 m blocks: structure registration can lock onto."""
+    z = 95.0 + 2.5 * np.sin(x / 37.0) * np.cos(y / 23.0) + 0.8 * np.sin(x / 11.0 + y / 7.0)
+    for cx, cy in ((40.0, 10.0), (120.0, -25.0), (200.0, 20.0), (270.0, -5.0)):
+        z = z + 6.0 * ((np.abs(x - cx) < 8.0) & (np.abs(y - cy) < 6.0))
+    return z
+
+
+def chunk_cloud(flyer: Flyer, t0: float, t1: float, rng: np.random.Generator) -> PointCloud:
+    """The points `flyer` captures over [t0, t1): its swath along the stretch of track it covers, biased."""
+    n = int(round(flyer.per_capture * flyer.rate_hz * (t1 - t0)))
+    times = np.sort(rng.uniform(t0, t1, n))
+    along = (flyer.speed_mps * times) % (2 * TRACK_M)
+    x = np.where(along < TRACK_M, along, 2 * TRACK_M - along) + rng.normal(scale=2.0, size=n)
+    y = rng.uniform(-0.5 * flyer.swath_m, 0.5 * flyer.swath_m, n)
+    z = ground(x, y) + rng.normal(scale=flyer.noise_m, size=n)
+    xyz = np.column_stack([x + 500_000.0, y + 6_487_700.0, z]) + np.asarray(flyer.bias_m)
+    attributes = {"time": 1.7e9 + times, "intensity": rng.uniform(0.1, 0.5, n).astype(np.float32)}
+    return PointCloud(xyz, CRS, None, attributes)
+
+
+def chunk_publisher(endpoint: str, flyer: Flyer, mission: str, chunk_s: float, chunks: int, out, go, stop) -> None:
+    """One agent: a chunk every `chunk_s` of wall time once `go` is set, as a flight in real time yields them."""
+    from services.bus.chunks import ChunkMeta, encode_chunk
+
+    rng = np.random.default_rng(zlib.crc32(flyer.agent.encode()))
+    with open_session(client(endpoint)) as bus:
+        out.put(flyer.agent)
+        if not go.wait(WAIT_S):
+            return
+        start = time.monotonic()
+        for seq in range(chunks):
+            t0, t1 = seq * chunk_s, (seq + 1) * chunk_s
+            cloud = chunk_cloud(flyer, t0, t1, rng)
+            if stop.wait(max(start + t1 - time.monotonic(), 0.0)):  # the window's end: when its points exist
+                return
+            meta = ChunkMeta(
+                mission=mission,
+                agent=flyer.agent,
+                seq=seq,
+                leaf=f"{mission}-{flyer.agent}",
+                sensor=flyer.sensor,
+                t0=t0,
+                t1=t1,
+                anchor=flyer.anchor,
+                last=seq == chunks - 1,
+                sent_at=time.time(),
+            )
+            bus.put(bus.keys.cloud(mission, flyer.agent, seq), encode_chunk(cloud, meta))
+        stop.wait(10 * WAIT_S)
+
+
+def registration_available() -> bool:
+    """Whether `skyfuse serve` has the registration role in this checkout."""
+    from services.serve_cli import Role
+
+    return "registration" in Role.__members__
+
+
+def registration_command(endpoint: str, store: Path) -> list[str]:
+    """`skyfuse serve registration`, a client of the benchmark's router, its store (corrections) in `store`."""
+    return [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "serve",
+        "registration",
+        "--store",
+        str(store),
+        "-m",
+        "client",
+        "-e",
+        endpoint,
+    ]
+
+
+def _json(payload, encoding) -> dict:
+    from services.bus.codec import PayloadError
+
+    try:
+        return json.loads(payload.to_bytes())
+    except ValueError as exc:
+        raise PayloadError(str(exc)) from None
+
+
+def registration_section(seconds: float, chunk_s: float) -> tuple[list[Row], list[str]]:
+    import subprocess
+
+    from services.bus.chunks import decode_chunk
+
+    if not registration_available():
+        print("registration: skipped, `skyfuse serve` has no registration role in this checkout", flush=True)
+        return [], []
+    team = flyers()
+    chunks = max(int(seconds / chunk_s), 1)
+    mission = f"bench{int(time.time())}"
+    print(
+        f"registration: {', '.join(f'{f.agent} ({f.sensor} {f.rate_hz:g} Hz)' for f in team)}, "
+        f"a chunk of {chunk_s:g} s each every {chunk_s:g} s for {chunks * chunk_s:g} s",
+        flush=True,
+    )
+    arrivals: dict[str, dict[int, float]] = {f.agent: {} for f in team}
+    corrections: list[dict] = []
+
+    def registered(key: str, chunk) -> None:
+        arrivals[chunk.meta.agent].setdefault(chunk.meta.seq, time.time() - chunk.meta.sent_at)
+
+    out, go = SPAWN.Queue(), SPAWN.Event()
+    with ExitStack() as running:
+        endpoint = running.enter_context(router())
+        bus = running.enter_context(open_session(client(endpoint)))
+        bus.subscribe(bus.keys.every_registered(mission), decode_chunk, registered)
+        bus.subscribe_latest(bus.keys.corrections(mission), _json, lambda _, message: corrections.append(message))
+        folder = Path(running.enter_context(tempfile.TemporaryDirectory(prefix="skyfuse-bus-bench-")))
+        log = running.enter_context((folder / "registration.err").open("w+"))
+        service = subprocess.Popen(
+            registration_command(endpoint, folder / "missions.db"),
+            stdout=subprocess.PIPE,
+            stderr=log,
+            text=True,
+            cwd=ROOT,
+        )
+        running.callback(_stop_process, service)
+        line = service.stdout.readline()
+        if not line.startswith("serving"):
+            log.seek(0)
+            raise RuntimeError(f"serve registration said {line!r}; stderr:\n{log.read()[-2000:]}")
+        arguments = [(endpoint, flyer, mission, chunk_s, chunks, out, go) for flyer in team]
+        running.enter_context(processes(chunk_publisher, arguments))
+        for _ in team:
+            receive(out, "a publisher's ready", 4 * WAIT_S)
+        time.sleep(1.0)  # the publishers' sessions and the service's subscription meet at the router
+        go.set()
+        deadline = time.monotonic() + chunks * chunk_s + WAIT_S
+        while sum(map(len, arrivals.values())) < chunks * len(team) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if service.poll() is not None:
+            log.seek(0)
+            raise RuntimeError(f"serve registration exited with {service.returncode}:\n{log.read()[-2000:]}")
+
+    rows = [lag_row(flyer, arrivals[flyer.agent], chunks, chunk_s) for flyer in team]
+    latest = corrections[-1].get("agents", {}) if corrections else {}
+    notes = [
+        f"{flyer.agent}: {latest[flyer.agent].get('state')}, correction translation_m "
+        f"{[round(v, 2) for v in latest[flyer.agent].get('translation_m', [])]} for a GNSS bias of {list(flyer.bias_m)}"
+        for flyer in team
+        if flyer.agent in latest
+    ]
+    return rows, notes
+
+
+def lag_row(flyer: Flyer, lags_by_seq: dict[int, float], chunks: int, chunk_s: float) -> Row:
+    """One agent's row: the lag of every chunk registered, and whether the service keeps up with it.
+
+    It keeps up when every chunk came out and the last third of them lagged
+    less than a chunk period: a backlog would show as a lag that grows. An
+    agent's first chunks may wait longer, held until its overlap with the map
+    is enough to register it (the note gives chunk 0's lag).
+    """
+    lags = [lags_by_seq[seq] for seq in sorted(lags_by_seq)]
+    points = int(round(flyer.per_capture * flyer.rate_hz * chunk_s))
+    method = f"{flyer.agent}: {flyer.sensor} {flyer.rate_hz:g} Hz, {'anchor' if flyer.anchor else 'GNSS bias'}"
+    if not lags:
+        return ("register", method, f"{points:,} pts", [float("nan")], None, f"0/{chunks} chunks registered")
+    tail = statistics.median(lags[-max(len(lags) // 3, 1) :])
+    verdict = "keeps up" if len(lags) == chunks and tail < chunk_s else "FALLS BEHIND"
+    first = f"chunk 0 {lags_by_seq[0]:.2f} s" if 0 in lags_by_seq else "no chunk 0"
+    note = f"{len(lags)}/{chunks} chunks, last third {tail:.2f} s, {first}: {verdict}"
+    return ("register", method, f"{points:,} pts", lags, None, note)
+
+
+def _stop_process(process) -> None:
+    import signal
+
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(WAIT_S)
+        except Exception:
+            process.kill()
+            process.wait(WAIT_S)
+
+
 # --- the table ------------------------------------------------------------------------------------
 
 
@@ -309,7 +563,8 @@ def p95(times: list[float]) -> float:
 
 
 def print_table(rows: list[Row], runs: int) -> None:
-    print(f"\nmedian and p95 of {runs} run(s); ratio = the peer's or baseline's median / skyfuse's\n")
+    print(f"\nmedian and p95 of {runs} run(s), of every chunk for registration lag (sent_at → registered/…);")
+    print("ratio = the peer's or baseline's median / skyfuse's\n")
     header = f"{'section':<9}{'method':<38}{'size':>14}{'median s':>10}{'p95 s':>9}{'ratio':>9}  note"
     print(header)
     print("-" * len(header))
@@ -317,7 +572,10 @@ def print_table(rows: list[Row], runs: int) -> None:
         median = statistics.median(times)
         ratio = "—" if ours_s is None else f"{median / ours_s:.2f}×"
         print(f"{section:<9}{method:<38}{size:>14}{median:>10.3f}{p95(times):>9.3f}{ratio:>9}  {note}")
-    print("\nGoals: a 1 M-point map version delivered < 0.5 s; a call for proposals to 100 agents < 1 s.")
+    print(
+        "\nGoals: a 1 M-point map version delivered < 0.5 s; a call for proposals to 100 agents < 1 s;"
+        " registration keeps up with three agents at their sensors' rates."
+    )
 
 
 def main() -> None:
@@ -327,19 +585,35 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=1_000_000, help="points of the map version")
     parser.add_argument("--agents", type=int, default=100, help="agents answering the call for proposals")
     parser.add_argument("--processes", type=int, default=4, help="processes the agents are spread over")
-    parser.add_argument("--skip", action="append", default=[], choices=["map", "auction"], help="leave a part out")
+    parser.add_argument("--seconds", type=float, default=60.0, help="how long the agents fly for registration")
+    parser.add_argument("--chunk-s", type=float, default=2.0, help="seconds of capture per chunk (AgentConfig.chunk_s)")
+    parser.add_argument(
+        "--skip", action="append", default=[], choices=["map", "auction", "registration"], help="leave a part out"
+    )
     args = parser.parse_args()
     if args.quick:
-        runs, points, agents, spread = 2, 20_000, 6, 2
+        runs, points, agents, spread, seconds = 2, 20_000, 6, 2, 3 * args.chunk_s
     else:
-        runs, points, agents, spread = max(args.runs, 1), args.points, args.agents, args.processes
+        runs, points, agents, spread, seconds = (
+            max(args.runs, 1),
+            args.points,
+            args.agents,
+            args.processes,
+            args.seconds,
+        )
 
     rows: list[Row] = []
     if "map" not in args.skip:
         rows += map_section(points, runs)
     if "auction" not in args.skip:
         rows += auction_section(agents, spread, runs)
+    notes: list[str] = []
+    if "registration" not in args.skip:
+        lag_rows, notes = registration_section(seconds, args.chunk_s)
+        rows += lag_rows
     print_table(rows, runs)
+    for note in notes:
+        print(f"  {note}")
 
 
 if __name__ == "__main__":
