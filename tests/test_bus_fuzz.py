@@ -34,14 +34,12 @@ import pytest
 import zenoh
 from test_delegation_bus import FLEET_FILE, GOAL, _call_for_proposals, _delegate_request
 
-from delegation.messages import Bid, DelegateReply
 from services.agent_host import ProfileMessage
 from services.bus.codec import JSON_ENCODING, MAX_CONTROL_BYTES, Encoded, Messages, encode_message
 from services.bus.session import Bus, BusConfig, Mode, open_session
 from services.delegation_host import BIDS, MAX_DELEGATION_BYTES, REPLIES
 from services.operator import STATUSES, SUBMITTED, Abort, Submit
 from services.serve_cli import Role
-from services.store import MissionState
 from tests.bus_peers import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +47,7 @@ WAIT_S = 30.0  # generous on two shared cores; a hang still fails
 AGENT = "rmax0"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 FUZZES = ("malformed", "unknown kind", "wrong version", "oversized")
+BIG_PROBE_BYTES = 64 << 20  # an oversized probe past this (a bulk key's 1 GiB) runs only with the slow tests
 # What the refusal must say for each fuzz: the codec's words for JSON and for bulk (cloud, grid) payloads.
 REASONS = {
     "malformed": r"is not JSON|truncated",
@@ -93,19 +92,17 @@ class Service:
 
 @dataclass
 class System:
-    """The running services, a client session of their router, and the missions submitted so far."""
+    """The running services and a client session of their router."""
 
     endpoint: str
     bus: Bus
     services: dict[str, Service]
-    missions: list[str] = field(default_factory=list)
 
     def submit(self) -> str:
         """A new mission of the Motala goal: an abort ends its mission, so each abort gets its own."""
-        answers = self.bus.ask(self.bus.keys.submit(), _submit(), SUBMITTED.decode, WAIT_S)
+        answers = self.bus.ask(*_submit(self), SUBMITTED.decode, WAIT_S)
         assert len(answers) == 1 and answers[0].value is not None, answers
-        self.missions.append(answers[0].value.mission)
-        return self.missions[-1]
+        return answers[0].value.mission
 
 
 def _start(name: str, args: list[str], folder: Path) -> Service:
@@ -203,114 +200,92 @@ def _aligned(offset: int) -> int:
 # --- the keys -------------------------------------------------------------------------------------
 
 
-def _submit() -> Encoded:
-    return encode_message(Submit(goal=json.loads(GOAL.read_text())))
-
-
 @dataclass(frozen=True)
 class Queried:
-    """A queryable: the process answering it, the key to ask, a valid request, and its answer's decoder and check.
+    """A queryable: the process answering it; `request` gives the key to ask and a valid request (None: no
+    payload); `answer` decodes the valid answer and `check` asserts what it must say.
 
-    `role`: the `serve` role it needs, when `serve all` must run that role for the key to exist.
+    `limit`: the key's size limit in bytes. `role`: the `serve` role the key needs, where `serve all` runs it.
     """
 
     name: str
     service: str
-    key: Callable[[System], str]
-    valid: Callable[[System], Encoded | None]
+    request: Callable[[System], tuple[str, Encoded | None]]
     answer: Callable
-    check: Callable[[System, Any], None]
+    check: Callable[[Any], None]
     limit: int = MAX_CONTROL_BYTES
     role: str | None = None
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
-
-
-def _no_payload_reasons() -> dict[str, str]:
-    return dict.fromkeys(FUZZES, "takes no payload")
-
-
-def _submitted(system: System, submitted) -> None:
-    system.missions.append(submitted.mission)
-    assert submitted.mission
-
-
-def _aborted(system: System, status) -> None:
-    assert status.state == MissionState.ABORTED, status
-
-
-def _profile(system: System, message: ProfileMessage) -> None:
-    assert message.profile.id == AGENT
-
-
-def _bid(system: System, bid: Bid) -> None:
-    assert bid.agent == AGENT and (bid.ok or bid.reasons), bid  # rmax0 alone cannot take all of Motala: it says why
-
-
-def _delegate_reply(system: System, reply: DelegateReply) -> None:
-    assert reply.agent == AGENT, reply
-
-
-QUERIED = [
-    Queried(
-        "missions/submit", "serve", lambda s: s.bus.keys.submit(), lambda s: _submit(), SUBMITTED.decode, _submitted
-    ),
-    Queried(
-        "missions/<mid>/abort",
-        "serve",
-        lambda s: s.bus.keys.abort(s.submit()),
-        lambda s: encode_message(Abort(reason="fuzz")),
-        STATUSES.decode,
-        _aborted,
-    ),
-    Queried(
-        "agents/<id>/profile",
-        "agent",
-        lambda s: s.bus.keys.profile(AGENT),
-        lambda s: None,
-        Messages(ProfileMessage).decode,
-        _profile,
-        reasons=_no_payload_reasons(),
-    ),
-    Queried(
-        "agents/<id>/delegation/bid",
-        "agent",
-        lambda s: s.bus.keys.bid(AGENT),
-        lambda s: encode_message(_call_for_proposals()),
-        BIDS.decode,
-        _bid,
-    ),
-    Queried(
-        "agents/<id>/delegation/delegate",
-        "agent",
-        lambda s: s.bus.keys.delegate(AGENT),
-        lambda s: encode_message(_delegate_request(AGENT), MAX_DELEGATION_BYTES),
-        REPLIES.decode,
-        _delegate_reply,
-        limit=MAX_DELEGATION_BYTES,
-    ),
-]
 
 
 @dataclass(frozen=True)
 class Subscribed:
-    """A subscribed key: the process subscribing, the key to put on, a valid sample, and the key its effect
-    appears on with that effect's decoder and check (e.g. a chunk on clouds/… comes out on registered/…)."""
+    """A subscribed key: the process subscribing; `sample` gives the key to put on, a valid sample, and the key
+    its effect appears on (a chunk on clouds/… comes out on registered/…), which `effect` decodes and `check`
+    asserts. `limit`, `role` and `reasons` as for Queried."""
 
     name: str
     service: str
-    key: Callable[[System], str]
-    valid: Callable[[System], Encoded]
-    effect_key: Callable[[System], str]
+    sample: Callable[[System], tuple[str, Encoded, str]]
     effect: Callable
-    check: Callable[[System, Any], None]
+    check: Callable[[Any], None]
     limit: int = MAX_CONTROL_BYTES
     role: str | None = None
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
 
 
-# The keys the services of this checkout subscribe to: none yet; registration's clouds/** and maps'
-# registered/** (roles `registration` and `maps` of `serve all`) go here, one line each.
+def _submit(system: System) -> tuple[str, Encoded]:
+    return system.bus.keys.submit(), encode_message(Submit(goal=json.loads(GOAL.read_text())))
+
+
+def _abort(system: System) -> tuple[str, Encoded]:
+    return system.bus.keys.abort(system.submit()), encode_message(Abort(reason="fuzz"))
+
+
+QUERIED = [
+    Queried("missions/submit", "serve", _submit, SUBMITTED.decode, lambda submitted: submitted.mission),
+    Queried("missions/<mid>/abort", "serve", _abort, STATUSES.decode, lambda status: status.state == "aborted"),
+    Queried(
+        "agents/<id>/profile",
+        "agent",
+        lambda s: (s.bus.keys.profile(AGENT), None),
+        Messages(ProfileMessage).decode,
+        lambda message: message.profile.id == AGENT,
+        reasons=dict.fromkeys(FUZZES, "takes no payload"),
+    ),
+    Queried(
+        "agents/<id>/delegation/bid",
+        "agent",
+        lambda s: (s.bus.keys.bid(AGENT), encode_message(_call_for_proposals())),
+        BIDS.decode,
+        lambda bid: bid.agent == AGENT and (bid.ok or bid.reasons),  # rmax0 alone cannot take Motala: it says why
+    ),
+    Queried(
+        "agents/<id>/delegation/delegate",
+        "agent",
+        lambda s: (s.bus.keys.delegate(AGENT), encode_message(_delegate_request(AGENT), MAX_DELEGATION_BYTES)),
+        REPLIES.decode,
+        lambda reply: reply.agent == AGENT,
+        limit=MAX_DELEGATION_BYTES,
+    ),
+]
+
+# The keys the services of this checkout subscribe to, one line each.
 SUBSCRIBED: list[Subscribed] = []
+
+
+def _cases(cases: list) -> list:
+    """Each case with each fuzz; an oversized payload past BIG_PROBE_BYTES (a bulk key's) is a slow one."""
+    return [
+        pytest.param(
+            case,
+            fuzz,
+            id=f"{case.name}: {fuzz}",
+            marks=[pytest.mark.slow] if fuzz == "oversized" and case.limit > BIG_PROBE_BYTES else [],
+        )
+        for case in cases
+        for fuzz in FUZZES
+    ]
 
 
 def _needs_role(role: str | None) -> None:
@@ -321,51 +296,49 @@ def _needs_role(role: str | None) -> None:
 # --- the harness ----------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("case", QUERIED, ids=[case.name for case in QUERIED])
-def test_a_queryable_refuses_each_bad_payload_with_an_error_and_then_answers_a_valid_one(system, case):
+@pytest.mark.parametrize(("case", "fuzz"), _cases(QUERIED))
+def test_a_queryable_refuses_a_bad_payload_with_an_error_and_then_answers_a_valid_one(system, case, fuzz):
     _needs_role(case.role)
     service = system.services[case.service]
-    for fuzz in FUZZES:
-        key = case.key(system)
-        logged_from = len(service.log())
-        answers = system.bus.ask(key, fuzzed(case.valid(system), fuzz, case.limit), case.answer, WAIT_S)
-        assert len(answers) == 1, f"{fuzz} on {key}: {answers}"
-        [refusal] = answers
-        assert refusal.value is None and refusal.error, f"{fuzz} on {key} was taken: {refusal}"
-        assert re.search(case.reasons[fuzz], refusal.error), f"{fuzz} on {key}: {refusal.error}"
-        assert "the service failed" not in refusal.error, refusal.error
-        service.wait_for(rf"refused a query on {re.escape(key)}: ", after=logged_from)
-        service.check_running()
+    key, valid = case.request(system)
+    logged_from = len(service.log())
+    answers = system.bus.ask(key, fuzzed(valid, fuzz, case.limit), case.answer, WAIT_S)
+    assert len(answers) == 1, f"{fuzz} on {key}: {answers}"
+    [refusal] = answers
+    assert refusal.value is None and refusal.error, f"{fuzz} on {key} was taken: {refusal}"
+    assert re.search(case.reasons[fuzz], refusal.error), f"{fuzz} on {key}: {refusal.error}"
+    assert "the service failed" not in refusal.error, refusal.error
+    service.wait_for(rf"refused a query on {re.escape(key)}: ", after=logged_from)
+    service.check_running()
 
-        key = case.key(system)
-        answers = system.bus.ask(key, case.valid(system), case.answer, WAIT_S)
-        assert len(answers) == 1 and answers[0].value is not None, f"valid after {fuzz} on {key}: {answers}"
-        case.check(system, answers[0].value)
+    key, valid = case.request(system)
+    answers = system.bus.ask(key, valid, case.answer, WAIT_S)
+    assert len(answers) == 1 and answers[0].value is not None, f"valid after {fuzz} on {key}: {answers}"
+    assert case.check(answers[0].value), answers[0].value
 
 
-@pytest.mark.parametrize("case", SUBSCRIBED, ids=[case.name for case in SUBSCRIBED])
-def test_a_subscriber_drops_each_bad_payload_with_a_log_line_and_then_takes_a_valid_one(system, case):
+@pytest.mark.parametrize(("case", "fuzz"), _cases(SUBSCRIBED))
+def test_a_subscriber_drops_a_bad_payload_with_a_log_line_and_then_takes_a_valid_one(system, case, fuzz):
     _needs_role(case.role)
     service = system.services[case.service]
-    for fuzz in FUZZES:
-        key = case.key(system)
-        logged_from = len(service.log())
-        system.bus.put(key, fuzzed(case.valid(system), fuzz, case.limit))
-        line = service.wait_for(rf"dropped a payload on {re.escape(key)}: ", after=logged_from)
-        assert re.search(case.reasons[fuzz], line), f"{fuzz} on {key}: {line}"
-        service.check_running()
+    key, valid, _ = case.sample(system)
+    logged_from = len(service.log())
+    system.bus.put(key, fuzzed(valid, fuzz, case.limit))
+    line = service.wait_for(rf"dropped a payload on {re.escape(key)}: ", after=logged_from)
+    assert re.search(case.reasons[fuzz], line), f"{fuzz} on {key}: {line}"
+    service.check_running()
 
-        effects: list[Any] = []
-        subscriber = system.bus.subscribe(
-            case.effect_key(system), case.effect, lambda _, value, e=effects: e.append(value)
-        )
-        try:
-            system.bus.put(case.key(system), case.valid(system))
-            deadline = time.monotonic() + WAIT_S
-            while not effects:
-                assert time.monotonic() < deadline, f"a valid sample on {key} after {fuzz} had no effect"
-                service.check_running()
-                time.sleep(0.05)
-            case.check(system, effects[0])
-        finally:
-            subscriber.undeclare()
+    key, valid, effect_key = case.sample(system)
+    effects: list[Any] = []
+    subscriber = system.bus.subscribe(effect_key, case.effect, lambda _, value: effects.append(value))
+    try:
+        time.sleep(0.5)  # the subscription reaches the router before the effect can
+        system.bus.put(key, valid)
+        deadline = time.monotonic() + WAIT_S
+        while not effects:
+            assert time.monotonic() < deadline, f"a valid sample on {key} after {fuzz} showed nothing on {effect_key}"
+            service.check_running()
+            time.sleep(0.05)
+        assert case.check(effects[0]), effects[0]
+    finally:
+        subscriber.undeclare()
