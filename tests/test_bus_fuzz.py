@@ -1,7 +1,8 @@
 """Every queryable and every subscribed key of the running services, fuzzed (issue 12).
 
 The services run as separate OS processes on loopback: `skyfuse serve all`
-(the router, the operator with delegation) and a `skyfuse agent`. Each key
+(the router, the operator with delegation, registration) and a `skyfuse
+agent`. Each key
 gets four bad payloads: a malformed one, an unknown `kind`, a wrong
 `version`, and one a byte over the key's size limit. A queryable must answer
 each with the service's own error reply (never a timeout, never "the service
@@ -17,6 +18,7 @@ skipped with the reason, and run once the role is there.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -25,16 +27,19 @@ import struct
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 from test_delegation_bus import FLEET_FILE, GOAL, _call_for_proposals, _delegate_request
 
+from mapping.cloud import PointCloud
 from services.agent_host import ProfileMessage
+from services.bus.chunks import ChunkMeta, decode_chunk, encode_chunk
 from services.bus.codec import JSON_ENCODING, MAX_CONTROL_BYTES, Encoded, Messages, encode_message
 from services.bus.session import Bus, BusConfig, Mode, open_session
 from services.delegation_host import BIDS, MAX_DELEGATION_BYTES, REPLIES
@@ -48,6 +53,7 @@ AGENT = "rmax0"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 FUZZES = ("malformed", "unknown kind", "wrong version", "oversized")
 BIG_PROBE_BYTES = 64 << 20  # an oversized probe past this (a bulk key's 1 GiB) runs only with the slow tests
+MAX_CHUNK_BYTES = 4 << 20  # the registration's limit in this test (its config), so an oversized chunk is quick
 # What the refusal must say for each fuzz: the codec's words for JSON and for bulk (cloud, grid) payloads.
 REASONS = {
     "malformed": r"is not JSON|truncated",
@@ -97,6 +103,7 @@ class System:
     endpoint: str
     bus: Bus
     services: dict[str, Service]
+    seqs: Iterator[int] = field(default_factory=itertools.count)  # one chunk seq after another
 
     def submit(self) -> str:
         """A new mission of the Motala goal: an abort ends its mission, so each abort gets its own."""
@@ -124,10 +131,23 @@ def system(tmp_path_factory):
     """`skyfuse serve all` and `skyfuse agent` as processes; at the end both must stop cleanly on SIGTERM."""
     folder = tmp_path_factory.mktemp("fuzz")
     endpoint = free_endpoint()
+    registration = folder / "registration.json"
+    registration.write_text(json.dumps({"max_chunk_bytes": MAX_CHUNK_BYTES}))
     services: dict[str, Service] = {}
     try:
         serve = services["serve"] = _start(
-            "serve", ["serve", "all", "--store", str(folder / "m.db"), "-l", endpoint], folder
+            "serve",
+            [
+                "serve",
+                "all",
+                "--store",
+                str(folder / "m.db"),
+                "--registration-config",
+                str(registration),
+                "-l",
+                endpoint,
+            ],
+            folder,
         )
         serve.wait_for(r"^serving ", stream="stdout")
         agent = services["agent"] = _start(
@@ -270,8 +290,34 @@ QUERIED = [
     ),
 ]
 
-# The keys the services of this checkout subscribe to, one line each.
-SUBSCRIBED: list[Subscribed] = []
+
+def _anchor_chunk(system: System) -> tuple[str, Encoded, str]:
+    """A small chunk of an RTK agent, which registration passes on as it is, on registered/… with the same seq."""
+    mission, agent, seq = "fuzz", "rtk0", next(system.seqs)
+    rng = np.random.default_rng(seq)
+    xyz = np.column_stack([rng.uniform(0, 50, (500, 2)) + [500_000.0, 6_487_700.0], rng.normal(95.0, 0.1, 500)])
+    meta = ChunkMeta(mission=mission, agent=agent, seq=seq, anchor=True, sent_at=time.time())
+    keys = system.bus.keys
+    return (
+        keys.cloud(mission, agent, seq),
+        encode_chunk(PointCloud(xyz, "EPSG:32633"), meta),
+        keys.registered(mission, agent, seq),
+    )
+
+
+# The keys the services subscribe to, one line each; maps' registered/** and missions/*/{plan,status} go here
+# (and its maps/*/cloud|dem queryables in QUERIED) with role="maps".
+SUBSCRIBED = [
+    Subscribed(
+        "clouds/<mid>/<agent>/<seq>",
+        "serve",
+        _anchor_chunk,
+        decode_chunk,
+        lambda chunk: chunk.meta.agent == "rtk0" and len(chunk.cloud) == 500,
+        limit=MAX_CHUNK_BYTES,
+        role="registration",
+    ),
+]
 
 
 def _cases(cases: list) -> list:
