@@ -24,11 +24,13 @@ in real time to `skyfuse serve registration` (a fourth process): the Motala
 fleet's LiDAR at 25 Hz scans (an RTK anchor), camera at 1 Hz images and
 radar at 10 Hz frames (each with a GNSS bias of 1–2 m), the points per scan,
 image and frame taken from the simulated sensors' configs, one chunk per
-`AgentConfig.chunk_s` (2 s) as a flight yields them, all over one line so
-their clouds overlap. The lag is from a chunk's `sent_at` to its arrival on
-`registered/<mid>/<agent>/<seq>`, per agent; the service keeps up when every
-chunk comes out and the lag does not grow. Skipped, saying so, where `serve`
-has no registration role.
+`AgentConfig.chunk_s` (2 s) as a flight yields them, all over one line with
+hummocks and blocks so their clouds overlap and pin a shift down; the RTK
+agent starts a chunk ahead, so the map has its anchor. The lag is from a
+chunk's `sent_at` to its arrival on `registered/<mid>/<agent>/<seq>`, per
+agent; the service keeps up when every chunk comes out and the lag does not
+grow. The notes give each agent's correction against its bias. Skipped,
+saying so, where `serve` has no registration role.
 
     python benchmarks/bus.py                # full sizes, 5 runs each
     python benchmarks/bus.py --quick        # small sizes, 2 runs (a smoke test)
@@ -372,10 +374,12 @@ TRACK_M = 300.0  # the line every agent flies back and forth, so their clouds ov
 
 
 def ground(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Hills that vary along and across the track, and a few 6 m blocks: structure registration can lock onto."""
-    z = 95.0 + 2.5 * np.sin(x / 37.0) * np.cos(y / 23.0) + 0.8 * np.sin(x / 11.0 + y / 7.0)
-    for cx, cy in ((40.0, 10.0), (120.0, -25.0), (200.0, 20.0), (270.0, -5.0)):
-        z = z + 6.0 * ((np.abs(x - cx) < 8.0) & (np.abs(y - cy) < 6.0))
+    """Hummocks that slope both along and across the track, and a 5 m block every 30 m: the structure
+    registration needs to pin a shift down in every direction (a flat field pins none)."""
+    z = 95.0 + 2.5 * np.sin(x / 9.0) * np.cos(y / 7.0) + 1.5 * np.sin(x / 23.0 + y / 13.0)
+    for cx in np.arange(15.0, TRACK_M, 30.0):
+        cy = 12.0 * np.sin(cx)  # blocks on either side of the line
+        z = z + 5.0 * ((np.abs(x - cx) < 6.0) & (np.abs(y - cy) < 4.0))
     return z
 
 
@@ -401,7 +405,7 @@ def chunk_publisher(endpoint: str, flyer: Flyer, mission: str, chunk_s: float, c
         out.put(flyer.agent)
         if not go.wait(WAIT_S):
             return
-        start = time.monotonic()
+        start = time.monotonic() + (0.0 if flyer.anchor else chunk_s)  # the RTK agent first: the map's anchor
         for seq in range(chunks):
             t0, t1 = seq * chunk_s, (seq + 1) * chunk_s
             cloud = chunk_cloud(flyer, t0, t1, rng)
@@ -504,37 +508,54 @@ def registration_section(seconds: float, chunk_s: float) -> tuple[list[Row], lis
             receive(out, "a publisher's ready", 4 * WAIT_S)
         time.sleep(1.0)  # the publishers' sessions and the service's subscription meet at the router
         go.set()
-        deadline = time.monotonic() + chunks * chunk_s + WAIT_S
-        while sum(map(len, arrivals.values())) < chunks * len(team) and time.monotonic() < deadline:
-            time.sleep(0.2)
+        flown = time.monotonic() + (chunks + 1) * chunk_s  # the non-anchors start a chunk late
+        wait_for_registered(arrivals, chunks * len(team), flown, quiet_s=max(15.0, 4 * chunk_s))
         if service.poll() is not None:
             log.seek(0)
             raise RuntimeError(f"serve registration exited with {service.returncode}:\n{log.read()[-2000:]}")
 
-    rows = [lag_row(flyer, arrivals[flyer.agent], chunks, chunk_s) for flyer in team]
     latest = corrections[-1].get("agents", {}) if corrections else {}
+    rows = [lag_row(flyer, arrivals[flyer.agent], chunks, chunk_s, latest.get(flyer.agent, {})) for flyer in team]
     notes = [
         f"{flyer.agent}: {latest[flyer.agent].get('state')}, correction translation_m "
         f"{[round(v, 2) for v in latest[flyer.agent].get('translation_m', [])]} for a GNSS bias of {list(flyer.bias_m)}"
+        f"{'; ' + latest[flyer.agent]['reason'] if latest[flyer.agent].get('reason') else ''}"
         for flyer in team
         if flyer.agent in latest
     ]
     return rows, notes
 
 
-def lag_row(flyer: Flyer, lags_by_seq: dict[int, float], chunks: int, chunk_s: float) -> Row:
+def wait_for_registered(arrivals: dict[str, dict], expected: int, flown: float, quiet_s: float) -> None:
+    """Until every chunk came out, or, once the agents have flown, none came for `quiet_s` (the rest are held)."""
+    count, changed = 0, time.monotonic()
+    while time.monotonic() < flown + 2 * WAIT_S:  # a backlog drains within that, or the table says it did not
+        now, seen = time.monotonic(), sum(map(len, arrivals.values()))
+        if seen >= expected:
+            return
+        if seen != count:
+            count, changed = seen, now
+        elif now > flown and now - changed > quiet_s:
+            return
+        time.sleep(0.2)
+
+
+def lag_row(flyer: Flyer, lags_by_seq: dict[int, float], chunks: int, chunk_s: float, correction: dict) -> Row:
     """One agent's row: the lag of every chunk registered, and whether the service keeps up with it.
 
     It keeps up when every chunk came out and the last third of them lagged
-    less than a chunk period: a backlog would show as a lag that grows. An
-    agent's first chunks may wait longer, held until its overlap with the map
-    is enough to register it (the note gives chunk 0's lag).
+    less than a chunk period: a backlog shows as a lag that grows. An agent's
+    first chunks wait longer, held until its overlap with the map pins its
+    correction down (the note gives chunk 0's lag); an agent still pending at
+    the end is held, not behind.
     """
     lags = [lags_by_seq[seq] for seq in sorted(lags_by_seq)]
     points = int(round(flyer.per_capture * flyer.rate_hz * chunk_s))
     method = f"{flyer.agent}: {flyer.sensor} {flyer.rate_hz:g} Hz, {'anchor' if flyer.anchor else 'GNSS bias'}"
-    if not lags:
-        return ("register", method, f"{points:,} pts", [float("nan")], None, f"0/{chunks} chunks registered")
+    state = correction.get("state", "not heard")
+    if state in ("pending", "unregistered", "not heard"):
+        note = f"{len(lags)}/{chunks} chunks out; the rest held: {state}"
+        return ("register", method, f"{points:,} pts", lags or [float("nan")], None, note)
     tail = statistics.median(lags[-max(len(lags) // 3, 1) :])
     verdict = "keeps up" if len(lags) == chunks and tail < chunk_s else "FALLS BEHIND"
     first = f"chunk 0 {lags_by_seq[0]:.2f} s" if 0 in lags_by_seq else "no chunk 0"

@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -75,9 +77,15 @@ def test_sensor_terrain_quick_scores_every_sensor_against_the_worlds_ground_and_
     assert float(lidar.split()[3]) < 0.15  # the LiDAR DEM is within its goal even on 30 s of flight
 
 
+def _bus_rows(lines: list[str]) -> dict[str, list[str]]:
+    """benchmarks/bus.py's table: section and method (the first 47 columns) → the other columns' words."""
+    return {
+        line[:47].strip(): line[47:].split() for line in lines if line.startswith(("map ", "auction ", "register "))
+    }
+
+
 def test_bus_quick_delivers_the_map_and_runs_the_auction_against_their_peers():
-    lines = run_benchmark("bus.py", "--quick")
-    rows = {line[:47].strip(): line[47:].split() for line in lines if line.startswith(("map ", "auction "))}
+    rows = _bus_rows(run_benchmark("bus.py", "--quick", "--skip", "registration"))
     delivery = rows["map      bus: put → decoded, other process"]
     assert delivery[:2] == ["20,000", "pts"] and 0 < float(delivery[2]) < 5.0, delivery
     laz = rows["map      LAZ write_cloud + read_cloud (peer)"]
@@ -85,3 +93,14 @@ def test_bus_quick_delivers_the_map_and_runs_the_auction_against_their_peers():
     auction = rows["auction  ZenohBroker, 2 processes"]
     assert auction[:2] == ["6", "bids"] and 0 < float(auction[2]) < 5.0, auction
     assert rows["auction  LocalBroker, in-process (baseline)"][4].endswith("×")
+    assert not any(key.startswith("register") for key in rows)
+
+
+@pytest.mark.slow
+def test_bus_quick_times_registration_behind_three_agents():
+    rows = _bus_rows(run_benchmark("bus.py", "--quick", "--skip", "map", "--skip", "auction"))
+    anchor = rows["register rmax0: lidar 25 Hz, anchor"]
+    assert anchor[:2] == ["19,050", "pts"] and 0 < float(anchor[2]) < 30.0, anchor
+    assert "3/3 chunks" in " ".join(anchor), anchor  # the RTK agent's chunks all come out, as they are
+    for agent in ("fw0: camera 1 Hz, GNSS bias", "radar0: radar 10 Hz, GNSS bias"):
+        assert f"register {agent}" in rows, agent
