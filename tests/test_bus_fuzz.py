@@ -223,7 +223,7 @@ def _aligned(offset: int) -> int:
 @dataclass(frozen=True)
 class Queried:
     """A queryable: the process answering it; `request` gives the key to ask and a valid request (None: no
-    payload); `answer` decodes the valid answer and `check` asserts what it must say.
+    payload); `answer` decodes the valid answer and `check` says whether it is right.
 
     `limit`: the key's size limit in bytes. `role`: the `serve` role the key needs, where `serve all` runs it.
     """
@@ -232,7 +232,7 @@ class Queried:
     service: str
     request: Callable[[System], tuple[str, Encoded | None]]
     answer: Callable
-    check: Callable[[Any], None]
+    check: Callable[[Any], bool]
     limit: int = MAX_CONTROL_BYTES
     role: str | None = None
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
@@ -242,13 +242,13 @@ class Queried:
 class Subscribed:
     """A subscribed key: the process subscribing; `sample` gives the key to put on, a valid sample, and the key
     its effect appears on (a chunk on clouds/… comes out on registered/…), which `effect` decodes and `check`
-    asserts. `limit`, `role` and `reasons` as for Queried."""
+    judges. `limit`, `role` and `reasons` as for Queried."""
 
     name: str
     service: str
     sample: Callable[[System], tuple[str, Encoded, str]]
     effect: Callable
-    check: Callable[[Any], None]
+    check: Callable[[Any], bool]
     limit: int = MAX_CONTROL_BYTES
     role: str | None = None
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
