@@ -1,8 +1,8 @@
 """Every queryable and every subscribed key of the running services, fuzzed (issue 12).
 
 The services run as separate OS processes on loopback: `skyfuse serve all`
-(the router, the operator with delegation, registration) and a `skyfuse
-agent`. Each key
+(the router, the operator with delegation, registration, maps) and a
+`skyfuse agent`. Each key
 gets four bad payloads: a malformed one, an unknown `kind`, a wrong
 `version`, and one a byte over the key's size limit. A queryable must answer
 each with the service's own error reply (never a timeout, never "the service
@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
@@ -40,11 +40,21 @@ from test_delegation_bus import FLEET_FILE, GOAL, _call_for_proposals, _delegate
 from mapping.cloud import PointCloud
 from services.agent_host import ProfileMessage
 from services.bus.chunks import ChunkMeta, decode_chunk, encode_chunk
-from services.bus.codec import JSON_ENCODING, MAX_CONTROL_BYTES, Encoded, Messages, encode_message
+from services.bus.codec import (
+    JSON_ENCODING,
+    MAX_BULK_BYTES,
+    MAX_CONTROL_BYTES,
+    Encoded,
+    Messages,
+    decode_cloud,
+    decode_raster,
+    encode_message,
+)
 from services.bus.session import Bus, BusConfig, Mode, open_session
 from services.delegation_host import BIDS, MAX_DELEGATION_BYTES, REPLIES
-from services.operator import STATUSES, SUBMITTED, Abort, Submit
+from services.operator import STATUSES, SUBMITTED, Abort, Status, Submit
 from services.serve_cli import Role
+from services.store import MissionState
 from tests.bus_peers import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,6 +63,7 @@ AGENT = "rmax0"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 FUZZES = ("malformed", "unknown kind", "wrong version", "oversized")
 BIG_PROBE_BYTES = 64 << 20  # an oversized probe past this (a bulk key's 1 GiB) runs only with the slow tests
+ZENOH_MAX_MESSAGE_BYTES = 1 << 30  # Zenoh's default largest message: a put of 1 GiB + 1 byte never arrives
 MAX_CHUNK_BYTES = 4 << 20  # the registration's limit in this test (its config), so an oversized chunk is quick
 # What the refusal must say for each fuzz: the codec's words for JSON and for bulk (cloud, grid) payloads.
 REASONS = {
@@ -103,7 +114,8 @@ class System:
     endpoint: str
     bus: Bus
     services: dict[str, Service]
-    seqs: Iterator[int] = field(default_factory=itertools.count)  # one chunk seq after another
+    seqs: Iterator[int] = field(default_factory=itertools.count)  # one chunk seq (or mission number) after another
+    mapped: str | None = None  # a mission maps has a version of, for the map queries
 
     def submit(self) -> str:
         """A new mission of the Motala goal: an abort ends its mission, so each abort gets its own."""
@@ -238,17 +250,29 @@ class Queried:
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
 
 
+class OnBus(NamedTuple):
+    """A valid sample's effect: a sample on this key (a chunk on clouds/… comes out on registered/…)."""
+
+    key: str
+
+
+class InLog(NamedTuple):
+    """A valid sample's effect where none shows on the bus: a line of the service's stderr matching this."""
+
+    pattern: str
+
+
 @dataclass(frozen=True)
 class Subscribed:
-    """A subscribed key: the process subscribing; `sample` gives the key to put on, a valid sample, and the key
-    its effect appears on (a chunk on clouds/… comes out on registered/…), which `effect` decodes and `check`
-    judges. `limit`, `role` and `reasons` as for Queried."""
+    """A subscribed key: the process subscribing; `sample` gives the key to put on, a valid sample, and where
+    its effect shows; on the bus, `effect` decodes it and `check` says whether it is right. `limit`, `role` and
+    `reasons` as for Queried."""
 
     name: str
     service: str
-    sample: Callable[[System], tuple[str, Encoded, str]]
-    effect: Callable
-    check: Callable[[Any], bool]
+    sample: Callable[[System], tuple[str, Encoded, OnBus | InLog]]
+    effect: Callable | None = None
+    check: Callable[[Any], bool] = bool
     limit: int = MAX_CONTROL_BYTES
     role: str | None = None
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
@@ -291,47 +315,112 @@ QUERIED = [
 ]
 
 
-def _anchor_chunk(system: System) -> tuple[str, Encoded, str]:
-    """A small chunk of an RTK agent, which registration passes on as it is, on registered/… with the same seq."""
-    mission, agent, seq = "fuzz", "rtk0", next(system.seqs)
+def _chunk(mission: str, seq: int, side_m: float, points: int) -> tuple[PointCloud, ChunkMeta]:
+    """A chunk of an RTK agent over a `side_m` square of gentle ground in UTM 33N."""
     rng = np.random.default_rng(seq)
-    xyz = np.column_stack([rng.uniform(0, 50, (500, 2)) + [500_000.0, 6_487_700.0], rng.normal(95.0, 0.1, 500)])
-    meta = ChunkMeta(mission=mission, agent=agent, seq=seq, anchor=True, sent_at=time.time())
+    xy = rng.uniform(0, side_m, (points, 2))
+    z = 95.0 + 0.5 * np.sin(xy[:, 0] / 7.0) + rng.normal(0.0, 0.05, points)
+    xyz = np.column_stack([xy + [500_000.0, 6_487_700.0], z])
+    return PointCloud(xyz, "EPSG:32633"), ChunkMeta(mission=mission, agent="rtk0", seq=seq, anchor=True)
+
+
+def _cloud_chunk(system: System) -> tuple[str, Encoded, OnBus]:
+    """A small RTK chunk, which registration passes on as it is, on registered/… with the same seq."""
+    mission, seq = "fuzz", next(system.seqs)
+    cloud, meta = _chunk(mission, seq, 50.0, 500)
     keys = system.bus.keys
-    return (
-        keys.cloud(mission, agent, seq),
-        encode_chunk(PointCloud(xyz, "EPSG:32633"), meta),
-        keys.registered(mission, agent, seq),
-    )
+    return keys.cloud(mission, "rtk0", seq), encode_chunk(cloud, meta), OnBus(keys.registered(mission, "rtk0", seq))
 
 
-# The keys the services subscribe to, one line each; maps' registered/** and missions/*/{plan,status} go here
-# (and its maps/*/cloud|dem queryables in QUERIED) with role="maps".
+def _registered_chunk(system: System) -> tuple[str, Encoded, OnBus]:
+    """A registered chunk of a mission of its own, which maps builds a first version of."""
+    mission, seq = f"fuzz-map-{next(system.seqs)}", 0
+    cloud, meta = _chunk(mission, seq, 40.0, 20_000)
+    keys = system.bus.keys
+    return keys.registered(mission, "rtk0", seq), encode_chunk(cloud, meta), OnBus(keys.map(mission, "cloud"))
+
+
+def _aborted_status(system: System) -> tuple[str, Encoded, InLog]:
+    """An aborted status of a mission of its own: maps logs that the mission's map stays as it is."""
+    mission = f"fuzz-status-{next(system.seqs)}"
+    status = Status(mission=mission, state=MissionState.ABORTED, message="fuzz")
+    return system.bus.keys.status(mission), encode_message(status), InLog(rf"mission {mission} aborted: its map")
+
+
+def _map_query(layer: str) -> Callable[[System], tuple[str, Encoded]]:
+    """A query for the latest version of a mission's map layer cropped to a box, once the mission has one."""
+
+    def request(system: System) -> tuple[str, Encoded]:
+        from services.map_versions import MapQuery  # the maps role's, where serve runs it
+
+        if system.mapped is None:  # the first time: a registered chunk, then wait until its version answers
+            key, chunk, _ = _registered_chunk(system)
+            mission = system.bus.keys.parse(key).mission
+            system.bus.put(key, chunk)
+            deadline = time.monotonic() + WAIT_S
+            while system.bus.ask(system.bus.keys.map(mission, "dem"), None, decode_raster, WAIT_S)[0].value is None:
+                assert time.monotonic() < deadline, f"maps built no version of {mission}"
+                time.sleep(0.5)
+            system.mapped = mission
+        box = MapQuery(bbox=(500_005.0, 6_487_705.0, 500_035.0, 6_487_735.0))
+        return system.bus.keys.map(system.mapped, layer), encode_message(box)
+
+    return request
+
+
+# The keys the services subscribe to, one line each. Not here: the agent's missions/*/plan and
+# missions/*/status (only with --mavlink, around a vehicle) and maps' missions/*/plan (no effect to see).
 SUBSCRIBED = [
     Subscribed(
         "clouds/<mid>/<agent>/<seq>",
         "serve",
-        _anchor_chunk,
+        _cloud_chunk,
         decode_chunk,
         lambda chunk: chunk.meta.agent == "rtk0" and len(chunk.cloud) == 500,
         limit=MAX_CHUNK_BYTES,
         role="registration",
     ),
+    Subscribed(
+        "registered/<mid>/<agent>/<seq>",
+        "serve",
+        _registered_chunk,
+        decode_cloud,
+        lambda version: version.meta["map_version"] >= 1 and version.meta["points"] > 0,
+        limit=MAX_BULK_BYTES,
+        role="maps",
+    ),
+    Subscribed("missions/<mid>/status", "serve", _aborted_status, role="maps"),
+]
+QUERIED += [
+    Queried(
+        f"maps/<mid>/{layer}",
+        "serve",
+        _map_query(layer),
+        decoder,
+        lambda version: version.meta["map_version"] >= 1,
+        role="maps",
+    )
+    for layer, decoder in (("cloud", decode_cloud), ("dem", decode_raster))
 ]
 
 
 def _cases(cases: list) -> list:
-    """Each case with each fuzz; an oversized payload past BIG_PROBE_BYTES (a bulk key's) is a slow one."""
-    return [
-        pytest.param(
-            case,
-            fuzz,
-            id=f"{case.name}: {fuzz}",
-            marks=[pytest.mark.slow] if fuzz == "oversized" and case.limit > BIG_PROBE_BYTES else [],
-        )
-        for case in cases
-        for fuzz in FUZZES
-    ]
+    """Each case with each fuzz. An oversized payload past BIG_PROBE_BYTES is a slow one; one past Zenoh's own
+    largest message never reaches the service, so no log line can come: an expected failure, naming the fix."""
+    params = []
+    for case in cases:
+        for fuzz in FUZZES:
+            marks = []
+            if fuzz == "oversized" and case.limit >= ZENOH_MAX_MESSAGE_BYTES:
+                reason = (
+                    f"a limit of {case.limit:,} bytes is past Zenoh's largest message, {ZENOH_MAX_MESSAGE_BYTES:,}: "
+                    "Zenoh drops such a payload unseen, so the service needs a smaller limit of its own"
+                )
+                marks = [pytest.mark.slow, pytest.mark.xfail(strict=True, reason=reason)]
+            elif fuzz == "oversized" and case.limit > BIG_PROBE_BYTES:
+                marks = [pytest.mark.slow]
+            params.append(pytest.param(case, fuzz, id=f"{case.name}: {fuzz}", marks=marks))
+    return params
 
 
 def _needs_role(role: str | None) -> None:
@@ -374,15 +463,20 @@ def test_a_subscriber_drops_a_bad_payload_with_a_log_line_and_then_takes_a_valid
     assert re.search(case.reasons[fuzz], line), f"{fuzz} on {key}: {line}"
     service.check_running()
 
-    key, valid, effect_key = case.sample(system)
+    key, valid, effect = case.sample(system)
+    if isinstance(effect, InLog):
+        logged_from = len(service.log())
+        system.bus.put(key, valid)
+        service.wait_for(effect.pattern, after=logged_from)
+        return
     effects: list[Any] = []
-    subscriber = system.bus.subscribe(effect_key, case.effect, lambda _, value: effects.append(value))
+    subscriber = system.bus.subscribe(effect.key, case.effect, lambda _, value: effects.append(value))
     try:
         time.sleep(0.5)  # the subscription reaches the router before the effect can
         system.bus.put(key, valid)
         deadline = time.monotonic() + WAIT_S
         while not effects:
-            assert time.monotonic() < deadline, f"a valid sample on {key} after {fuzz} showed nothing on {effect_key}"
+            assert time.monotonic() < deadline, f"a valid sample on {key} after {fuzz} showed nothing on {effect.key}"
             service.check_running()
             time.sleep(0.05)
         assert case.check(effects[0]), effects[0]
