@@ -2,19 +2,20 @@
 
 The services run as separate OS processes on loopback: `skyfuse serve all`
 (the router, the operator with delegation, registration, maps) and a
-`skyfuse agent`. Each key
-gets four bad payloads: a malformed one, an unknown `kind`, a wrong
-`version`, and one a byte over the key's size limit. A queryable must answer
-each with the service's own error reply (never a timeout, never "the service
-failed") and log the refusal; a subscriber must drop it with a log line on
-its process's stderr. After each, the process is still running and a valid
-message on the same key works. No traceback may reach any stderr.
+`skyfuse agent`. Each key gets four bad payloads: a malformed one, an
+unknown `kind`, a wrong `version`, and one a byte over the key's size limit.
+A queryable must answer each with the service's own error reply (never a
+timeout, never "the service failed") and log the refusal; a subscriber must
+drop it with a log line on its process's stderr. After each, the process is
+still running and a valid message on the same key works: a queryable's
+answer, or a subscriber's effect on the bus (a chunk on clouds/… comes out
+on registered/…, a flying agent's state makes its mission fly) or in its
+log. No traceback may reach any stderr.
 
 A key is one line of QUERIED or SUBSCRIBED: the key, a valid message, what
 the valid answer or effect must show, and the key's size limit. The harness
-does the rest. Keys of roles `serve` does not run in this checkout yet are
-skipped with the reason, and run once the role is there.
-"""
+does the rest. A key whose `serve` role or service code is not in this
+checkout yet is skipped with the reason, and runs once it is there."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -52,7 +54,7 @@ from services.bus.codec import (
 )
 from services.bus.session import Bus, BusConfig, Mode, open_session
 from services.delegation_host import BIDS, MAX_DELEGATION_BYTES, REPLIES
-from services.operator import STATUSES, SUBMITTED, Abort, Status, Submit
+from services.operator import STATUSES, SUBMITTED, Abort, OperatorService, Status, Submit
 from services.serve_cli import Role
 from services.store import MissionState
 from tests.bus_peers import free_endpoint
@@ -118,10 +120,30 @@ class System:
     mapped: str | None = None  # a mission maps has a version of, for the map queries
 
     def submit(self) -> str:
-        """A new mission of the Motala goal: an abort ends its mission, so each abort gets its own."""
+        """A new mission of a small goal: an abort ends its mission, so each abort gets its own."""
         answers = self.bus.ask(*_submit(self), SUBMITTED.decode, WAIT_S)
         assert len(answers) == 1 and answers[0].value is not None, answers
         return answers[0].value.mission
+
+    def planned(self) -> str:
+        """A new mission, once the operator has planned it (over the agent, the only one on the bus)."""
+        mission = self.submit()
+        statuses: list[Any] = []
+        subscriber = self.bus.subscribe_latest(
+            self.bus.keys.status(mission), STATUSES.decode, lambda _, s: statuses.append(s)
+        )
+        try:
+            deadline = time.monotonic() + 2 * WAIT_S  # behind the missions the other cases submitted
+            while not any(
+                status.state != MissionState.SUBMITTED and status.state != MissionState.DELEGATING
+                for status in statuses
+            ):
+                assert time.monotonic() < deadline, f"mission {mission} was not planned: {statuses}"
+                time.sleep(0.1)
+        finally:
+            subscriber.undeclare()
+        assert statuses[-1].state == MissionState.PLANNED, statuses[-1]
+        return mission
 
 
 def _start(name: str, args: list[str], folder: Path) -> Service:
@@ -247,6 +269,7 @@ class Queried:
     check: Callable[[Any], bool]
     limit: int = MAX_CONTROL_BYTES
     role: str | None = None
+    needs: Callable[[], str | None] = lambda: None  # why the key is not in this checkout yet, or None
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
 
 
@@ -275,11 +298,20 @@ class Subscribed:
     check: Callable[[Any], bool] = bool
     limit: int = MAX_CONTROL_BYTES
     role: str | None = None
+    needs: Callable[[], str | None] = lambda: None  # why the key is not in this checkout yet, or None
     reasons: dict[str, str] = field(default_factory=lambda: REASONS)
 
 
+def _small_goal() -> dict:
+    """The Motala goal on a 5 ha corner by the agent's start, which it can map alone, and fast to plan."""
+    goal = json.loads(GOAL.read_text())
+    corner = [[15.0, 58.53], [15.004, 58.53], [15.004, 58.532], [15.0, 58.532], [15.0, 58.53]]
+    goal["params"].update(region={"type": "Polygon", "coordinates": [corner]}, no_fly=[])
+    return goal
+
+
 def _submit(system: System) -> tuple[str, Encoded]:
-    return system.bus.keys.submit(), encode_message(Submit(goal=json.loads(GOAL.read_text())))
+    return system.bus.keys.submit(), encode_message(Submit(goal=_small_goal()))
 
 
 def _abort(system: System) -> tuple[str, Encoded]:
@@ -347,6 +379,30 @@ def _aborted_status(system: System) -> tuple[str, Encoded, InLog]:
     return system.bus.keys.status(mission), encode_message(status), InLog(rf"mission {mission} aborted: its map")
 
 
+def _flying_state(system: System) -> tuple[str, Encoded, OnBus]:
+    """The agent's state flying the leaf of a mission just planned over it: the operator says the mission flies."""
+    from services.agent_state import AgentState, StatePosition
+
+    mission = system.planned()
+    state = AgentState(
+        agent=AGENT,
+        time=datetime.now(UTC),
+        position=StatePosition(lon=15.001, lat=58.531),
+        source="mavlink",
+        mission=mission,
+        leaf_state="flying",
+        leaf_progress=0.1,
+    )
+    return system.bus.keys.state(AGENT), encode_message(state), OnBus(system.bus.keys.status(mission))
+
+
+def _operator_follows_states() -> str | None:
+    """Why the operator cannot follow agents' states in this checkout (flow step 4), or None when it can."""
+    if not hasattr(OperatorService, "_on_agent_state"):
+        return "the operator of this checkout does not follow agents/*/state yet"
+    return None
+
+
 def _map_query(layer: str) -> Callable[[System], tuple[str, Encoded]]:
     """A query for the latest version of a mission's map layer cropped to a box, once the mission has one."""
 
@@ -390,6 +446,14 @@ SUBSCRIBED = [
         role="maps",
     ),
     Subscribed("missions/<mid>/status", "serve", _aborted_status, role="maps"),
+    Subscribed(
+        "agents/<id>/state",
+        "serve",
+        _flying_state,
+        STATUSES.decode,
+        lambda status: status.state == MissionState.FLYING,
+        needs=_operator_follows_states,
+    ),
 ]
 QUERIED += [
     Queried(
@@ -423,9 +487,11 @@ def _cases(cases: list) -> list:
     return params
 
 
-def _needs_role(role: str | None) -> None:
-    if role is not None and role not in Role.__members__:
-        pytest.skip(f"`skyfuse serve all` runs no {role} role in this checkout yet")
+def _needs(case: Queried | Subscribed) -> None:
+    if case.role is not None and case.role not in Role.__members__:
+        pytest.skip(f"`skyfuse serve all` runs no {case.role} role in this checkout yet")
+    if (missing := case.needs()) is not None:
+        pytest.skip(missing)
 
 
 # --- the harness ----------------------------------------------------------------------------------
@@ -433,7 +499,7 @@ def _needs_role(role: str | None) -> None:
 
 @pytest.mark.parametrize(("case", "fuzz"), _cases(QUERIED))
 def test_a_queryable_refuses_a_bad_payload_with_an_error_and_then_answers_a_valid_one(system, case, fuzz):
-    _needs_role(case.role)
+    _needs(case)
     service = system.services[case.service]
     key, valid = case.request(system)
     logged_from = len(service.log())
@@ -454,7 +520,7 @@ def test_a_queryable_refuses_a_bad_payload_with_an_error_and_then_answers_a_vali
 
 @pytest.mark.parametrize(("case", "fuzz"), _cases(SUBSCRIBED))
 def test_a_subscriber_drops_a_bad_payload_with_a_log_line_and_then_takes_a_valid_one(system, case, fuzz):
-    _needs_role(case.role)
+    _needs(case)
     service = system.services[case.service]
     key, valid, _ = case.sample(system)
     logged_from = len(service.log())
