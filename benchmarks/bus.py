@@ -351,22 +351,24 @@ def flyers() -> list[Flyer]:
     beams = int(round(lidar.fov_deg / lidar.angular_resolution_deg)) + 1
     pixels = (camera.image_width_px // camera.pixels_per_point) * (camera.image_height_px // camera.pixels_per_point)
     frame_hz = 1.0 / RadarConfig().frame_period_s
+    rates = {"lidar": fleet["lidar"].sensors[0].rate_hz, "camera": 1.0 / camera.image_interval_s, "radar": frame_hz}
+    per_capture = {"lidar": beams, "camera": pixels, "radar": radar.max_points_per_frame}
+    swath_m = {"lidar": 60.0, "camera": 120.0, "radar": 30.0}  # what each sees of the ground from its altitude
+    noise_m = {"lidar": 0.03, "camera": 0.10, "radar": 0.15}
+    bias_m = {"lidar": (0.0, 0.0, 0.0), "camera": (1.5, -1.0, 0.6), "radar": (-1.2, 0.8, -0.4)}
     return [
-        Flyer(fleet["lidar"].id, "lidar", fleet["lidar"].sensors[0].rate_hz, beams, 6.0, 60.0, 0.03, True, (0, 0, 0)),
         Flyer(
-            fleet["camera"].id,
-            "camera",
-            1.0 / camera.image_interval_s,
-            pixels,
-            12.0,
-            120.0,
-            0.10,
-            False,
-            (1.5, -1.0, 0.6),
-        ),
-        Flyer(
-            fleet["radar"].id, "radar", frame_hz, radar.max_points_per_frame, 4.0, 30.0, 0.15, False, (-1.2, 0.8, -0.4)
-        ),
+            agent=fleet[sensor].id,
+            sensor=sensor,
+            rate_hz=rates[sensor],
+            per_capture=per_capture[sensor],
+            speed_mps=fleet[sensor].cruise_speed_mps,
+            swath_m=swath_m[sensor],
+            noise_m=noise_m[sensor],
+            anchor=sensor == "lidar",
+            bias_m=bias_m[sensor],
+        )
+        for sensor in ("lidar", "camera", "radar")
     ]
 
 
