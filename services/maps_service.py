@@ -36,7 +36,15 @@ from mapping.terrain.dem import GridSizeError
 from mapping.terrain.pipeline import TerrainConfig, build_terrain
 from registration.fusion import FusedMapBuilder, FusionConfig, FusionError
 from services.bus.chunks import Chunk, check_chunk_key, decode_chunk
-from services.bus.codec import Encoded, PayloadError, encode_cloud, encode_message, encode_raster, no_payload
+from services.bus.codec import (
+    MAX_BULK_BYTES,
+    Encoded,
+    PayloadError,
+    encode_cloud,
+    encode_message,
+    encode_raster,
+    no_payload,
+)
 from services.bus.keys import KeyNameError, MapKey, MapLayer, MapVersionKey
 from services.bus.session import Bus
 from services.map_versions import (
@@ -69,6 +77,13 @@ class MapsServiceConfig(BaseModel):
         ge=0,
         description="after done, how long no chunk may come before missing last chunks are given up (registration "
         "may be minutes into an agent's backlog)",
+    )
+    max_chunk_bytes: int = Field(
+        256 << 20,
+        gt=0,
+        le=MAX_BULK_BYTES,
+        description="larger registered chunks are dropped with a log line (Zenoh itself drops what passes its "
+        "largest message unseen)",
     )
     fusion: FusionConfig = FusionConfig()
     terrain: TerrainConfig = TerrainConfig()
@@ -120,7 +135,8 @@ class MapsService:
         self._worker = threading.Thread(target=self._work, name="maps-worker", daemon=True)
         self._worker.start()
         keys, declare = self.keys, self._declared.append
-        declare(self.bus.subscribe(keys.every_registered(), decode_chunk, self._on_chunk))
+        limit = self.config.max_chunk_bytes
+        declare(self.bus.subscribe(keys.every_registered(), lambda p, e: decode_chunk(p, e, limit), self._on_chunk))
         declare(self.bus.subscribe_latest(keys.every_mission("plan"), plans_only, self._on_plan))
         declare(self.bus.subscribe_latest(keys.every_mission("status"), STATUSES.decode, self._on_status))
         for layer in LAYERS:

@@ -44,7 +44,6 @@ from services.agent_host import ProfileMessage
 from services.bus.chunks import ChunkMeta, decode_chunk, encode_chunk
 from services.bus.codec import (
     JSON_ENCODING,
-    MAX_BULK_BYTES,
     MAX_CONTROL_BYTES,
     Encoded,
     Messages,
@@ -167,6 +166,8 @@ def system(tmp_path_factory):
     endpoint = free_endpoint()
     registration = folder / "registration.json"
     registration.write_text(json.dumps({"max_chunk_bytes": MAX_CHUNK_BYTES}))
+    maps = folder / "maps.json"
+    maps.write_text(json.dumps({"max_chunk_bytes": MAX_CHUNK_BYTES}))
     services: dict[str, Service] = {}
     try:
         serve = services["serve"] = _start(
@@ -178,6 +179,8 @@ def system(tmp_path_factory):
                 str(folder / "m.db"),
                 "--registration-config",
                 str(registration),
+                "--maps-config",
+                str(maps),
                 "-l",
                 endpoint,
             ],
@@ -442,7 +445,7 @@ SUBSCRIBED = [
         _registered_chunk,
         decode_cloud,
         lambda version: version.meta["map_version"] >= 1 and version.meta["points"] > 0,
-        limit=MAX_BULK_BYTES,
+        limit=MAX_CHUNK_BYTES,
         role="maps",
     ),
     Subscribed("missions/<mid>/status", "serve", _aborted_status, role="maps"),
