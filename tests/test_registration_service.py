@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -66,12 +67,18 @@ class Service:
 @pytest.fixture
 def service(tmp_path):
     """A router here, `skyfuse serve registration` as a client of it; SIGTERM must stop it promptly and cleanly."""
+    with serving(tmp_path) as running:
+        yield running
+
+
+@contextmanager
+def serving(tmp_path, *options: str):
     config = tmp_path / "registration.yaml"
     config.write_text(f"max_chunk_bytes: {MAX_CHUNK_BYTES}\n")
     with router_session() as bus:
         process = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "serve", "registration", "-m", "client", "-e", bus.endpoint]
-            + ["--registration-config", str(config)],
+            + ["--registration-config", str(config), *options],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -109,8 +116,8 @@ def service(tmp_path):
                 process.wait(timeout=WAIT_S)
 
 
-def chunk(agent: str, seq: int, cloud: PointCloud, anchor: bool, last: bool = False) -> Encoded:
-    meta = ChunkMeta(mission=MISSION, agent=agent, seq=seq, sensor="lidar" if anchor else "camera", anchor=anchor)
+def chunk(agent: str, seq: int, cloud: PointCloud, anchor: bool, last: bool = False, mission=MISSION) -> Encoded:
+    meta = ChunkMeta(mission=mission, agent=agent, seq=seq, sensor="lidar" if anchor else "camera", anchor=anchor)
     return encode_chunk(cloud, meta.model_copy(update={"last": last, "sent_at": time.time()}))
 
 
@@ -168,6 +175,25 @@ def test_an_agent_with_no_overlap_is_reported_pending_with_the_reason(service):
     assert "0 of its points lie over the map so far" in message.agents["gnss"].reason
     time.sleep(0.5)
     assert ("gnss", 0) not in running.registered and ("rtk", 0) in running.registered
+
+
+def test_with_a_store_the_corrections_are_stored_for_the_missions_it_knows(tmp_path):
+    from services.inputs import read_tst
+    from services.store import MissionStore
+
+    store_file = tmp_path / "missions.db"
+    with MissionStore(store_file) as store:
+        store.add_mission(read_tst(ROOT / "examples/motala/goal.json"), mission_id=MISSION)
+    with serving(tmp_path, "--store", str(store_file)) as (bus, running):
+        put(bus, bus.keys.cloud(MISSION, "rtk", 0), chunk("rtk", 0, small_cloud(), anchor=True))
+        put(
+            bus, bus.keys.cloud("m-unknown", "rtk", 0), chunk("rtk", 0, small_cloud(), anchor=True, mission="m-unknown")
+        )
+        running.wait_for("corrections", lambda: running.corrections)
+        running.wait_for("the unknown mission's warning", lambda: running.logged("is not stored"))
+    with MissionStore(store_file) as store:
+        stored = store.latest_corrections(MISSION)
+    assert set(stored) == {"rtk"} and np.array_equal(stored["rtk"].matrix, np.eye(4))
 
 
 @pytest.mark.slow
