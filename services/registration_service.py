@@ -28,7 +28,7 @@ from registration.incremental import AgentCorrection, IncrementalConfig, Increme
 from services.bus.chunks import Chunk, check_chunk_key, decode_chunk, encode_chunk
 from services.bus.codec import JSON_ENCODING, MAX_BULK_BYTES, Messages, PayloadError, encode_message
 from services.bus.keys import Keys
-from services.bus.session import Bus
+from services.bus.session import Bus, undeclare_all
 from services.common import ConfigError
 from services.store import MissionStore, StoreError
 
@@ -131,11 +131,7 @@ class RegistrationService:
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop receiving, let the worker finish the chunk it is registering, and stop."""
         declared, self._declared = self._declared, []
-        for entity in reversed(declared):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # gone with its session already
-                log.debug("undeclaring %r: %s", entity, exc)
+        undeclare_all(declared)
         if self._worker is not None:
             self._chunks.put(None)
             self._worker.join(timeout_s)  # a daemon: a registration still running cannot hold the exit

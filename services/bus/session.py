@@ -303,6 +303,18 @@ class Answer(NamedTuple, Generic[T]):
     error: str | None
 
 
+def undeclare_all(entities: list[Any]) -> None:
+    """Undeclare what a service declared, newest first, so it stops receiving before its session closes.
+
+    One already gone with its session is skipped: there is nothing left to release.
+    """
+    for entity in reversed(entities):
+        try:
+            entity.undeclare()
+        except Exception as exc:
+            log.debug("undeclaring %r: %s", entity, exc)
+
+
 def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> bool:
     """Whether a subscriber matched `publisher` within `timeout_s`: a first sample put before would reach no one."""
     deadline = time.monotonic() + timeout_s
