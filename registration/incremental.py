@@ -45,6 +45,7 @@ AgentState = Literal["anchor", "pending", "registered", "unregistered"]
 DEFAULT_METHOD_CONFIG: dict[str, Any] = {"max_correspondence_distance": 5.0, "max_iterations": 100, "history": False}
 
 CONSTRAINT_VOXEL_M = 1.0
+_RECHECK = 1.1  # the constraint is checked again once the overlap has grown by a tenth since it fell short
 _ROW = np.int64(1) << 32  # a cell key is row·2³² + (column + 2³¹): one int64 per XY cell
 _COLUMN_OFFSET = np.int64(1) << 31
 
@@ -126,6 +127,7 @@ class _Agent:
     raw: list[np.ndarray] = field(default_factory=list)  # every chunk as received, metric, for (re)registration
     seqs: set[int] = field(default_factory=set)
     tried_at: int = 0  # overlap points at the last registration attempt
+    checked_at: int = 0  # overlap points when the constraint last fell short
     stand_in: dict[int, tuple[PointCloud, Any]] | None = None  # an anchor by default: its chunks, to take back
 
     @property
@@ -225,7 +227,7 @@ class IncrementalRegistrar:
             self._map.pop(agent, None)
             self._cells.pop(agent, None)
             self._version += 1
-            state.held, state.stand_in, state.tried_at = state.stand_in, None, 0
+            state.held, state.stand_in, state.tried_at, state.checked_at = state.stand_in, None, 0, 0
             state.correction.state = "pending"
             state.correction.reason = f"stood in as the anchor until {anchor} came"
 
@@ -242,9 +244,12 @@ class IncrementalRegistrar:
             return
         if state.tried_at and len(source) < cfg.refine_factor * state.tried_at:
             return
+        if len(source) < _RECHECK * state.checked_at:
+            return  # too little new overlap since it last fell short to change the verdict; the check is costly
         target = self._target(agent, overlap)
         constraint = min(weakest_constraint(source), weakest_constraint(target))
         if constraint < cfg.min_constraint:
+            state.checked_at = len(source)
             if state.correction.state == "pending":
                 state.correction.reason = (
                     f"its {len(source)} points over the map constrain a shift by {constraint:.0f} m² of surface in "

@@ -56,6 +56,7 @@ def test_the_biased_agent_is_registered_to_the_anchor_and_its_correction_undoes_
         assert np.abs(moved + AGENT_BIAS).max() < TOLERANCE_M
 
 
+@pytest.mark.slow  # the in-order test above is the quick variant
 @pytest.mark.parametrize("order", ["agent first", "shuffled"])
 def test_chunks_in_any_order_give_a_correction_within_0_2_m(order):
     chunks = both()
