@@ -9,8 +9,9 @@ same header), and the mission's `CorrectionsMessage` on
 `missions/<mid>/corrections` through a latest publisher, so a late subscriber
 gets the corrections at once. With a store, each new correction is kept too.
 
-Registering takes about a second, so chunks are queued by the subscriber and
-registered on one worker thread: Zenoh's own threads only decode.
+Registering takes seconds, so chunks are queued by the subscriber and
+registered on one worker thread: Zenoh's own threads only decode. Chunks
+still queued when the service closes are dropped.
 """
 
 from __future__ import annotations
@@ -107,6 +108,7 @@ class RegistrationService:
         self._declared: list[Any] = []
         self._chunks: queue.Queue[tuple[str, Chunk] | None] = queue.Queue()
         self._worker: threading.Thread | None = None
+        self._stopping = threading.Event()  # chunks still queued at close are dropped, not registered
 
     def start(self) -> RegistrationService:
         """Load the reference, start the worker, subscribe to every cloud chunk, then show the service alive."""
@@ -133,6 +135,7 @@ class RegistrationService:
         declared, self._declared = self._declared, []
         undeclare_all(declared)
         if self._worker is not None:
+            self._stopping.set()
             self._chunks.put(None)
             self._worker.join(timeout_s)  # a daemon: a registration still running cannot hold the exit
             self._worker = None
@@ -159,7 +162,7 @@ class RegistrationService:
         self._chunks.put((key, chunk))
 
     def _work(self) -> None:
-        while (job := self._chunks.get()) is not None:
+        while (job := self._chunks.get()) is not None and not self._stopping.is_set():
             key, chunk = job
             try:
                 self._register(key, chunk)
