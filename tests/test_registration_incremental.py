@@ -137,3 +137,19 @@ def test_the_config_checks_the_methods_own_fields():
     with pytest.raises(ValidationError, match="method_config for gicp"):
         IncrementalConfig(method_config={"leaf_size": -1.0})
     assert IncrementalConfig(method="ipda", method_config={"r_kd": 3.0}).method == "ipda"
+
+
+def test_flat_ground_pins_no_horizontal_shift_and_walls_pin_one_by_their_area():
+    from registration.incremental import weakest_constraint
+
+    g = np.arange(0.0, 30.0, 0.25)
+    x, y = np.meshgrid(g, g)
+    ground = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    h = np.arange(0.25, 5.0, 0.25)
+    a, b = np.meshgrid(np.arange(5.0, 15.0, 0.25), h)
+    facing_x = np.column_stack([np.full(a.size, 20.0), a.ravel(), b.ravel()])  # 10 m × 5 m, normal along x
+    facing_y = np.column_stack([a.ravel(), np.full(a.size, 20.0), b.ravel()])  # normal along y
+
+    assert weakest_constraint(ground) < 1.0
+    assert weakest_constraint(np.vstack([ground, facing_x])) < 1.0  # y is still free
+    assert weakest_constraint(np.vstack([ground, facing_x, facing_y])) == pytest.approx(50.0, rel=0.3)
