@@ -82,6 +82,9 @@ class IncrementalConfig(BaseModel):
     )
     min_fitness: float = Field(0.5, ge=0, le=1, description="a registration with a lower fitness is rejected")
     max_inlier_rmse_m: float = Field(1.0, gt=0, description="a registration with a larger inlier RMSE is rejected, m")
+    release_unregistered: bool = Field(
+        True, description="an agent that sent all its chunks without registering has them go out uncorrected"
+    )
     refine_factor: float = Field(
         1.5, gt=1, description="register again once the agent's overlap has grown by this factor since the last try"
     )
@@ -128,6 +131,7 @@ class _Agent:
     seqs: set[int] = field(default_factory=set)
     tried_at: int = 0  # overlap points at the last registration attempt
     checked_at: int = 0  # overlap points when the constraint last fell short
+    last_seq: int | None = None  # the seq of its last chunk, once heard
     stand_in: dict[int, tuple[PointCloud, Any]] | None = None  # an anchor by default: its chunks, to take back
 
     @property
@@ -162,15 +166,21 @@ class IncrementalRegistrar:
         """Points in the map so far (the reference's included)."""
         return sum(len(p) for parts in self._map.values() for p in parts)
 
-    def add(self, agent: str, seq: int, cloud: PointCloud, anchor: bool = False, tag: Any = None) -> list[Placed]:
+    def add(
+        self, agent: str, seq: int, cloud: PointCloud, anchor: bool = False, tag: Any = None, last: bool = False
+    ) -> list[Placed]:
         """Take one chunk of `agent`; returns the chunks that went into the map because of it, corrected.
 
         That is this chunk when its agent is placed already (an anchor, or
         registered), else nothing until the agent registers, then every held
         chunk at once; another agent's held chunks may come with it when this
-        chunk grew the map under them. A chunk seen before (the same agent
-        and seq) is ignored. RegistrationError for a cloud that cannot go in:
-        empty, not finite, or in another CRS than the mission's.
+        chunk grew the map under them. An agent that has sent all its chunks
+        (0 to its `last`) without registering has them go out uncorrected
+        with `release_unregistered` (state unregistered; they do not join the
+        map others register to): a map with its ground beats one without. A
+        chunk seen before (the same agent and seq) is ignored.
+        RegistrationError for a cloud that cannot go in: empty, not finite,
+        or in another CRS than the mission's.
         """
         _check_cloud(cloud, f"chunk {seq} of {agent}")
         if self._frame is None:
@@ -199,6 +209,10 @@ class IncrementalRegistrar:
         else:
             state.held[seq] = (cloud, tag)
             self._try_register(agent, state, placed)
+        if last:
+            state.last_seq = seq
+        if not state.placing and state.held and self._all_heard(state) and self.config.release_unregistered:
+            self._release_uncorrected(agent, state, placed)
         if placed:
             self._retry_pending(placed)
         return placed
@@ -212,6 +226,19 @@ class IncrementalRegistrar:
             self.notes.append(f"{agent} is the map's anchor: no anchor agent and no reference cloud before it")
             return "anchor"
         return "pending"
+
+    @staticmethod
+    def _all_heard(state: _Agent) -> bool:
+        return state.last_seq is not None and len(state.seqs) == state.last_seq + 1
+
+    def _release_uncorrected(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
+        reason = state.correction.reason
+        self.notes.append(f"{agent}: all its chunks came without a registration ({reason}); they go out uncorrected")
+        state.correction.state = "unregistered"
+        state.correction.reason = f"{reason}; its chunks went out uncorrected after its last one"
+        for seq in sorted(state.held):
+            cloud, tag = state.held.pop(seq)
+            placed.append(Placed(agent, seq, cloud, tag))
 
     def _demote_stand_ins(self, anchor: str) -> None:
         """A real anchor came: an agent that stood in for one is registered like any other, its chunks again.

@@ -175,7 +175,7 @@ class RegistrationService:
         meta = chunk.meta
         registrar = self._registrar(meta.mission, chunk.cloud)
         try:
-            placed = registrar.add(meta.agent, meta.seq, chunk.cloud, anchor=meta.anchor, tag=meta)
+            placed = registrar.add(meta.agent, meta.seq, chunk.cloud, anchor=meta.anchor, tag=meta, last=meta.last)
         except RegistrationError as exc:
             log.warning("dropped the chunk on %s: %s", key, exc)
             return

@@ -89,6 +89,24 @@ def test_an_agent_with_no_overlap_stays_pending_with_the_reason_and_its_chunks_a
     assert not any(agent == "gnss" for agent, _ in placed)
 
 
+@pytest.mark.parametrize("release", [True, False])
+def test_an_agent_that_sent_all_its_chunks_unregistered_has_them_go_out_uncorrected_unless_told_not_to(release):
+    far = [c.with_xyz(c.world_xyz + [2000.0, 0.0, 0.0]) for c in agent_chunks()[:4]]
+    registrar = IncrementalRegistrar(IncrementalConfig(release_unregistered=release))
+    feed(registrar, both()[:3])
+    placed = {}
+    for seq in (3, 0, 2, 1):  # the last one (seq 3) first: the release waits until every seq came
+        for p in registrar.add("gnss", seq, far[seq], last=seq == 3):
+            placed[p.seq] = p
+        assert (len(placed) == 4) == (release and seq == 1)
+
+    gnss = registrar.corrections["gnss"]
+    assert gnss.state == ("unregistered" if release else "pending")
+    if release:
+        assert "went out uncorrected after its last one" in gnss.reason
+        assert all(placed[s].cloud is far[s] for s in range(4))
+
+
 def test_a_registration_below_the_thresholds_is_rejected_and_the_agent_stays_unregistered():
     registrar = IncrementalRegistrar(IncrementalConfig(max_inlier_rmse_m=0.05))
     placed = feed(registrar, both())
