@@ -56,6 +56,18 @@ def test_the_biased_agent_is_registered_to_the_anchor_and_its_correction_undoes_
         assert np.abs(moved + AGENT_BIAS).max() < TOLERANCE_M
 
 
+def test_the_rigid_model_applies_the_whole_transform_and_reports_its_shift_at_the_overlap():
+    registrar = IncrementalRegistrar(IncrementalConfig(model="rigid"))
+    placed = feed(registrar, both())
+
+    gnss = registrar.corrections["gnss"]
+    assert gnss.state == "registered" and gnss.rotation_deg < 0.5
+    assert np.abs(gnss.translation_m + AGENT_BIAS).max() < TOLERANCE_M
+    assert not np.allclose(gnss.matrix[:3, :3], np.eye(3), atol=1e-12)  # a rotation, however small, is kept
+    for seq, cloud in enumerate(agent_chunks()):
+        assert np.abs(placed["gnss", seq].cloud.world_xyz - cloud.world_xyz + AGENT_BIAS).max() < 0.3
+
+
 @pytest.mark.slow  # the in-order test above is the quick variant
 @pytest.mark.parametrize("order", ["agent first", "shuffled"])
 def test_chunks_in_any_order_give_a_correction_within_0_2_m(order):
