@@ -161,11 +161,6 @@ class IncrementalRegistrar:
         """Every agent heard, by id."""
         return {agent: a.correction for agent, a in self._agents.items()}
 
-    @property
-    def map_points(self) -> int:
-        """Points in the map so far (the reference's included)."""
-        return sum(len(p) for parts in self._map.values() for p in parts)
-
     def add(
         self, agent: str, seq: int, cloud: PointCloud, anchor: bool = False, tag: Any = None, last: bool = False
     ) -> list[Placed]:
