@@ -9,8 +9,9 @@ same header), and the mission's `CorrectionsMessage` on
 `missions/<mid>/corrections` through a latest publisher, so a late subscriber
 gets the corrections at once. With a store, each new correction is kept too.
 
-Registering takes about a second, so chunks are queued by the subscriber and
-registered on one worker thread: Zenoh's own threads only decode.
+Registering takes seconds, so chunks are queued by the subscriber and
+registered on one worker thread: Zenoh's own threads only decode. Chunks
+still queued when the service closes are dropped.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from registration.incremental import AgentCorrection, IncrementalConfig, Increme
 from services.bus.chunks import Chunk, check_chunk_key, decode_chunk, encode_chunk
 from services.bus.codec import JSON_ENCODING, MAX_BULK_BYTES, Messages, PayloadError, encode_message
 from services.bus.keys import Keys
-from services.bus.session import Bus
+from services.bus.session import Bus, undeclare_all
 from services.common import ConfigError
 from services.store import MissionStore, StoreError
 
@@ -107,6 +108,7 @@ class RegistrationService:
         self._declared: list[Any] = []
         self._chunks: queue.Queue[tuple[str, Chunk] | None] = queue.Queue()
         self._worker: threading.Thread | None = None
+        self._stopping = threading.Event()  # chunks still queued at close are dropped, not registered
 
     def start(self) -> RegistrationService:
         """Load the reference, start the worker, subscribe to every cloud chunk, then show the service alive."""
@@ -131,12 +133,9 @@ class RegistrationService:
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop receiving, let the worker finish the chunk it is registering, and stop."""
         declared, self._declared = self._declared, []
-        for entity in reversed(declared):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # gone with its session already
-                log.debug("undeclaring %r: %s", entity, exc)
+        undeclare_all(declared)
         if self._worker is not None:
+            self._stopping.set()
             self._chunks.put(None)
             self._worker.join(timeout_s)  # a daemon: a registration still running cannot hold the exit
             self._worker = None
@@ -163,7 +162,7 @@ class RegistrationService:
         self._chunks.put((key, chunk))
 
     def _work(self) -> None:
-        while (job := self._chunks.get()) is not None:
+        while (job := self._chunks.get()) is not None and not self._stopping.is_set():
             key, chunk = job
             try:
                 self._register(key, chunk)
@@ -176,7 +175,7 @@ class RegistrationService:
         meta = chunk.meta
         registrar = self._registrar(meta.mission, chunk.cloud)
         try:
-            placed = registrar.add(meta.agent, meta.seq, chunk.cloud, anchor=meta.anchor, tag=meta)
+            placed = registrar.add(meta.agent, meta.seq, chunk.cloud, anchor=meta.anchor, tag=meta, last=meta.last)
         except RegistrationError as exc:
             log.warning("dropped the chunk on %s: %s", key, exc)
             return

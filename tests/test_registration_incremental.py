@@ -56,6 +56,19 @@ def test_the_biased_agent_is_registered_to_the_anchor_and_its_correction_undoes_
         assert np.abs(moved + AGENT_BIAS).max() < TOLERANCE_M
 
 
+def test_the_rigid_model_applies_the_whole_transform_and_reports_its_shift_at_the_overlap():
+    registrar = IncrementalRegistrar(IncrementalConfig(model="rigid"))
+    placed = feed(registrar, both())
+
+    gnss = registrar.corrections["gnss"]
+    assert gnss.state == "registered" and gnss.rotation_deg < 0.5
+    assert np.abs(gnss.translation_m + AGENT_BIAS).max() < TOLERANCE_M
+    assert not np.allclose(gnss.matrix[:3, :3], np.eye(3), atol=1e-12)  # a rotation, however small, is kept
+    for seq, cloud in enumerate(agent_chunks()):
+        assert np.abs(placed["gnss", seq].cloud.world_xyz - cloud.world_xyz + AGENT_BIAS).max() < 0.3
+
+
+@pytest.mark.slow  # the in-order test above is the quick variant
 @pytest.mark.parametrize("order", ["agent first", "shuffled"])
 def test_chunks_in_any_order_give_a_correction_within_0_2_m(order):
     chunks = both()
@@ -86,6 +99,24 @@ def test_an_agent_with_no_overlap_stays_pending_with_the_reason_and_its_chunks_a
     assert gnss.state == "pending"
     assert "0 of its points lie over the map so far; 5000 are needed" in gnss.reason
     assert not any(agent == "gnss" for agent, _ in placed)
+
+
+@pytest.mark.parametrize("release", [True, False])
+def test_an_agent_that_sent_all_its_chunks_unregistered_has_them_go_out_uncorrected_unless_told_not_to(release):
+    far = [c.with_xyz(c.world_xyz + [2000.0, 0.0, 0.0]) for c in agent_chunks()[:4]]
+    registrar = IncrementalRegistrar(IncrementalConfig(release_unregistered=release))
+    feed(registrar, both()[:3])
+    placed = {}
+    for seq in (3, 0, 2, 1):  # the last one (seq 3) first: the release waits until every seq came
+        for p in registrar.add("gnss", seq, far[seq], last=seq == 3):
+            placed[p.seq] = p
+        assert (len(placed) == 4) == (release and seq == 1)
+
+    gnss = registrar.corrections["gnss"]
+    assert gnss.state == ("unregistered" if release else "pending")
+    if release:
+        assert "went out uncorrected after its last one" in gnss.reason
+        assert all(placed[s].cloud is far[s] for s in range(4))
 
 
 def test_a_registration_below_the_thresholds_is_rejected_and_the_agent_stays_unregistered():
@@ -136,3 +167,19 @@ def test_the_config_checks_the_methods_own_fields():
     with pytest.raises(ValidationError, match="method_config for gicp"):
         IncrementalConfig(method_config={"leaf_size": -1.0})
     assert IncrementalConfig(method="ipda", method_config={"r_kd": 3.0}).method == "ipda"
+
+
+def test_flat_ground_pins_no_horizontal_shift_and_walls_pin_one_by_their_area():
+    from registration.incremental import weakest_constraint
+
+    g = np.arange(0.0, 30.0, 0.25)
+    x, y = np.meshgrid(g, g)
+    ground = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    h = np.arange(0.25, 5.0, 0.25)
+    a, b = np.meshgrid(np.arange(5.0, 15.0, 0.25), h)
+    facing_x = np.column_stack([np.full(a.size, 20.0), a.ravel(), b.ravel()])  # 10 m × 5 m, normal along x
+    facing_y = np.column_stack([a.ravel(), np.full(a.size, 20.0), b.ravel()])  # normal along y
+
+    assert weakest_constraint(ground) < 1.0
+    assert weakest_constraint(np.vstack([ground, facing_x])) < 1.0  # y is still free
+    assert weakest_constraint(np.vstack([ground, facing_x, facing_y])) == pytest.approx(50.0, rel=0.3)
