@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -43,6 +44,13 @@ class RegistrationServiceConfig(IncrementalConfig):
         None, description="a cloud file (LAS/LAZ/PLY) on this host that seeds every mission's map in its CRS"
     )
     max_chunk_bytes: int = Field(256 << 20, gt=0, le=MAX_BULK_BYTES, description="larger chunks are dropped")
+    anchor_wait_s: float = Field(
+        10.0,
+        ge=0,
+        description="how long a mission's first chunks wait for an anchor (an RTK-grade agent) before, with no "
+        "reference, the first agent heard stands in as one; a stand-in's chunks go out twice once a real anchor "
+        "comes",
+    )
 
 
 class AgentCorrectionEntry(BaseModel):
@@ -107,6 +115,7 @@ class RegistrationService:
         self._stored: dict[tuple[str, str], list] = {}  # (mission, agent) → the matrix last stored
         self._declared: list[Any] = []
         self._chunks: queue.Queue[tuple[str, Chunk] | None] = queue.Queue()
+        self._waiting: dict[str, tuple[float, list[tuple[str, Chunk]]]] = {}  # mission → (since, its first chunks)
         self._worker: threading.Thread | None = None
         self._stopping = threading.Event()  # chunks still queued at close are dropped, not registered
 
@@ -162,12 +171,41 @@ class RegistrationService:
         self._chunks.put((key, chunk))
 
     def _work(self) -> None:
-        while (job := self._chunks.get()) is not None and not self._stopping.is_set():
-            key, chunk = job
+        while not self._stopping.is_set():
             try:
-                self._register(key, chunk)
-            except Exception:  # one bad chunk must not stop the service
-                log.exception("registering the chunk on %s failed", key)
+                job = self._chunks.get(timeout=0.25 if self._waiting else None)
+            except queue.Empty:
+                job = ()
+            if job is None:
+                break
+            for key, chunk in self._due(job):
+                try:
+                    self._register(key, chunk)
+                except Exception:  # one bad chunk must not stop the service
+                    log.exception("registering the chunk on %s failed", key)
+
+    def _due(self, job: tuple) -> list[tuple[str, Chunk]]:
+        """The chunks to register now: a mission's first ones wait until an anchor's comes or `anchor_wait_s`
+        passes, so an RTK agent a few seconds behind another is the map's anchor, not a stand-in."""
+        now = time.monotonic()
+        due = []
+        if job:
+            key, chunk = job
+            mission = chunk.meta.mission
+            started = mission in self._missions or self._reference is not None or self.config.anchor_wait_s == 0
+            if started and mission not in self._waiting:
+                due.append(job)
+            else:
+                self._waiting.setdefault(mission, (now, []))[1].append(job)
+                if chunk.meta.anchor:  # the anchor first, then the others in the order they came
+                    chunks = self._waiting.pop(mission)[1]
+                    due.extend(sorted(chunks, key=lambda kc: not kc[1].meta.anchor))
+        for mission, (since, _) in list(self._waiting.items()):
+            if now - since >= self.config.anchor_wait_s:
+                log.info("mission %s: no anchor within %g s; the first agent heard stands in", mission,
+                         self.config.anchor_wait_s)  # fmt: skip
+                due.extend(self._waiting.pop(mission)[1])
+        return due
 
     def _register(self, key: str, chunk: Chunk) -> None:
         from registration.api import RegistrationError
