@@ -232,3 +232,28 @@ def test_the_agents_gnss_bias_is_corrected_against_the_rtk_anchor_to_within_0_2_
         assert np.abs(out.cloud.world_xyz - cloud.world_xyz + AGENT_BIAS).max() < 0.2
     for seq, cloud in enumerate(anchor):
         assert np.array_equal(running.registered["rtk", seq].cloud.world_xyz, cloud.world_xyz)
+
+
+def test_the_first_chunks_wait_for_an_anchor_and_the_anchor_goes_first():
+    from types import SimpleNamespace
+
+    from services.bus.chunks import Chunk
+    from services.bus.keys import Keys
+    from services.registration_service import RegistrationService, RegistrationServiceConfig
+
+    xyz = np.array([[500_000.0, 6_480_000.0, 100.0]])
+    cloud = PointCloud(xyz, "EPSG:32633")
+
+    def job(mission, agent, anchor=False):
+        meta = ChunkMeta(mission=mission, agent=agent, seq=0, anchor=anchor)
+        return Keys().cloud(mission, agent, 0), Chunk(cloud=cloud, meta=meta)
+
+    service = RegistrationService(SimpleNamespace(keys=Keys()), RegistrationServiceConfig(anchor_wait_s=0.3))
+    gnss = job("m1", "uav-gnss")
+    assert service._due(gnss) == []  # held: an RTK agent may be a few seconds behind
+    rtk = job("m1", "uav-rtk", anchor=True)
+    assert service._due(rtk) == [rtk, gnss]  # the anchor first, so it anchors the map
+    alone = job("m2", "uav-gnss")
+    assert service._due(alone) == []
+    time.sleep(0.35)
+    assert service._due(()) == [alone]  # no anchor came: the first agent heard stands in
