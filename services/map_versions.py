@@ -200,21 +200,27 @@ class MapVersion:
 
 
 def is_final(
-    done: bool, leaf_agents: frozenset[str], finished_agents: frozenset[str], quiet_for_s: float, grace_s: float
+    done: bool,
+    leaf_agents: frozenset[str],
+    finished_agents: frozenset[str],
+    quiet_for_s: float,
+    grace_s: float,
+    pending: frozenset[str] = frozenset(),
 ) -> bool:
     """Whether the next version is the mission's last (flow step 6).
 
-    Once the mission is done, every leaf agent's last registered chunk is in
-    (or, should one be lost, nothing came for `grace_s` since done and since
-    the last chunk: registration may still be working through a backlog when
-    the agents land). A plan not heard names no leaf agents: then only the
-    grace ends the wait.
+    Once the mission is done, every leaf agent's last registered chunk is in.
+    Should one be lost, the grace ends the wait: nothing came for `grace_s`
+    since done and since the last chunk, and registration holds no agent's
+    chunks (`pending`: it may be minutes into a backlog when the agents land,
+    and quiet while one registration runs). A plan not heard names no leaf
+    agents: then only the grace ends the wait.
     """
     if not done:
         return False
     if leaf_agents and leaf_agents <= finished_agents:
         return True
-    return quiet_for_s >= grace_s
+    return quiet_for_s >= grace_s and not pending
 
 
 def publish_due(now: float, last_publish: float | None, interval_s: float, new_points: bool, final_ready: bool) -> bool:

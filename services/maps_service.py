@@ -16,7 +16,8 @@ that come during a build wait in the (unbounded) inbox and are fused, all
 together, before the next one. Versions count from 1 (from the store's
 latest + 1 with a store) and only increase. The version built once the
 mission is done and every leaf agent's last chunk is in (or no chunk came for
-`final_grace_s` since done and since the last one) is `final`; later chunks are
+`final_grace_s` since done and since the last one, with registration holding no
+agent's chunks) is `final`; later chunks are
 ignored with a log line.
 """
 
@@ -59,6 +60,7 @@ from services.map_versions import (
     terrain_raster,
 )
 from services.operator import STATUSES, PlanMessage, Status, plans_only
+from services.registration_service import CORRECTIONS, CorrectionsMessage
 from services.store import Bounds, MissionState, MissionStore, StoreError
 from tst.model import node_from_dict
 
@@ -103,6 +105,7 @@ class MissionMap:
     finished: set[str] = field(default_factory=set)  # agents whose last chunk came
     done_at: float | None = None  # monotonic time the mission was seen done
     last_chunk_at: float | None = None  # monotonic time of the last chunk fused
+    pending: frozenset[str] = frozenset()  # agents registration still holds chunks of (missions/<mid>/corrections)
     ended: MissionState | None = None  # failed or aborted: no final version
     last_publish: float | None = None
     final_sent: bool = False
@@ -139,6 +142,7 @@ class MapsService:
         declare(self.bus.subscribe(keys.every_registered(), lambda p, e: decode_chunk(p, e, limit), self._on_chunk))
         declare(self.bus.subscribe_latest(keys.every_mission("plan"), plans_only, self._on_plan))
         declare(self.bus.subscribe_latest(keys.every_mission("status"), STATUSES.decode, self._on_status))
+        declare(self.bus.subscribe_latest(keys.every_mission("corrections"), CORRECTIONS.decode, self._on_corrections))
         for layer in LAYERS:
             declare(self.bus.answer(keys.every_map(layer), decode_query, self._responder(layer)))
         declare(self.bus.answer(keys.every_map_version(), no_payload, self._answer_version))
@@ -189,6 +193,9 @@ class MapsService:
     def _on_status(self, key: str, status: Status) -> None:
         self._heard(status.mission)
         self._inbox.put(("status", status))
+
+    def _on_corrections(self, key: str, corrections: CorrectionsMessage) -> None:
+        self._inbox.put(("corrections", corrections))
 
     def _heard(self, mission: str) -> None:
         with self._lock:
@@ -274,6 +281,9 @@ class MapsService:
                 self._take_plan(value)
             elif kind == "status":
                 self._take_status(value)
+            elif kind == "corrections":
+                pending = (agent for agent, entry in value.agents.items() if entry.state == "pending")
+                self._mission(value.mission).pending = frozenset(pending)
         for mission_id, batch in chunks.items():
             self._fuse(self._mission(mission_id), batch)
 
@@ -338,6 +348,7 @@ class MapsService:
             frozenset(mission.finished),
             quiet_for,
             self.config.final_grace_s,
+            mission.pending,
         )
         if not publish_due(now, mission.last_publish, self.config.publish_interval_s, mission.new_points, final):
             return

@@ -58,6 +58,8 @@ def test_a_version_is_final_once_done_and_every_leaf_agents_last_chunk_came():
     assert is_final(True, agents, frozenset({"a"}), 10.0, 10.0)  # b's last chunk lost: 10 s quiet end the wait
     assert not is_final(True, frozenset(), frozenset({"a"}), 1.0, 10.0)  # no plan heard: only the grace
     assert is_final(True, frozenset(), frozenset(), 10.0, 10.0)
+    # registration still holds b's chunks (pending): quiet as it is while it registers, the grace does not end it
+    assert not is_final(True, agents, frozenset({"a"}), 100.0, 10.0, pending=frozenset({"b"}))
 
 
 def test_a_version_is_due_after_the_interval_with_new_points_or_at_once_when_final():
