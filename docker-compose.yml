@@ -50,7 +50,7 @@ services:
     <<: *skyfuse
     depends_on: []
     command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-fw0:14550", "--speedup", "10", "--platform", "techpod",
-              "--home", "58.5395,15.0250,100"]
+              "--home", "58.5395,15.0250,100", "--sysid", "2"]
 
   agent-fw0:
     <<: *skyfuse

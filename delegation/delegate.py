@@ -182,7 +182,11 @@ class Delegator:
             key=lambda b: (-(b.sweep_rate_m2ps or 0.0), b.agent),
         )
         if not capable:
-            reason = f"no agent can scan {node.label}: " + "; ".join(f"{b.agent}: {'; '.join(b.reasons)}" for b in bids)
+            why = (
+                "; ".join(f"{b.agent}: {'; '.join(b.reasons)}" for b in bids)
+                or "no agent answered the call for proposals"
+            )
+            reason = f"no agent can scan {node.label}: {why}"
             self._log(self.me, "*", node, "failed", reason)
             return Outcome(False, node, context, reason)
 

@@ -41,6 +41,9 @@ app.command("serve", cls=command_for(), epilog=SERVE_EXIT_CODES)(serve_command)
 from services.submit_cli import SUBMIT_EXIT_CODES, submit_command  # noqa: E402  (typer only; the command opens the bus)
 
 app.command("submit", cls=command_for(), epilog=SUBMIT_EXIT_CODES)(submit_command)
+from services.abort_cli import ABORT_EXIT_CODES, abort_command  # noqa: E402  (typer only; the command opens the bus)
+
+app.command("abort", cls=command_for(), epilog=ABORT_EXIT_CODES)(abort_command)
 
 
 def _read_tst(path: Path):

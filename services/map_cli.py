@@ -28,7 +28,8 @@ GET_EXIT_CODES = (
     "2 bad usage (a malformed --bbox), 3 no map of the mission yet, 4 unknown mission, 5 the --bbox misses the map."
 )
 FOLLOW_EXIT_CODES = (
-    "Exit codes: 0 a final version written, 1 the mission failed or was aborted, or bad input or failed work, "
+    "Exit codes: 0 a final version written, 1 the mission failed or was aborted, no router or peer reached in 10 s, "
+    "or bad input or failed work, "
     "2 bad usage, 3 no final version within --timeout, 130 Ctrl-C, 143 SIGTERM (versions already written stay)."
 )
 MissionArg = Annotated[str, typer.Argument(metavar="MISSION", help="The mission id, as submit printed it.")]
@@ -54,6 +55,9 @@ def _checked(mission: str, out: Path, bus_settings):
     except OSError as exc:
         fail(f"--out {exc}")
     return settings
+
+
+REACH_S = 10.0  # how long follow waits to reach a router or peer before it says so
 
 
 def _reachable_bus(bus, timeout_s: float) -> None:
@@ -173,10 +177,12 @@ def map_follow_command(
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
     deadline = None if timeout is None else time.monotonic() + timeout
-    written = 0
+    written = 0  # the newest map version written
+    count = 0  # how many versions were written
     layers: dict[int, dict[str, object]] = {}  # map_version → {"cloud": …, "dem": …} until both came
     try:
         with open_session(bus_settings) as bus:
+            _reachable_bus(bus, REACH_S if timeout is None else min(timeout, REACH_S))
             keys = bus.keys
             bus.subscribe_latest(keys.map(mission, "cloud"), decode_cloud_layer, lambda k, v: inbox.put(("cloud", v)))
             bus.subscribe_latest(keys.map(mission, "dem"), decode_dem_layer, lambda k, v: inbox.put(("dem", v)))
@@ -185,7 +191,7 @@ def map_follow_command(
             while True:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
-                    fail(f"no final map version of {mission} within {timeout:g} s ({written} version(s) written)", 3)
+                    fail(f"no final map version of {mission} within {timeout:g} s ({count} version(s) written)", 3)
                 try:
                     item = inbox.get(timeout=0.5 if left is None else min(0.5, left))
                 except queue.Empty:
@@ -208,7 +214,7 @@ def map_follow_command(
                 for old in [v for v in layers if v <= meta.map_version]:
                     del layers[old]
                 _write(out, version, None)
-                written = meta.map_version
+                written, count = meta.map_version, count + 1
                 if meta.final:
                     break
     except BusError as exc:

@@ -145,6 +145,7 @@ def _follow(session, mission: str, until: Until, deadline: float, timeout: float
     if until == Until.planned:
         ends.add(MissionState.PLANNED)
     printed = 0
+    tree_shown = False
     progress: Progress | None = None
     bars: dict[str, int] = {}
     try:
@@ -157,8 +158,8 @@ def _follow(session, mission: str, until: Until, deadline: float, timeout: float
                     )
                 printed = len(statuses)
                 plan = seen.get("plan")
-                if progress is None and plan is not None:
-                    tree = parse_tst(plan.tst)
+                if not tree_shown and plan is not None:
+                    tree, tree_shown = parse_tst(plan.tst), True
                     out.print(render_tree(tree), markup=False)
                     if until == Until.done:
                         progress = Progress(

@@ -151,6 +151,12 @@ def test_a_refused_award_goes_to_the_next_bidder(fleet):
     assert outcomes == [("fw0", "awarded"), ("fw0", "refused"), ("rmax0", "awarded"), ("rmax0", "accepted")]
 
 
+def test_with_no_agent_to_bid_for_a_region_the_reason_says_none_answered():
+    goal = read_tst(EXAMPLE / "goal.json")
+    out = Delegator(LocalBroker([])).delegate("operator", "gs", goal, DelegationContext(mission_start=START))
+    assert not out.ok and out.reason.endswith(": no agent answered the call for proposals"), out.reason
+
+
 def test_a_sequence_of_leaves_goes_to_one_agent(fleet):
     tree = node_from_dict(
         {

@@ -169,6 +169,18 @@ def test_map_get_refuses_a_malformed_bbox_before_joining_the_bus(tmp_path):
     assert "--bbox '1,2,3': expected xmin,ymin,xmax,ymax (four numbers), got 3 values" in result.stderr
 
 
+def test_map_follow_with_no_router_to_reach_says_so_and_writes_nothing(tmp_path):
+    from tests.bus_peers import free_endpoint
+
+    args = ["map", "follow", "m1", "--out", str(tmp_path / "o"), "--timeout", "2", "-e", free_endpoint()]
+    result = subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=WAIT_S
+    )
+    assert result.returncode == 1, result.stderr
+    assert "no router or peer reached within 2 s" in result.stderr
+    assert not (tmp_path / "o").exists()
+
+
 # the service in-process
 
 

@@ -185,6 +185,30 @@ def test_a_goal_no_agent_can_take_fails_with_the_reason(serve_all):
         assert store.plan(mission) is None
 
 
+def test_skyfuse_abort_aborts_a_mission_once_and_names_what_it_refuses(tmp_path):
+    endpoint = free_endpoint()
+    # No delegation service: the mission stays delegating for delegation_wait_s, long enough to abort it.
+    serve = [sys.executable, "-m", "services.cli", "serve", "router", "operator", "--store", str(tmp_path / "m.db")]
+    operator = _start([*serve, "-l", endpoint])
+    try:
+        _line(operator, "serving router, operator")
+        submitted = _skyfuse("submit", str(GOAL), "--timeout", str(WAIT_S), "-e", endpoint)
+        assert submitted.returncode == 0, submitted.stderr
+        mission = submitted.stdout.split()[1]
+        aborted = _skyfuse("abort", mission, "--reason", "weather", "-e", endpoint)
+        assert aborted.returncode == 0, aborted.stderr
+        assert aborted.stdout.strip() == f"mission {mission} aborted: weather"
+        again = _skyfuse("abort", mission, "-e", endpoint)
+        assert again.returncode == 1 and "the operator refused" in again.stderr, again.stderr
+        unknown = _skyfuse("abort", "no-such-mission", "-e", endpoint)
+        assert unknown.returncode == 1 and "no-such-mission" in unknown.stderr, unknown.stderr
+    finally:
+        operator.send_signal(signal.SIGTERM)
+        operator.communicate(timeout=WAIT_S)
+    with MissionStore(tmp_path / "m.db") as store:
+        assert store.mission(mission).state == MissionState.ABORTED
+
+
 def test_without_an_operator_submit_says_so_at_once():
     endpoint = free_endpoint()
     router = _start([sys.executable, "-m", "services.cli", "serve", "router", "-l", endpoint])
