@@ -168,7 +168,8 @@ def run_once(goal, fleet, free_area, partitioner):
         "makespan_min": result.makespan_s / 60,
         "area_error": part.max_area_error,
         "compactness": part.min_compactness,
-        # of the whole free region less the keep-out margin: strips may leave pieces out
+        # of the whole free region less the keep-out margin: strips may leave pieces out; the parts' overlap
+        # bands (part_overlap_m) count twice, so a whole cover is a little over 100 %
         "covered": covered / (free_area - result.kept_out_m2),
         "kept_out": result.kept_out_m2 / free_area,  # of the free region, lost to the margin
         "leaves": len(result.agents),

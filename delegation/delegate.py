@@ -30,7 +30,13 @@ from delegation.broker import Broker
 from delegation.context import Commitment, DelegationContext
 from delegation.keep_out import DEFAULT_KEEP_OUT_M, KeepOutError, clear_of_keep_out, effective_keep_out, margin_shares
 from delegation.messages import Bid, CallForProposals, DelegateRequest
-from delegation.partition import PartitionConfig, PartitionError, PartitionResult, partition_region
+from delegation.partition import (
+    PartitionConfig,
+    PartitionError,
+    PartitionResult,
+    overlapping_parts,
+    partition_region,
+)
 from delegation.planning_frame import PlanningFrame
 from delegation.schedule import plan_network
 from mapping.timing import Stopwatch
@@ -202,7 +208,10 @@ class Delegator:
                 return Outcome(False, node, context, f"cannot partition {node.label}: {exc}")
             with self.stopwatch.stage("expansion"):
                 # The agents scan the parts grown into their neighbours, for registration's overlap band.
-                parts = [GeoPolygon.from_shapely(frame.to_lonlat(p)) for p in partition.scan_parts]
+                # (a partitioner of its own, as benchmarks/plan_scale.py's strips, may leave them to us)
+                overlap_m = self.partition_config.part_overlap_m
+                scan_parts = partition.scan_parts or overlapping_parts(partition.parts, free, overlap_m)
+                parts = [GeoPolygon.from_shapely(frame.to_lonlat(p)) for p in scan_parts]
                 kept_out = margin_shares(partition.parts, lost, margin)
                 order = np.argsort(-partition.areas, kind="stable")  # auction the big parts first
                 expansion = concurrent_scan(node, [parts[i] for i in order], [float(kept_out[i]) for i in order])

@@ -23,7 +23,9 @@ def test_plan_scale_quick_prints_its_table_with_the_baseline_ratio():
     assert any(line.startswith("3 agents, 1 km²       skyfuse") for line in lines)
     assert any(line.startswith("3 agents, 1 km²       strips") for line in lines)
     assert any("ratio" in line and "makespan" in line for line in lines)
-    assert "100.0%" in next(line for line in lines if "skyfuse" in line)  # skyfuse covers the whole free region
+    covered = next(line for line in lines if "skyfuse" in line).split()[-2]
+    # skyfuse covers the whole free region; the parts' overlap bands (part_overlap_m) count twice, hence ≥ 100 %
+    assert 100.0 <= float(covered.rstrip("%")) < 110.0, covered
 
 
 def test_mapping_throughput_quick_prints_both_sections_with_their_baselines():
