@@ -19,7 +19,7 @@ N log N, so the scaled figure flatters griddata. `--griddata-full` runs it
 on all the points once instead. Goal: under 10 s.
 
     python benchmarks/mapping_throughput.py            # full sizes, 5 runs each
-    python benchmarks/mapping_throughput.py --quick    # small sizes once (a smoke test)
+    python benchmarks/mapping_throughput.py --quick    # small sizes once, griddata on a 20 k tile (a smoke test)
 """
 
 from __future__ import annotations
@@ -42,6 +42,9 @@ from mapping.pose import Pose, Trajectory  # noqa: E402
 
 LOOP_SUBSET = 20_000
 GRIDDATA_TILE_POINTS = 1_000_000
+# --quick: griddata on a tile of this many points, scaled as in the full run (its Delaunay and point
+# location on all 200 k quick points take ~10 s, most of the smoke test)
+QUICK_GRIDDATA_TILE_POINTS = 20_000
 
 
 def median_time(fn, runs: int) -> tuple[float, object]:
@@ -202,7 +205,9 @@ def griddata_time(xyz: np.ndarray, side_m: float, resolution_m: float, tile_poin
     return seconds * len(xyz) / len(pts), len(pts)
 
 
-def dem_section(n_points: int, side_m: float, resolution_m: float, runs: int, griddata_full: bool) -> list[tuple]:
+def dem_section(
+    n_points: int, side_m: float, resolution_m: float, runs: int, griddata_full: bool, tile_points: int
+) -> list[tuple]:
     try:
         from mapping.terrain.dem import build_dem
     except ImportError as exc:
@@ -215,7 +220,7 @@ def dem_section(n_points: int, side_m: float, resolution_m: float, runs: int, gr
     )
     ours_s, _ = median_time(lambda: build_dem(xyz, resolution_m), runs)
     print(f"  skyfuse done ({ours_s:.3f} s median)", flush=True)
-    tile = None if griddata_full else GRIDDATA_TILE_POINTS
+    tile = None if griddata_full else tile_points
     grid_s, used = griddata_time(xyz, side_m, resolution_m, tile)
     print(f"  griddata done ({grid_s:.3f} s{' scaled' if used < n_points else ''})", flush=True)
     if used >= n_points:
@@ -240,7 +245,8 @@ def main() -> None:
 
     rows = pose_section(n_pose, runs)
     if not args.skip_dem:
-        rows += dem_section(n_dem, side, 0.5, runs, args.griddata_full)
+        tile = QUICK_GRIDDATA_TILE_POINTS if args.quick else GRIDDATA_TILE_POINTS
+        rows += dem_section(n_dem, side, 0.5, runs, args.griddata_full, tile)
 
     print(f"\nmedian of {runs} run(s); ratio = how many times faster skyfuse is\n")
     header = f"{'section':<9}{'method':<27}{'points':>12}{'seconds':>10}{'M pts/s':>10}{'ratio':>9}  note"
