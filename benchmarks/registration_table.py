@@ -73,7 +73,7 @@ sys.path.insert(0, str(ROOT))
 REAL = ROOT / ".." / "shared" / "data" / "registration"
 ORIGIN = np.array([500_000.0, 6_487_700.0, 90.0])  # UTM 33N, near Motala: the paper's site
 EPSG = 32633
-QUICK_POINTS = (24_000, 4_000)  # laser, vision
+QUICK_POINTS = (12_000, 2_000)  # laser, vision: each method still aligns case II
 
 CASE_I = ((0.006, -0.008, 0.012), (3.1, -2.4, 0.9))  # (roll, pitch, yaw) rad, (x, y, z) m
 
