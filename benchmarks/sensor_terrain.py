@@ -32,7 +32,7 @@ and a 3 × 3 raycast per cell for what stands there):
   and writes its ground as one.
 
     python benchmarks/sensor_terrain.py              # 3 runs per method, full leaves, the 30 M case
-    python benchmarks/sensor_terrain.py --quick      # the first 30 s of each leaf, 1 run, 300 k points
+    python benchmarks/sensor_terrain.py --quick      # the first 15 s of each leaf, 1 run, 100 k points
     python benchmarks/sensor_terrain.py --runs 1 --sensor radar --no-scale --keep DIR   # one leaf, kept
 """
 
@@ -59,6 +59,8 @@ GOALS = {"lidar": 0.15, "camera": 0.3, "radar": 0.5}  # RMSE, m
 FLAT_SLOPE_DEG = 10.0
 OBJECT_MARGIN_M = 2.0
 OBSTACLE_HEIGHT_M = 0.3
+QUICK_SECONDS = 15.0  # --quick flies this much of each leaf
+QUICK_SCALE_POINTS = 100_000
 
 
 # --- flying the leaves ----------------------------------------------------------------------------
@@ -330,8 +332,9 @@ def scale_cloud(points: int, out: Path) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=3, help="timing runs per method; the table shows medians")
-    parser.add_argument("--quick", action="store_true", help="the first 30 s of each leaf, one run, 300 k points")
-    parser.add_argument("--scale-points", type=int, default=None, help="points of the scale case (30 M; quick 300 k)")
+    quick_help = f"the first {QUICK_SECONDS:g} s of each leaf, one run, {QUICK_SCALE_POINTS // 1000} k points"
+    parser.add_argument("--quick", action="store_true", help=quick_help)
+    parser.add_argument("--scale-points", type=int, default=None, help="points of the scale case (30 M; quick 100 k)")
     parser.add_argument("--keep", type=Path, default=None, help="keep the clouds and layers in this folder")
     parser.add_argument(
         "--sensor",
@@ -351,8 +354,8 @@ def main() -> None:
         codec_main(*args.codec)
         return
     runs = 1 if args.quick else args.runs
-    seconds = 30.0 if args.quick else None
-    scale_points = args.scale_points or (300_000 if args.quick else 30_000_000)
+    seconds = QUICK_SECONDS if args.quick else None
+    scale_points = args.scale_points or (QUICK_SCALE_POINTS if args.quick else 30_000_000)
 
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="sensor_terrain_"))
     rows = []
@@ -388,7 +391,7 @@ def main() -> None:
 
     print(
         f"median of {runs} run(s) per timing; {RESOLUTION_M:g} m cells; "
-        f"{'first 30 s of each leaf' if args.quick else 'whole leaves'}\n"
+        f"{f'first {QUICK_SECONDS:g} s of each leaf' if args.quick else 'whole leaves'}\n"
     )
     header = ("sensor", "method", "points", "RMSE m", "open trav.", "obst. blocked", "unknown", "seconds", "peak GB")
     widths = (7, 18, 10, 7, 10, 13, 8, 8, 7)

@@ -72,4 +72,4 @@ def test_sensor_terrain_quick_scores_every_sensor_against_the_worlds_ground_and_
         assert any(line.startswith(f"{sensor}: baseline RMSE / skyfuse") for line in lines), sensor
     assert any(line.startswith("scale") and "points:" in line for line in lines)
     lidar = next(line for line in lines if line.startswith("lidar") and "skyfuse " in line and "no sigma" not in line)
-    assert float(lidar.split()[3]) < 0.15  # the LiDAR DEM is within its goal even on 30 s of flight
+    assert float(lidar.split()[3]) < 0.15  # the LiDAR DEM is within its goal even on 15 s of flight
