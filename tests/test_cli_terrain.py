@@ -147,7 +147,21 @@ def test_a_misspelt_config_key_is_refused_not_ignored(tmp_path):
 
 def test_a_ground_filter_grid_past_the_limit_is_named_with_the_cell_size_that_fits(tmp_path):
     cloud = _flat_square(tmp_path, 12_000.0, 2000)  # the 2 m DEM fits (36 M cells), SMRF's 1 m grid does not (144 M)
-    proc = skyfuse("terrain", str(cloud), "--crs", "EPSG:32633", "--resolution", "2", "--out", str(tmp_path / "o"))
+    # the square's own 3 cm noise, given: measuring it over 36 M mostly empty cells is most of this run's time
+    config = tmp_path / "terrain.yaml"
+    config.write_text("noise_sigma_m: 0.03\n")
+    proc = skyfuse(
+        "terrain",
+        str(cloud),
+        "--crs",
+        "EPSG:32633",
+        "--resolution",
+        "2",
+        "-c",
+        str(config),
+        "--out",
+        str(tmp_path / "o"),
+    )
     message = _one_line_error(proc)
     assert "ground filter" in message and "144,024,001 cells" in message and "100,000,000" in message
     finest = float(message.rsplit("finest smrf.cell_m that fits is ", 1)[1].split()[0])
