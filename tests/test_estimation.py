@@ -11,6 +11,7 @@ heading, bank and acceleration) check that the generator measures it right.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -51,13 +52,27 @@ TRUTH = lawnmower(rate=IMU_HZ)
 
 
 def measure(seed, model=VEHICLE):
-    """The vehicle's IMU (50 Hz) and GNSS fixes (20 Hz) along the truth, by the SITL's own error model."""
+    """The vehicle's IMU (50 Hz) and GNSS fixes (20 Hz) along the truth, by the SITL's own error model.
+
+    Drawn once per seed and model (about a second each) and shared by the tests that read them."""
+    key = (seed, model.model_dump_json())
+    if key not in _MEASURED:
+        _MEASURED[key] = _measure(seed, model)
+    return _MEASURED[key]
+
+
+_MEASURED: dict = {}
+
+
+def _measure(seed, model):
     t, p, _, q, _, _ = TRUTH
     rng = np.random.default_rng(seed)
     imu = ImuSamples(*imu_measurements(t, p, q, model, rng))
     fix_times, fixes, sigma = gnss_measurements(p, t, model, rng)
     gnss = GnssFixes(fix_times, fixes, sigma)
     truth_at_fixes = np.stack([np.interp(fix_times, t, p[:, k]) for k in range(3)], 1)
+    for shared in (imu.times, imu.gyro_frd, imu.accel_frd, gnss.times, gnss.position_ned, gnss.sigma_m, truth_at_fixes):
+        shared.flags.writeable = False  # shared between tests: none may change them
     return imu, gnss, truth_at_fixes
 
 
@@ -71,6 +86,13 @@ def test_the_measurements_are_of_this_truth():
     inner = slice(1, -1)  # the generator's one-sided differences at the ends are first order
     np.testing.assert_allclose(g[inner], gyro[inner], atol=2e-3)
     np.testing.assert_allclose(f[inner], force[inner], atol=2e-2)
+
+
+@functools.cache
+def filtered(seed):
+    """The filter on measure(seed) from rough_start(seed) with the vehicle's config: several tests read this run."""
+    imu, gnss, _ = measure(seed)
+    return run_ins_gnss(imu, gnss, rough_start(seed), config())
 
 
 def rough_start(seed):
@@ -91,7 +113,7 @@ def rms(x, axis=None):
 
 def test_filter_position_beats_raw_gnss_on_a_lawnmower():
     imu, gnss, truth_g = measure(seed=1)
-    result = run_ins_gnss(imu, gnss, rough_start(1), config())
+    result = filtered(1)
     settled = result.times >= 10.0  # after the first half-turn has made the heading observable
     filt_rmse = rms(np.linalg.norm(result.position_ned - TRUTH[1], axis=1)[settled])
     gnss_rmse = rms(np.linalg.norm(gnss.position_ned - truth_g, axis=1)[gnss.times >= 10.0])
@@ -120,7 +142,7 @@ def test_filter_removes_most_of_the_fixes_noise_but_keeps_the_receiver_bias():
 
 def test_filter_attitude_beats_the_course_over_ground_of_raw_gnss():
     imu, gnss, _ = measure(seed=3)
-    result = run_ins_gnss(imu, gnss, rough_start(3), config())
+    result = filtered(3)
     q_true = TRUTH[3]
     tilt, heading = tilt_heading_errors(result.q_ned_frd, q_true)
     settled = result.times >= 30.0  # two turns in: heading and the accelerometer biases are separated
@@ -182,7 +204,7 @@ def test_a_gnss_outage_grows_the_error_within_its_sigma_and_the_fixes_pull_it_ba
 
 def test_trajectory_is_enu_flu_about_the_same_origin():
     imu, gnss, _ = measure(seed=7)
-    result = run_ins_gnss(imu, gnss, rough_start(7), config())
+    result = filtered(7)
     traj = result.trajectory()
     k = len(traj) // 3  # on the second leg (flying south)
     rotations, translations = traj.at(traj.times[[k]])
@@ -321,7 +343,7 @@ def test_the_magnetometer_holds_the_heading_on_the_straight_legs():
     legs = (np.abs(TRUTH[4][:, 2]) < 1e-9) & (t >= 10.0)  # zero yaw rate, after the first leg's start
     for seed in (1, 2, 3, 7, 8):
         imu, gnss, _ = measure(seed)
-        without = run_ins_gnss(imu, gnss, rough_start(seed), config())
+        without = filtered(seed)
         with_mag = ImuSamples(imu.times, imu.gyro_frd, imu.accel_frd, magnetometer(seed))
         result = run_ins_gnss(
             with_mag, gnss, rough_start(seed), config().model_copy(update={"mag_sigma_gauss": MAG_SIGMA})
