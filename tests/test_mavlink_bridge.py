@@ -323,7 +323,7 @@ def test_without_mission_state_a_lost_last_item_is_concluded_from_the_position()
     assert FAST.reached_grace_s - 0.1 <= concluded[2] - arrived < FAST.reached_grace_s + 1.0
 
 
-@pytest.mark.slow  # ~13 s: it has to wait out its own flight timeout
+@pytest.mark.slow  # ~10 s: it has to wait out its own flight timeout
 def test_a_flight_that_overruns_its_timeout_is_aborted_to_rtl():
     port = free_udp_port()
     with (
@@ -331,7 +331,8 @@ def test_a_flight_that_overruns_its_timeout_is_aborted_to_rtl():
         MavlinkBridge(f"udpin:127.0.0.1:{port}", config=FAST) as bridge,
     ):
         bridge.wait_heartbeat(timeout_s=10)
-        report = bridge.fly_waypoints(_leg(1), timeout_s=8.0)  # 25 m at 0.5 m/s cannot make it
+        # 25 m at 0.5 m/s cannot make it; the timeout counts from the upload, so it leaves the 1.5 s climb room
+        report = bridge.fly_waypoints(_leg(1), timeout_s=5.0)
         assert report.aborted and not report.completed and report.abort_reason.startswith("timeout")
         assert report.reached_seqs == [0]  # the take-off, then no waypoint
         assert wait_until(lambda: bridge.mode == "RTL", 5.0)
