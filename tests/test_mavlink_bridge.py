@@ -208,7 +208,10 @@ def _leg(n: int) -> list[Waypoint]:
     return out
 
 
-FAST = BridgeConfig(start_ack_timeout_s=1.0, takeoff_timeout_s=20.0, link_timeout_s=2.0, command_retries=1)
+# MAVSDK's TelemetryServer sends no HOME_POSITION: a short home grace, or every flight waits out the default 1.5 s
+FAST = BridgeConfig(
+    start_ack_timeout_s=1.0, takeoff_timeout_s=20.0, link_timeout_s=2.0, command_retries=1, home_grace_s=0.2
+)
 
 
 @pytest.fixture()
