@@ -267,15 +267,16 @@ def test_the_example_leafs_mission_read_back_from_the_vehicle_keeps_the_margin_o
 
 
 # A small site beside the SITL's default home, in metres east and north of it: one lane at 30 m, and a zone
-# on the straight line from the lane's far end back home (but 90 m and more from the lane and the transit).
+# on the straight line from the lane's far end back home (but 44 m and more from the lane and the transit, so
+# only the way home bends). Small so the flight is short: the way round the zone still takes about 40 s.
 HOME = (58.5, 15.0)  # lat, lon
 CRS = utm_crs_for_bounds(HOME[1], HOME[0], HOME[1], HOME[0])
 
 
 def small_site():
     x0, y0 = utm_xy(HOME[1], HOME[0], CRS)
-    region = shapely.box(x0 + 200, y0 + 370, x0 + 400, y0 + 430)
-    zone = shapely.box(x0 + 146, y0 + 120, x0 + 186, y0 + 160)
+    region = shapely.box(x0 + 120, y0 + 222, x0 + 240, y0 + 270)
+    zone = shapely.box(x0 + 82, y0 + 72, x0 + 112, y0 + 102)
     goal = node_from_dict(
         {
             "kind": "goal",
