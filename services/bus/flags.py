@@ -13,13 +13,14 @@ commands keep for their own settings. Declared once here so `serve`,
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
-from pydantic import ValidationError
 
-from services.bus.session import BusConfig, Mode
-from services.common import ConfigError, describe
+from services.bus.mode import Mode
+
+if TYPE_CHECKING:
+    from services.bus.session import BusConfig
 
 ModeFlag = Annotated[
     Mode | None,
@@ -57,6 +58,11 @@ def bus_config(
     prefix: str | None = None,
 ) -> BusConfig:
     """The BusConfig the flags give; ConfigError naming the flag and the reason otherwise."""
+    from pydantic import ValidationError
+
+    from services.bus.session import BusConfig
+    from services.common import ConfigError, describe
+
     given = {"mode": mode, "connect": connect, "listen": listen, "zenoh_config": zenoh_config, "prefix": prefix}
     try:
         return BusConfig.model_validate({k: v for k, v in given.items() if v is not None})

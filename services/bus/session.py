@@ -9,7 +9,6 @@ reverse order and closes the session however the block ends.
 
 from __future__ import annotations
 
-import enum
 import json
 import logging
 import re
@@ -35,6 +34,7 @@ from services.bus.codec import (
     encode_message,
 )
 from services.bus.keys import DEFAULT_PREFIX, Keys, check_prefix
+from services.bus.mode import Mode
 from services.common import ConfigError
 
 log = logging.getLogger("services.bus")
@@ -48,14 +48,6 @@ Responder = Callable[[str, T], "Encoded | None"]  # (the query's key, its decode
 # Zenoh fragments a payload this big; losing one fragment loses it all, so the sender waits instead of dropping.
 BIG_PAYLOAD_BYTES = 64 * 1024
 _ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
-
-
-class Mode(str, enum.Enum):
-    """A session's role in the Zenoh network."""
-
-    peer = "peer"
-    client = "client"
-    router = "router"
 
 
 class BusError(RuntimeError):
