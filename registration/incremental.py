@@ -128,6 +128,9 @@ class _Agent:
     correction: AgentCorrection
     held: dict[int, tuple[PointCloud, Any]] = field(default_factory=dict)  # seq → raw chunk, not yet in the map
     raw: list[np.ndarray] = field(default_factory=list)  # every chunk as received, metric, for (re)registration
+    keys: list[np.ndarray] = field(default_factory=list)  # the cell key of each point of `raw`, chunk by chunk
+    cells: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))  # the cells it covers, sorted
+    counts: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))  # its points in each of them
     seqs: set[int] = field(default_factory=set)
     tried_at: int = 0  # overlap points at the last registration attempt
     checked_at: int = 0  # overlap points when the constraint last fell short
@@ -147,6 +150,7 @@ class IncrementalRegistrar:
         self._frame: MetricFrame | None = None
         self._agents: dict[str, _Agent] = {}
         self._map: dict[str | None, list[np.ndarray]] = {}  # contributor (None: the reference) → metric points
+        self._map_keys: dict[str | None, list[np.ndarray]] = {}  # the cell key of each of those points
         self._cells: dict[str | None, np.ndarray] = {}  # contributor → sorted unique cell keys
         self._version = 0  # counts contributions, so the map's interior is found again only when it grew
         self._interiors: dict[str, tuple[int, np.ndarray]] = {}  # agent → (version, the map's interior without it)
@@ -192,7 +196,7 @@ class IncrementalRegistrar:
         if seq in state.seqs:
             return []
         state.seqs.add(seq)
-        state.raw.append(self._frame.to_metric(cloud.world_xyz))
+        self._receive(state, self._frame.to_metric(cloud.world_xyz))
         state.correction.points += len(cloud)
         placed: list[Placed] = []
         if state.placing:
@@ -247,6 +251,7 @@ class IncrementalRegistrar:
                 continue
             self.notes.append(f"{agent} is no longer the map's anchor: {anchor} is one; it is registered instead")
             self._map.pop(agent, None)
+            self._map_keys.pop(agent, None)
             self._cells.pop(agent, None)
             self._version += 1
             state.held, state.stand_in, state.tried_at, state.checked_at = state.stand_in, None, 0, 0
@@ -256,18 +261,20 @@ class IncrementalRegistrar:
     def _try_register(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
         """Register `agent` to the map without it, if its overlap is enough and has grown since the last try."""
         cfg = self.config
-        source, overlap = self._overlap(agent, state)
-        state.correction.overlap_points = len(source)
-        if len(source) < cfg.min_overlap_points:
+        overlap, count = self._overlap(agent, state)
+        state.correction.overlap_points = count
+        if count < cfg.min_overlap_points:
             if state.correction.state == "pending":
                 state.correction.reason = (
-                    f"{len(source)} of its points lie over the map so far; {cfg.min_overlap_points} are needed"
+                    f"{count} of its points lie over the map so far; {cfg.min_overlap_points} are needed"
                 )
             return
-        if state.tried_at and len(source) < cfg.refine_factor * state.tried_at:
+        if state.tried_at and count < cfg.refine_factor * state.tried_at:
             return
-        if len(source) < _RECHECK * state.checked_at:
+        if count < _RECHECK * state.checked_at:
             return  # too little new overlap since it last fell short to change the verdict; the check is costly
+        # Only now the points themselves: gathering them costs what the counts above spare on every chunk.
+        source = np.concatenate([raw[_within(keys, overlap)] for raw, keys in zip(state.raw, state.keys)])
         target = self._target(agent, overlap)
         constraint = min(weakest_constraint(source), weakest_constraint(target))
         if constraint < cfg.min_constraint:
@@ -355,26 +362,39 @@ class IncrementalRegistrar:
 
     # --- the map and its cells ----------------------------------------------------------------------------
 
+    def _receive(self, state: _Agent, metric: np.ndarray) -> None:
+        """Keep an agent's chunk with its points' cells, and count them into the cells it covers.
+
+        The counts let every later chunk find the agent's overlap with the map
+        from its few thousand cells instead of its millions of points.
+        """
+        keys = self._cell_keys(metric)
+        state.raw.append(metric)
+        state.keys.append(keys)
+        cells, counts = np.unique(keys, return_counts=True)
+        merged, inverse = np.unique(np.concatenate([state.cells, cells]), return_inverse=True)
+        state.counts = np.bincount(inverse, np.concatenate([state.counts, counts]), len(merged)).astype(np.int64)
+        state.cells = merged
+
     def _contribute(self, contributor: str | None, metric: np.ndarray) -> None:
         self._version += 1
+        keys = self._cell_keys(metric)
         self._map.setdefault(contributor, []).append(metric)
-        cells = np.unique(self._cell_keys(metric))
+        self._map_keys.setdefault(contributor, []).append(keys)
+        cells = np.unique(keys)
         known = self._cells.get(contributor)
         self._cells[contributor] = cells if known is None else np.union1d(known, cells)
 
-    def _overlap(self, agent: str, state: _Agent) -> tuple[np.ndarray, np.ndarray]:
-        """The agent's raw points over the map without it (metric), and the map cells they lie in."""
+    def _overlap(self, agent: str, state: _Agent) -> tuple[np.ndarray, int]:
+        """The map's cells (without the agent) that the agent covers, and how many of its raw points lie in them."""
         others = [cells for who, cells in self._cells.items() if who != agent]
         if not others or not state.raw:
-            return np.empty((0, 3)), np.empty(0, np.int64)
+            return np.empty(0, np.int64), 0
         cached = self._interiors.get(agent)
         if cached is None or cached[0] != self._version:
             cached = self._interiors[agent] = (self._version, self._interior(np.unique(np.concatenate(others))))
-        map_cells = cached[1]
-        raw = np.concatenate(state.raw)
-        keys = self._cell_keys(raw)
-        over = np.isin(keys, map_cells)
-        return raw[over], np.unique(keys[over])
+        over = _within(state.cells, cached[1])
+        return state.cells[over], int(state.counts[over].sum())
 
     def _interior(self, cells: np.ndarray) -> np.ndarray:
         """The cells whose whole neighbourhood within the search margin is map too (a binary erosion).
@@ -403,9 +423,13 @@ class IncrementalRegistrar:
     def _target(self, agent: str, overlap: np.ndarray) -> np.ndarray:
         """The map's points (the agent's own left out) in the overlap cells grown by the search margin."""
         band = np.unique((overlap[:, None] + self._reach()[None, :]).ravel())
-        parts = [p for who, pieces in self._map.items() if who != agent for p in pieces]
-        points = np.concatenate(parts)
-        return points[np.isin(self._cell_keys(points), band)]
+        parts = [
+            points[_within(keys, band)]
+            for who in self._map
+            if who != agent
+            for points, keys in zip(self._map[who], self._map_keys[who])
+        ]
+        return np.concatenate(parts)
 
     def _cell_keys(self, metric: np.ndarray) -> np.ndarray:
         ij = np.floor(metric[:, :2] / self.config.cell_m).astype(np.int64)
@@ -436,6 +460,14 @@ def weakest_constraint(metric: np.ndarray, voxel_m: float = CONSTRAINT_VOXEL_M, 
     values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", around, around))
     normals = vectors[values[:, 1] > 3.0 * values[:, 0], :, 0]
     return float(np.linalg.eigvalsh(normals.T @ normals)[0])
+
+
+def _within(keys: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Which `keys` are among the sorted unique `cells`: `np.isin` by binary search, without sorting `keys`."""
+    if len(cells) == 0:
+        return np.zeros(len(keys), dtype=bool)
+    at = np.minimum(np.searchsorted(cells, keys), len(cells) - 1)
+    return cells[at] == keys
 
 
 def _subset(points: np.ndarray, most: int, rng: np.random.Generator) -> np.ndarray:
