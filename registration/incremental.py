@@ -19,8 +19,17 @@ points in cells the map occupies with all their neighbours within
 points in those cells grown by that margin, so the counterpart of every source
 point is in the target whatever the bias.
 
+Each agent's points are counted per cell as its chunks come, and each
+contributor's cells kept, so a chunk costs a look at a few thousand cells, not
+at every point so far: the points themselves are gathered only when the
+counts say a registration is due. A registration (the constraint check, then
+GICP: seconds) is a `Registration` that reads nothing of the registrar, so a
+caller may `solve` it outside its lock while chunks keep going in (`defer`,
+then `take_due` and `conclude`); without `defer`, `add` solves it in place.
+
 Bus-free and single-threaded: `services.registration_service` decodes chunks,
-calls `add` under its lock, and publishes what comes back.
+calls `add` and `conclude` under its lock, solves on a thread of its own, and
+publishes what comes back.
 """
 
 from __future__ import annotations
@@ -123,6 +132,59 @@ class Placed:
     tag: Any = None
 
 
+@dataclass(frozen=True)
+class Solution:
+    """What a registration found: the overlap's constraint, then (if it sufficed) the method's result or error."""
+
+    constraint: float
+    result: Any = None  # registration.api's RegistrationResult
+    error: str = ""
+    centre: np.ndarray | None = None  # the source subset's centre, metric
+    shift: np.ndarray | None = None  # where the registration moves that centre, m
+    used: int = 0  # source points the method saw
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One attempt to register an agent: its points over the map and the map's band around them, metric.
+
+    `solve` reads nothing else, so it may run outside the registrar's lock,
+    on another thread, while chunks keep going in.
+    """
+
+    agent: str
+    source: np.ndarray
+    target: np.ndarray
+    overlap_points: int
+    config: IncrementalConfig
+    frame: MetricFrame
+    refinement: bool = False  # of an agent registered already: no chunk waits for it, so it may wait for others
+
+    def solve(self) -> Solution:
+        """Check the overlap constrains a shift in every direction, then register it with the method."""
+        cfg, frame = self.config, self.frame
+        constraint = min(weakest_constraint(self.source), weakest_constraint(self.target))
+        if constraint < cfg.min_constraint:
+            return Solution(constraint)
+        # Random subsets rather than a voxel grid: the same grid over both clouds would pull them into step with it.
+        rng = np.random.default_rng(0)
+        source = _subset(self.source, cfg.max_source_points, rng)
+        target = _subset(self.target, cfg.max_target_points, rng)
+        try:
+            result = register(
+                PointCloud(frame.to_world(source), frame.crs),
+                PointCloud(frame.to_world(target), frame.crs),
+                cfg.method,
+                cfg.method_config,
+            )
+        except RegistrationError as exc:
+            return Solution(constraint, error=f"{cfg.method} failed: {exc}")
+        local = local_from_world(result.transformation, frame.origin, frame.units.horizontal_m)
+        centre = source.mean(axis=0)
+        shift = local[:3, :3] @ centre + local[:3, 3] - centre  # where the overlap's centre moves, m
+        return Solution(constraint, result, centre=centre, shift=shift, used=len(source))
+
+
 @dataclass
 class _Agent:
     correction: AgentCorrection
@@ -134,6 +196,7 @@ class _Agent:
     seqs: set[int] = field(default_factory=set)
     tried_at: int = 0  # overlap points at the last registration attempt
     checked_at: int = 0  # overlap points when the constraint last fell short
+    solving: bool = False  # a registration of it is out (deferred), so none other is started
     last_seq: int | None = None  # the seq of its last chunk, once heard
     stand_in: dict[int, tuple[PointCloud, Any]] | None = None  # an anchor by default: its chunks, to take back
 
@@ -145,8 +208,12 @@ class _Agent:
 class IncrementalRegistrar:
     """One mission's map so far; `add` each chunk as it comes, in any order, and publish what it returns."""
 
-    def __init__(self, config: IncrementalConfig | None = None, reference: PointCloud | None = None) -> None:
+    def __init__(
+        self, config: IncrementalConfig | None = None, reference: PointCloud | None = None, defer: bool = False
+    ) -> None:
         self.config = config or IncrementalConfig()
+        self.defer = defer  # registrations wait in `take_due()` for the caller to solve and `conclude`
+        self._due: list[Registration] = []
         self._frame: MetricFrame | None = None
         self._agents: dict[str, _Agent] = {}
         self._map: dict[str | None, list[np.ndarray]] = {}  # contributor (None: the reference) → metric points
@@ -177,7 +244,9 @@ class IncrementalRegistrar:
         (0 to its `last`) without registering has them go out uncorrected
         with `release_unregistered` (state unregistered; they do not join the
         map others register to): a map with its ground beats one without. A
-        chunk seen before (the same agent and seq) is ignored.
+        chunk seen before (the same agent and seq) is ignored. With `defer`,
+        held chunks go out from `conclude` instead, and an agent's chunks are
+        released uncorrected only once no registration of it is out.
         RegistrationError for a cloud that cannot go in: empty, not finite,
         or in another CRS than the mission's.
         """
@@ -210,8 +279,24 @@ class IncrementalRegistrar:
             self._try_register(agent, state, placed)
         if last:
             state.last_seq = seq
-        if not state.placing and state.held and self._all_heard(state) and self.config.release_unregistered:
-            self._release_uncorrected(agent, state, placed)
+        self._release_if_done(agent, state, placed)
+        if placed:
+            self._retry_pending(placed)
+        return placed
+
+    def take_due(self) -> list[Registration]:
+        """With `defer`: the registrations due since the last call, for the caller to `solve` (outside any lock it
+        holds around this registrar: that is the long part) and hand back to `conclude`, in any order."""
+        due, self._due = self._due, []
+        return due
+
+    def conclude(self, registration: Registration, solution: Solution) -> list[Placed]:
+        """A deferred registration's outcome: the chunks that went into the map because of it, as `add` returns."""
+        state = self._agents[registration.agent]
+        placed: list[Placed] = []
+        self._settle(registration, solution, placed)
+        self._try_register(registration.agent, state, placed)  # on the chunks that came while it was solved
+        self._release_if_done(registration.agent, state, placed)
         if placed:
             self._retry_pending(placed)
         return placed
@@ -229,6 +314,11 @@ class IncrementalRegistrar:
     @staticmethod
     def _all_heard(state: _Agent) -> bool:
         return state.last_seq is not None and len(state.seqs) == state.last_seq + 1
+
+    def _release_if_done(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
+        done = state.held and self._all_heard(state) and not state.solving
+        if done and not state.placing and self.config.release_unregistered:
+            self._release_uncorrected(agent, state, placed)
 
     def _release_uncorrected(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
         reason = state.correction.reason
@@ -261,6 +351,8 @@ class IncrementalRegistrar:
     def _try_register(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
         """Register `agent` to the map without it, if its overlap is enough and has grown since the last try."""
         cfg = self.config
+        if state.solving:
+            return  # its outcome is awaited; the overlap grown meanwhile is seen on the next chunk after it
         overlap, count = self._overlap(agent, state)
         state.correction.overlap_points = count
         if count < cfg.min_overlap_points:
@@ -275,43 +367,41 @@ class IncrementalRegistrar:
             return  # too little new overlap since it last fell short to change the verdict; the check is costly
         # Only now the points themselves: gathering them costs what the counts above spare on every chunk.
         source = np.concatenate([raw[_within(keys, overlap)] for raw, keys in zip(state.raw, state.keys)])
-        target = self._target(agent, overlap)
-        constraint = min(weakest_constraint(source), weakest_constraint(target))
-        if constraint < cfg.min_constraint:
-            state.checked_at = len(source)
+        refinement = state.correction.state == "registered"
+        registration = Registration(agent, source, self._target(agent, overlap), count, cfg, self._frame, refinement)
+        if self.defer:
+            state.solving = True
+            self._due.append(registration)
+        else:
+            self._settle(registration, registration.solve(), placed)
+
+    def _settle(self, registration: Registration, solution: Solution, placed: list[Placed]) -> None:
+        """Take a registration's outcome: the constraint fell short, or it was rejected, or it corrects the agent
+        and its held chunks go in."""
+        cfg, agent = self.config, registration.agent
+        state = self._agents[agent]
+        state.solving = False
+        count = registration.overlap_points
+        if solution.constraint < cfg.min_constraint:
+            state.checked_at = count
             if state.correction.state == "pending":
                 state.correction.reason = (
-                    f"its {len(source)} points over the map constrain a shift by {constraint:.0f} m² of surface in "
-                    f"their weakest direction; {cfg.min_constraint:.0f} are needed"
+                    f"its {count} points over the map constrain a shift by {solution.constraint:.0f} m² of surface "
+                    f"in their weakest direction; {cfg.min_constraint:.0f} are needed"
                 )
             return
-        state.tried_at = len(source)
-        accepted = self._register(agent, state, source, target)
-        if accepted and state.held:
+        state.tried_at = count
+        if self._accept(agent, state.correction, registration, solution) and state.held:
             for seq in sorted(state.held):
                 cloud, tag = state.held.pop(seq)
                 placed.append(self._place(agent, state, seq, cloud, tag))
 
-    def _register(self, agent: str, state: _Agent, source: np.ndarray, target: np.ndarray) -> bool:
-        """One registration of the agent's overlap to the map's; its correction updated if accepted."""
+    def _accept(self, agent: str, correction: AgentCorrection, registration: Registration, solution: Solution) -> bool:
+        """The agent's correction updated from a registration that passes the thresholds; rejected otherwise."""
         cfg, frame = self.config, self._frame
-        correction = state.correction
-        # Random subsets rather than a voxel grid: the same grid over both clouds would pull them into step with it.
-        rng = np.random.default_rng(0)
-        source = _subset(source, cfg.max_source_points, rng)
-        target = _subset(target, cfg.max_target_points, rng)
-        try:
-            result = register(
-                PointCloud(frame.to_world(source), frame.crs),
-                PointCloud(frame.to_world(target), frame.crs),
-                cfg.method,
-                cfg.method_config,
-            )
-        except RegistrationError as exc:
-            return self._reject(agent, correction, f"{cfg.method} failed: {exc}")
-        local = local_from_world(result.transformation, frame.origin, frame.units.horizontal_m)
-        centre = source.mean(axis=0)
-        shift = local[:3, :3] @ centre + local[:3, 3] - centre  # where the overlap's centre moves, m
+        if solution.error:
+            return self._reject(agent, correction, solution.error)
+        result, shift, centre = solution.result, solution.shift, solution.centre
         if result.fitness < cfg.min_fitness or result.inlier_rmse > cfg.max_inlier_rmse_m:
             return self._reject(
                 agent,
@@ -332,7 +422,7 @@ class IncrementalRegistrar:
         correction.fitness = float(result.fitness)
         correction.inlier_rmse_m = float(result.inlier_rmse)
         correction.reason = (
-            f"registered on {correction.overlap_points} overlap points ({len(source)} used) by {cfg.method}"
+            f"registered on {registration.overlap_points} overlap points ({solution.used} used) by {cfg.method}"
         )
         return True
 

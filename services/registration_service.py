@@ -10,8 +10,13 @@ same header), and the mission's `CorrectionsMessage` on
 gets the corrections at once. With a store, each new correction is kept too.
 
 Registering takes seconds, so chunks are queued by the subscriber and
-registered on one worker thread: Zenoh's own threads only decode. Chunks
-still queued when the service closes are dropped.
+taken on a worker thread: Zenoh's own threads only decode. The worker places
+and publishes an anchor's or registered agent's chunk at once; the
+registrations a chunk makes due (`IncrementalRegistrar(defer=True)`) are
+solved on a second thread, outside the lock the two share, and their
+outcome (held chunks, corrected) published when they conclude. So a
+registration of several seconds holds up no chunk that needs none. Chunks
+and registrations still queued when the service closes are dropped.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
 from mapping.cloud import PointCloud
-from registration.incremental import AgentCorrection, IncrementalConfig, IncrementalRegistrar
+from registration.incremental import AgentCorrection, IncrementalConfig, IncrementalRegistrar, Registration
 from services.bus.chunks import Chunk, check_chunk_key, decode_chunk, encode_chunk
 from services.bus.codec import JSON_ENCODING, MAX_BULK_BYTES, Messages, PayloadError, encode_message
 from services.bus.keys import Keys
@@ -117,6 +122,11 @@ class RegistrationService:
         self._chunks: queue.Queue[tuple[str, Chunk] | None] = queue.Queue()
         self._waiting: dict[str, tuple[float, list[tuple[str, Chunk]]]] = {}  # mission → (since, its first chunks)
         self._worker: threading.Thread | None = None
+        self._solver: threading.Thread | None = None
+        # (rank, order, mission, registration) to solve: an agent whose chunks are held first, refinements after
+        self._registrations: queue.PriorityQueue[tuple[int, int, str, Registration | None]] = queue.PriorityQueue()
+        self._queued = 0
+        self._lock = threading.Lock()  # the registrars and the publishing: the worker's and the solver's turns
         self._stopping = threading.Event()  # chunks still queued at close are dropped, not registered
 
     def start(self) -> RegistrationService:
@@ -133,6 +143,8 @@ class RegistrationService:
             log.info("reference cloud %s: %d points", self.config.reference, len(self._reference))
         self._worker = threading.Thread(target=self._work, name="registration", daemon=True)
         self._worker.start()
+        self._solver = threading.Thread(target=self._solve, name="registration-solver", daemon=True)
+        self._solver.start()
         limit = self.config.max_chunk_bytes
         declare = self._declared.append
         declare(self.bus.subscribe(self.keys.clouds(), lambda p, e: decode_chunk(p, e, limit), self._receive))
@@ -146,8 +158,10 @@ class RegistrationService:
         if self._worker is not None:
             self._stopping.set()
             self._chunks.put(None)
-            self._worker.join(timeout_s)  # a daemon: a registration still running cannot hold the exit
-            self._worker = None
+            self._registrations.put((-1, 0, "", None))
+            self._worker.join(timeout_s)  # daemons: a registration still running cannot hold the exit
+            self._solver.join(timeout_s)
+            self._worker = self._solver = None
 
     def __enter__(self) -> RegistrationService:
         return self.start()
@@ -157,8 +171,9 @@ class RegistrationService:
 
     def corrections(self, mission: str) -> dict[str, AgentCorrection]:
         """The mission's corrections so far (empty for a mission not heard)."""
-        registrar = self._missions.get(mission)
-        return registrar.corrections if registrar else {}
+        with self._lock:
+            registrar = self._missions.get(mission)
+            return dict(registrar.corrections) if registrar else {}
 
     # --- receiving --------------------------------------------------------------------------------------------
 
@@ -211,19 +226,46 @@ class RegistrationService:
         from registration.api import RegistrationError
 
         meta = chunk.meta
-        registrar = self._registrar(meta.mission, chunk.cloud)
-        try:
-            placed = registrar.add(meta.agent, meta.seq, chunk.cloud, anchor=meta.anchor, tag=meta, last=meta.last)
-        except RegistrationError as exc:
-            log.warning("dropped the chunk on %s: %s", key, exc)
-            return
-        finally:
-            for note in registrar.notes:
-                log.info("mission %s: %s", meta.mission, note)
-            registrar.notes.clear()
+        with self._lock:
+            registrar = self._registrar(meta.mission, chunk.cloud)
+            try:
+                placed = registrar.add(meta.agent, meta.seq, chunk.cloud, anchor=meta.anchor, tag=meta, last=meta.last)
+            except RegistrationError as exc:
+                log.warning("dropped the chunk on %s: %s", key, exc)
+                return
+            finally:
+                self._log_notes(meta.mission, registrar)
+            self._publish(meta.mission, registrar, placed)
+
+    def _solve(self) -> None:
+        """The solver thread: each due registration solved without the lock, its outcome taken with it."""
+        while not self._stopping.is_set():
+            _, _, mission, registration = self._registrations.get()
+            if registration is None or self._stopping.is_set():
+                break
+            try:
+                solution = registration.solve()
+                with self._lock:
+                    registrar = self._missions[mission]
+                    placed = registrar.conclude(registration, solution)
+                    self._log_notes(mission, registrar)
+                    self._publish(mission, registrar, placed)
+            except Exception:  # one failed registration must not stop the service
+                log.exception("mission %s: registering %s failed", mission, registration.agent)
+
+    def _log_notes(self, mission: str, registrar: IncrementalRegistrar) -> None:
+        for note in registrar.notes:
+            log.info("mission %s: %s", mission, note)
+        registrar.notes.clear()
+
+    def _publish(self, mission: str, registrar: IncrementalRegistrar, placed: list) -> None:
+        """The chunks placed, corrected; the corrections if they changed; the registrations now due to the solver."""
         for p in placed:
-            self.bus.put(self.keys.registered(meta.mission, p.agent, p.seq), encode_chunk(p.cloud, p.tag))
-        self._publish_corrections(meta.mission, registrar)
+            self.bus.put(self.keys.registered(mission, p.agent, p.seq), encode_chunk(p.cloud, p.tag))
+        self._publish_corrections(mission, registrar)
+        for registration in registrar.take_due():
+            self._queued += 1
+            self._registrations.put((int(registration.refinement), self._queued, mission, registration))
 
     def _registrar(self, mission: str, first: PointCloud) -> IncrementalRegistrar:
         registrar = self._missions.get(mission)
@@ -232,7 +274,7 @@ class RegistrationService:
             if reference is not None and not (first.crs is not None and first.crs.equals(reference.crs)):
                 log.warning("mission %s is not in the reference cloud's CRS; its map starts without it", mission)
                 reference = None
-            registrar = self._missions[mission] = IncrementalRegistrar(self.config, reference)
+            registrar = self._missions[mission] = IncrementalRegistrar(self.config, reference, defer=True)
         return registrar
 
     # --- publishing -------------------------------------------------------------------------------------------

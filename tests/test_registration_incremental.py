@@ -183,3 +183,31 @@ def test_flat_ground_pins_no_horizontal_shift_and_walls_pin_one_by_their_area():
     assert weakest_constraint(ground) < 1.0
     assert weakest_constraint(np.vstack([ground, facing_x])) < 1.0  # y is still free
     assert weakest_constraint(np.vstack([ground, facing_x, facing_y])) == pytest.approx(50.0, rel=0.3)
+
+
+def test_deferred_registrations_wait_for_the_caller_while_anchor_chunks_go_in_at_once():
+    registrar = IncrementalRegistrar(defer=True)
+    placed, due = {}, []
+    for agent, seq, cloud, anchor in both():  # every chunk in before any registration is solved
+        last = seq == (len(anchor_chunks()) if anchor else len(agent_chunks())) - 1
+        out = registrar.add(agent, seq, cloud, anchor=anchor, tag=(agent, seq), last=last)
+        assert [(p.agent, p.seq) for p in out] == ([(agent, seq)] if anchor else [])  # nothing registered in add
+        placed.update({(p.agent, p.seq): p for p in out})
+        due += registrar.take_due()
+    assert [r.agent for r in due] == ["gnss"]  # one at a time per agent, however much its overlap grew meanwhile
+    assert registrar.corrections["gnss"].state == "pending"  # its last chunk came, yet it waits for the outcome
+
+    solved = 0
+    while due:
+        registration = due.pop(0)
+        placed.update({(p.agent, p.seq): p for p in registrar.conclude(registration, registration.solve())})
+        due += registrar.take_due()
+        solved += 1
+
+    gnss = registrar.corrections["gnss"]
+    assert gnss.state == "registered", gnss.reason
+    assert np.abs(gnss.translation_m + AGENT_BIAS).max() < TOLERANCE_M, gnss.translation_m
+    assert set(placed) == {(a, s) for a, s, _, _ in both()}
+    for seq, cloud in enumerate(agent_chunks()):
+        assert np.abs(placed["gnss", seq].cloud.world_xyz - cloud.world_xyz + AGENT_BIAS).max() < TOLERANCE_M
+    assert solved >= 1
