@@ -13,9 +13,11 @@ Registering takes seconds, so chunks are queued by the subscriber and
 taken on a worker thread: Zenoh's own threads only decode. The worker places
 and publishes an anchor's or registered agent's chunk at once; the
 registrations a chunk makes due (`IncrementalRegistrar(defer=True)`) are
-solved on a second thread, outside the lock the two share, and their
-outcome (held chunks, corrected) published when they conclude. So a
-registration of several seconds holds up no chunk that needs none. Chunks
+solved on other threads, outside the lock they all share, and their outcome
+(held chunks, corrected) published when they conclude: first registrations
+on one, refinements of agents placed already on another. So a registration
+of several seconds holds up no chunk that needs none, and a refinement no
+agent whose chunks are held. Chunks
 and registrations still queued when the service closes are dropped.
 """
 
@@ -122,11 +124,14 @@ class RegistrationService:
         self._chunks: queue.Queue[tuple[str, Chunk] | None] = queue.Queue()
         self._waiting: dict[str, tuple[float, list[tuple[str, Chunk]]]] = {}  # mission → (since, its first chunks)
         self._worker: threading.Thread | None = None
-        self._solver: threading.Thread | None = None
-        # (rank, order, mission, registration) to solve: an agent whose chunks are held first, refinements after
-        self._registrations: queue.PriorityQueue[tuple[int, int, str, Registration | None]] = queue.PriorityQueue()
-        self._queued = 0
-        self._lock = threading.Lock()  # the registrars and the publishing: the worker's and the solver's turns
+        self._solvers: list[threading.Thread] = []
+        # (mission, registration) to solve: first registrations (chunks held) and refinements each on their own
+        # thread, so an agent's first never waits out another's refinement of several seconds
+        self._registrations: dict[bool, queue.Queue[tuple[str, Registration] | None]] = {
+            False: queue.Queue(),
+            True: queue.Queue(),
+        }
+        self._lock = threading.Lock()  # the registrars and the publishing: the worker's and the solvers' turns
         self._stopping = threading.Event()  # chunks still queued at close are dropped, not registered
 
     def start(self) -> RegistrationService:
@@ -143,8 +148,11 @@ class RegistrationService:
             log.info("reference cloud %s: %d points", self.config.reference, len(self._reference))
         self._worker = threading.Thread(target=self._work, name="registration", daemon=True)
         self._worker.start()
-        self._solver = threading.Thread(target=self._solve, name="registration-solver", daemon=True)
-        self._solver.start()
+        for refinements, due in self._registrations.items():
+            name = "registration-refiner" if refinements else "registration-solver"
+            solver = threading.Thread(target=self._solve, args=(due,), name=name, daemon=True)
+            solver.start()
+            self._solvers.append(solver)
         limit = self.config.max_chunk_bytes
         declare = self._declared.append
         declare(self.bus.subscribe(self.keys.clouds(), lambda p, e: decode_chunk(p, e, limit), self._receive))
@@ -158,10 +166,12 @@ class RegistrationService:
         if self._worker is not None:
             self._stopping.set()
             self._chunks.put(None)
-            self._registrations.put((-1, 0, "", None))
+            for due in self._registrations.values():
+                due.put(None)
             self._worker.join(timeout_s)  # daemons: a registration still running cannot hold the exit
-            self._solver.join(timeout_s)
-            self._worker = self._solver = None
+            for solver in self._solvers:
+                solver.join(timeout_s)
+            self._worker, self._solvers = None, []
 
     def __enter__(self) -> RegistrationService:
         return self.start()
@@ -237,12 +247,13 @@ class RegistrationService:
                 self._log_notes(meta.mission, registrar)
             self._publish(meta.mission, registrar, placed)
 
-    def _solve(self) -> None:
-        """The solver thread: each due registration solved without the lock, its outcome taken with it."""
+    def _solve(self, due: queue.Queue) -> None:
+        """A solver thread: each registration `due` solved without the lock, its outcome taken with it."""
         while not self._stopping.is_set():
-            _, _, mission, registration = self._registrations.get()
-            if registration is None or self._stopping.is_set():
+            job = due.get()
+            if job is None or self._stopping.is_set():
                 break
+            mission, registration = job
             try:
                 solution = registration.solve()
                 with self._lock:
@@ -264,8 +275,7 @@ class RegistrationService:
             self.bus.put(self.keys.registered(mission, p.agent, p.seq), encode_chunk(p.cloud, p.tag))
         self._publish_corrections(mission, registrar)
         for registration in registrar.take_due():
-            self._queued += 1
-            self._registrations.put((int(registration.refinement), self._queued, mission, registration))
+            self._registrations[registration.refinement].put((mission, registration))
 
     def _registrar(self, mission: str, first: PointCloud) -> IncrementalRegistrar:
         registrar = self._missions.get(mission)
