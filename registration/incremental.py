@@ -19,8 +19,17 @@ points in cells the map occupies with all their neighbours within
 points in those cells grown by that margin, so the counterpart of every source
 point is in the target whatever the bias.
 
+Each agent's points are counted per cell as its chunks come, and each
+contributor's cells kept, so a chunk costs a look at a few thousand cells, not
+at every point so far: the points themselves are gathered only when the
+counts say a registration is due. A registration (the constraint check, then
+GICP: seconds) is a `Registration` that reads nothing of the registrar, so a
+caller may `solve` it outside its lock while chunks keep going in (`defer`,
+then `take_due` and `conclude`); without `defer`, `add` solves it in place.
+
 Bus-free and single-threaded: `services.registration_service` decodes chunks,
-calls `add` under its lock, and publishes what comes back.
+calls `add` and `conclude` under its lock, solves on a thread of its own, and
+publishes what comes back.
 """
 
 from __future__ import annotations
@@ -123,14 +132,71 @@ class Placed:
     tag: Any = None
 
 
+@dataclass(frozen=True)
+class Solution:
+    """What a registration found: the overlap's constraint, then (if it sufficed) the method's result or error."""
+
+    constraint: float
+    result: Any = None  # registration.api's RegistrationResult
+    error: str = ""
+    centre: np.ndarray | None = None  # the source subset's centre, metric
+    shift: np.ndarray | None = None  # where the registration moves that centre, m
+    used: int = 0  # source points the method saw
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One attempt to register an agent: its points over the map and the map's band around them, metric.
+
+    `solve` reads nothing else, so it may run outside the registrar's lock,
+    on another thread, while chunks keep going in.
+    """
+
+    agent: str
+    source: np.ndarray
+    target: np.ndarray
+    overlap_points: int
+    config: IncrementalConfig
+    frame: MetricFrame
+    refinement: bool = False  # of an agent registered already: no chunk waits for it, so it may wait for others
+
+    def solve(self) -> Solution:
+        """Check the overlap constrains a shift in every direction, then register it with the method."""
+        cfg, frame = self.config, self.frame
+        constraint = min(weakest_constraint(self.source), weakest_constraint(self.target))
+        if constraint < cfg.min_constraint:
+            return Solution(constraint)
+        # Random subsets rather than a voxel grid: the same grid over both clouds would pull them into step with it.
+        rng = np.random.default_rng(0)
+        source = _subset(self.source, cfg.max_source_points, rng)
+        target = _subset(self.target, cfg.max_target_points, rng)
+        try:
+            result = register(
+                PointCloud(frame.to_world(source), frame.crs),
+                PointCloud(frame.to_world(target), frame.crs),
+                cfg.method,
+                cfg.method_config,
+            )
+        except RegistrationError as exc:
+            return Solution(constraint, error=f"{cfg.method} failed: {exc}")
+        local = local_from_world(result.transformation, frame.origin, frame.units.horizontal_m)
+        centre = source.mean(axis=0)
+        shift = local[:3, :3] @ centre + local[:3, 3] - centre  # where the overlap's centre moves, m
+        return Solution(constraint, result, centre=centre, shift=shift, used=len(source))
+
+
 @dataclass
 class _Agent:
     correction: AgentCorrection
     held: dict[int, tuple[PointCloud, Any]] = field(default_factory=dict)  # seq → raw chunk, not yet in the map
     raw: list[np.ndarray] = field(default_factory=list)  # every chunk as received, metric, for (re)registration
+    keys: list[np.ndarray] = field(default_factory=list)  # the cell key of each point of `raw`, chunk by chunk
+    cells: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))  # the cells it covers, sorted
+    counts: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))  # its points in each of them
     seqs: set[int] = field(default_factory=set)
     tried_at: int = 0  # overlap points at the last registration attempt
     checked_at: int = 0  # overlap points when the constraint last fell short
+    solving: bool = False  # a registration of it is out (deferred), so none other is started
     last_seq: int | None = None  # the seq of its last chunk, once heard
     stand_in: dict[int, tuple[PointCloud, Any]] | None = None  # an anchor by default: its chunks, to take back
 
@@ -142,11 +208,16 @@ class _Agent:
 class IncrementalRegistrar:
     """One mission's map so far; `add` each chunk as it comes, in any order, and publish what it returns."""
 
-    def __init__(self, config: IncrementalConfig | None = None, reference: PointCloud | None = None) -> None:
+    def __init__(
+        self, config: IncrementalConfig | None = None, reference: PointCloud | None = None, defer: bool = False
+    ) -> None:
         self.config = config or IncrementalConfig()
+        self.defer = defer  # registrations wait in `take_due()` for the caller to solve and `conclude`
+        self._due: list[Registration] = []
         self._frame: MetricFrame | None = None
         self._agents: dict[str, _Agent] = {}
         self._map: dict[str | None, list[np.ndarray]] = {}  # contributor (None: the reference) → metric points
+        self._map_keys: dict[str | None, list[np.ndarray]] = {}  # the cell key of each of those points
         self._cells: dict[str | None, np.ndarray] = {}  # contributor → sorted unique cell keys
         self._version = 0  # counts contributions, so the map's interior is found again only when it grew
         self._interiors: dict[str, tuple[int, np.ndarray]] = {}  # agent → (version, the map's interior without it)
@@ -173,7 +244,9 @@ class IncrementalRegistrar:
         (0 to its `last`) without registering has them go out uncorrected
         with `release_unregistered` (state unregistered; they do not join the
         map others register to): a map with its ground beats one without. A
-        chunk seen before (the same agent and seq) is ignored.
+        chunk seen before (the same agent and seq) is ignored. With `defer`,
+        held chunks go out from `conclude` instead, and an agent's chunks are
+        released uncorrected only once no registration of it is out.
         RegistrationError for a cloud that cannot go in: empty, not finite,
         or in another CRS than the mission's.
         """
@@ -192,7 +265,7 @@ class IncrementalRegistrar:
         if seq in state.seqs:
             return []
         state.seqs.add(seq)
-        state.raw.append(self._frame.to_metric(cloud.world_xyz))
+        self._receive(state, self._frame.to_metric(cloud.world_xyz))
         state.correction.points += len(cloud)
         placed: list[Placed] = []
         if state.placing:
@@ -206,8 +279,24 @@ class IncrementalRegistrar:
             self._try_register(agent, state, placed)
         if last:
             state.last_seq = seq
-        if not state.placing and state.held and self._all_heard(state) and self.config.release_unregistered:
-            self._release_uncorrected(agent, state, placed)
+        self._release_if_done(agent, state, placed)
+        if placed:
+            self._retry_pending(placed)
+        return placed
+
+    def take_due(self) -> list[Registration]:
+        """With `defer`: the registrations due since the last call, for the caller to `solve` (outside any lock it
+        holds around this registrar: that is the long part) and hand back to `conclude`, in any order."""
+        due, self._due = self._due, []
+        return due
+
+    def conclude(self, registration: Registration, solution: Solution) -> list[Placed]:
+        """A deferred registration's outcome: the chunks that went into the map because of it, as `add` returns."""
+        state = self._agents[registration.agent]
+        placed: list[Placed] = []
+        self._settle(registration, solution, placed)
+        self._try_register(registration.agent, state, placed)  # on the chunks that came while it was solved
+        self._release_if_done(registration.agent, state, placed)
         if placed:
             self._retry_pending(placed)
         return placed
@@ -225,6 +314,11 @@ class IncrementalRegistrar:
     @staticmethod
     def _all_heard(state: _Agent) -> bool:
         return state.last_seq is not None and len(state.seqs) == state.last_seq + 1
+
+    def _release_if_done(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
+        done = state.held and self._all_heard(state) and not state.solving
+        if done and not state.placing and self.config.release_unregistered:
+            self._release_uncorrected(agent, state, placed)
 
     def _release_uncorrected(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
         reason = state.correction.reason
@@ -247,6 +341,7 @@ class IncrementalRegistrar:
                 continue
             self.notes.append(f"{agent} is no longer the map's anchor: {anchor} is one; it is registered instead")
             self._map.pop(agent, None)
+            self._map_keys.pop(agent, None)
             self._cells.pop(agent, None)
             self._version += 1
             state.held, state.stand_in, state.tried_at, state.checked_at = state.stand_in, None, 0, 0
@@ -256,55 +351,57 @@ class IncrementalRegistrar:
     def _try_register(self, agent: str, state: _Agent, placed: list[Placed]) -> None:
         """Register `agent` to the map without it, if its overlap is enough and has grown since the last try."""
         cfg = self.config
-        source, overlap = self._overlap(agent, state)
-        state.correction.overlap_points = len(source)
-        if len(source) < cfg.min_overlap_points:
+        if state.solving:
+            return  # its outcome is awaited; the overlap grown meanwhile is seen on the next chunk after it
+        overlap, count = self._overlap(agent, state)
+        state.correction.overlap_points = count
+        if count < cfg.min_overlap_points:
             if state.correction.state == "pending":
                 state.correction.reason = (
-                    f"{len(source)} of its points lie over the map so far; {cfg.min_overlap_points} are needed"
+                    f"{count} of its points lie over the map so far; {cfg.min_overlap_points} are needed"
                 )
             return
-        if state.tried_at and len(source) < cfg.refine_factor * state.tried_at:
+        if state.tried_at and count < cfg.refine_factor * state.tried_at:
             return
-        if len(source) < _RECHECK * state.checked_at:
+        if count < _RECHECK * state.checked_at:
             return  # too little new overlap since it last fell short to change the verdict; the check is costly
-        target = self._target(agent, overlap)
-        constraint = min(weakest_constraint(source), weakest_constraint(target))
-        if constraint < cfg.min_constraint:
-            state.checked_at = len(source)
+        # Only now the points themselves: gathering them costs what the counts above spare on every chunk.
+        source = np.concatenate([raw[_within(keys, overlap)] for raw, keys in zip(state.raw, state.keys)])
+        refinement = state.correction.state == "registered"
+        registration = Registration(agent, source, self._target(agent, overlap), count, cfg, self._frame, refinement)
+        if self.defer:
+            state.solving = True
+            self._due.append(registration)
+        else:
+            self._settle(registration, registration.solve(), placed)
+
+    def _settle(self, registration: Registration, solution: Solution, placed: list[Placed]) -> None:
+        """Take a registration's outcome: the constraint fell short, or it was rejected, or it corrects the agent
+        and its held chunks go in."""
+        cfg, agent = self.config, registration.agent
+        state = self._agents[agent]
+        state.solving = False
+        count = registration.overlap_points
+        if solution.constraint < cfg.min_constraint:
+            state.checked_at = count
             if state.correction.state == "pending":
                 state.correction.reason = (
-                    f"its {len(source)} points over the map constrain a shift by {constraint:.0f} m² of surface in "
-                    f"their weakest direction; {cfg.min_constraint:.0f} are needed"
+                    f"its {count} points over the map constrain a shift by {solution.constraint:.0f} m² of surface "
+                    f"in their weakest direction; {cfg.min_constraint:.0f} are needed"
                 )
             return
-        state.tried_at = len(source)
-        accepted = self._register(agent, state, source, target)
-        if accepted and state.held:
+        state.tried_at = count
+        if self._accept(agent, state.correction, registration, solution) and state.held:
             for seq in sorted(state.held):
                 cloud, tag = state.held.pop(seq)
                 placed.append(self._place(agent, state, seq, cloud, tag))
 
-    def _register(self, agent: str, state: _Agent, source: np.ndarray, target: np.ndarray) -> bool:
-        """One registration of the agent's overlap to the map's; its correction updated if accepted."""
+    def _accept(self, agent: str, correction: AgentCorrection, registration: Registration, solution: Solution) -> bool:
+        """The agent's correction updated from a registration that passes the thresholds; rejected otherwise."""
         cfg, frame = self.config, self._frame
-        correction = state.correction
-        # Random subsets rather than a voxel grid: the same grid over both clouds would pull them into step with it.
-        rng = np.random.default_rng(0)
-        source = _subset(source, cfg.max_source_points, rng)
-        target = _subset(target, cfg.max_target_points, rng)
-        try:
-            result = register(
-                PointCloud(frame.to_world(source), frame.crs),
-                PointCloud(frame.to_world(target), frame.crs),
-                cfg.method,
-                cfg.method_config,
-            )
-        except RegistrationError as exc:
-            return self._reject(agent, correction, f"{cfg.method} failed: {exc}")
-        local = local_from_world(result.transformation, frame.origin, frame.units.horizontal_m)
-        centre = source.mean(axis=0)
-        shift = local[:3, :3] @ centre + local[:3, 3] - centre  # where the overlap's centre moves, m
+        if solution.error:
+            return self._reject(agent, correction, solution.error)
+        result, shift, centre = solution.result, solution.shift, solution.centre
         if result.fitness < cfg.min_fitness or result.inlier_rmse > cfg.max_inlier_rmse_m:
             return self._reject(
                 agent,
@@ -325,7 +422,7 @@ class IncrementalRegistrar:
         correction.fitness = float(result.fitness)
         correction.inlier_rmse_m = float(result.inlier_rmse)
         correction.reason = (
-            f"registered on {correction.overlap_points} overlap points ({len(source)} used) by {cfg.method}"
+            f"registered on {registration.overlap_points} overlap points ({solution.used} used) by {cfg.method}"
         )
         return True
 
@@ -355,26 +452,39 @@ class IncrementalRegistrar:
 
     # --- the map and its cells ----------------------------------------------------------------------------
 
+    def _receive(self, state: _Agent, metric: np.ndarray) -> None:
+        """Keep an agent's chunk with its points' cells, and count them into the cells it covers.
+
+        The counts let every later chunk find the agent's overlap with the map
+        from its few thousand cells instead of its millions of points.
+        """
+        keys = self._cell_keys(metric)
+        state.raw.append(metric)
+        state.keys.append(keys)
+        cells, counts = np.unique(keys, return_counts=True)
+        merged, inverse = np.unique(np.concatenate([state.cells, cells]), return_inverse=True)
+        state.counts = np.bincount(inverse, np.concatenate([state.counts, counts]), len(merged)).astype(np.int64)
+        state.cells = merged
+
     def _contribute(self, contributor: str | None, metric: np.ndarray) -> None:
         self._version += 1
+        keys = self._cell_keys(metric)
         self._map.setdefault(contributor, []).append(metric)
-        cells = np.unique(self._cell_keys(metric))
+        self._map_keys.setdefault(contributor, []).append(keys)
+        cells = np.unique(keys)
         known = self._cells.get(contributor)
         self._cells[contributor] = cells if known is None else np.union1d(known, cells)
 
-    def _overlap(self, agent: str, state: _Agent) -> tuple[np.ndarray, np.ndarray]:
-        """The agent's raw points over the map without it (metric), and the map cells they lie in."""
+    def _overlap(self, agent: str, state: _Agent) -> tuple[np.ndarray, int]:
+        """The map's cells (without the agent) that the agent covers, and how many of its raw points lie in them."""
         others = [cells for who, cells in self._cells.items() if who != agent]
         if not others or not state.raw:
-            return np.empty((0, 3)), np.empty(0, np.int64)
+            return np.empty(0, np.int64), 0
         cached = self._interiors.get(agent)
         if cached is None or cached[0] != self._version:
             cached = self._interiors[agent] = (self._version, self._interior(np.unique(np.concatenate(others))))
-        map_cells = cached[1]
-        raw = np.concatenate(state.raw)
-        keys = self._cell_keys(raw)
-        over = np.isin(keys, map_cells)
-        return raw[over], np.unique(keys[over])
+        over = _within(state.cells, cached[1])
+        return state.cells[over], int(state.counts[over].sum())
 
     def _interior(self, cells: np.ndarray) -> np.ndarray:
         """The cells whose whole neighbourhood within the search margin is map too (a binary erosion).
@@ -403,9 +513,13 @@ class IncrementalRegistrar:
     def _target(self, agent: str, overlap: np.ndarray) -> np.ndarray:
         """The map's points (the agent's own left out) in the overlap cells grown by the search margin."""
         band = np.unique((overlap[:, None] + self._reach()[None, :]).ravel())
-        parts = [p for who, pieces in self._map.items() if who != agent for p in pieces]
-        points = np.concatenate(parts)
-        return points[np.isin(self._cell_keys(points), band)]
+        parts = [
+            points[_within(keys, band)]
+            for who in self._map
+            if who != agent
+            for points, keys in zip(self._map[who], self._map_keys[who])
+        ]
+        return np.concatenate(parts)
 
     def _cell_keys(self, metric: np.ndarray) -> np.ndarray:
         ij = np.floor(metric[:, :2] / self.config.cell_m).astype(np.int64)
@@ -436,6 +550,14 @@ def weakest_constraint(metric: np.ndarray, voxel_m: float = CONSTRAINT_VOXEL_M, 
     values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", around, around))
     normals = vectors[values[:, 1] > 3.0 * values[:, 0], :, 0]
     return float(np.linalg.eigvalsh(normals.T @ normals)[0])
+
+
+def _within(keys: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Which `keys` are among the sorted unique `cells`: `np.isin` by binary search, without sorting `keys`."""
+    if len(cells) == 0:
+        return np.zeros(len(keys), dtype=bool)
+    at = np.minimum(np.searchsorted(cells, keys), len(cells) - 1)
+    return cells[at] == keys
 
 
 def _subset(points: np.ndarray, most: int, rng: np.random.Generator) -> np.ndarray:
