@@ -2,15 +2,29 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 
 from services.bus.session import Bus, BusConfig, Mode, open_session
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI_ENV = {**os.environ, "PYTHONPATH": str(ROOT)}  # the checkout's code, whatever the venv's install points at
+
+
+def run_cli(*args: str, timeout: float) -> subprocess.CompletedProcess:
+    """`skyfuse ARGS…` (as `python -m services.cli`) run to its end from the checkout's root, output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, env=CLI_ENV, cwd=ROOT,
+        timeout=timeout,
+    )  # fmt: skip
 
 
 def free_endpoint() -> str:

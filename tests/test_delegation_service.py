@@ -36,7 +36,7 @@ from services.operator import (
     Submit,
 )
 from services.store import MissionState, MissionStore
-from tests.bus_peers import router_session
+from tests.bus_peers import router_session, run_cli
 from tst.serialization import to_data
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -207,10 +207,7 @@ class _Process:
 
 
 def _skyfuse(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, env=ENV, cwd=ROOT,
-        timeout=3 * WAIT_S,
-    )  # fmt: skip
+    return run_cli(*args, timeout=3 * WAIT_S)
 
 
 @pytest.fixture(scope="module")

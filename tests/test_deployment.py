@@ -147,14 +147,25 @@ def _fly_and_follow(exe, bus, goal, maps, logs, env) -> None:
     return mission
 
 
-def _corrections(endpoint: str, mission: str) -> dict:
-    """The registration service's latest corrections of the mission, as a late client gets them."""
+def _corrections(endpoint: str, mission: str, settle_s: float = 6.0, timeout_s: float = 60.0) -> dict:
+    """The registration service's corrections of the mission once they settle: registration may still refine an
+    agent after the map's final version (it refines when the overlap has grown), so wait until none came for
+    `settle_s`."""
+    import time
+
     from services.registration_service import CORRECTIONS
 
     got = []
     with open_session(BusConfig(mode=Mode.client, connect=[endpoint])) as client:
         client.subscribe_latest(client.keys.corrections(mission), CORRECTIONS.decode, lambda _, m: got.append(m))
         assert wait_until(lambda: got, 10), "no corrections message"
+        deadline = time.monotonic() + timeout_s
+        heard = len(got)
+        while time.monotonic() < deadline:
+            time.sleep(settle_s)
+            if len(got) == heard:
+                break
+            heard = len(got)
     return got[-1].model_dump(mode="json")
 
 

@@ -29,7 +29,7 @@ from services.bus.session import BusConfig, Mode, open_session
 from services.map_versions import MAP_VERSIONS, decode_dem_layer
 from services.operator import PlanMessage, Status
 from services.store import MissionState
-from tests.bus_peers import expect_line, router_session
+from tests.bus_peers import expect_line, router_session, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -42,14 +42,7 @@ REGION = (OFFSET[0], OFFSET[1], OFFSET[0] + LOT.size_m[0], OFFSET[1] + LOT.size_
 
 
 def _skyfuse(*args: str, timeout: float = WAIT_S) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        cwd=ROOT,
-        timeout=timeout,
-    )
+    return run_cli(*args, timeout=timeout)
 
 
 def _start(*args: str) -> subprocess.Popen:

@@ -17,7 +17,7 @@ from services.bus.codec import JSON_ENCODING, Encoded, PayloadError, encode_mess
 from services.bus.session import BusConfig, Mode, open_session
 from services.operator import STATUSES, SUBMITTED, Abort, Submit, goal_of
 from services.store import MissionState, MissionStore
-from tests.bus_peers import free_endpoint
+from tests.bus_peers import free_endpoint, run_cli
 from tst.validate import TSTValidationError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,14 +45,7 @@ def _line(process: subprocess.Popen, starts: str) -> str:
 
 
 def _skyfuse(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        cwd=ROOT,
-        timeout=2 * WAIT_S,
-    )
+    return run_cli(*args, timeout=2 * WAIT_S)
 
 
 @pytest.fixture
