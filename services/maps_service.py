@@ -46,8 +46,8 @@ from services.bus.codec import (
     encode_raster,
     no_payload,
 )
-from services.bus.keys import KeyNameError, MapKey, MapLayer, MapVersionKey
-from services.bus.session import Bus
+from services.bus.keys import MapKey, MapLayer, MapVersionKey
+from services.bus.session import Bus, asked_key
 from services.map_versions import (
     NO_MAP_YET,
     UNKNOWN_MISSION,
@@ -205,12 +205,7 @@ class MapsService:
 
     def _answer_version(self, key: str, _: None) -> Encoded | None:
         """The latest version's meta of the mission asked (`maps/<mid>/version`); `maps/*/version` gets every one."""
-        try:
-            parsed = self.keys.parse(key)
-        except KeyNameError as exc:
-            raise PayloadError(str(exc)) from None
-        if not isinstance(parsed, MapVersionKey):
-            raise PayloadError(f"{key} is not a map version's key")
+        parsed = asked_key(self.keys, key, MapVersionKey, "a map version's")
         with self._lock:
             latest, known = self._latest.get(parsed.mission), parsed.mission in self._known
         if latest is None:
@@ -220,12 +215,7 @@ class MapsService:
 
     def _responder(self, layer: MapLayer):
         def respond(key: str, query: MapQuery | None) -> Encoded:
-            try:
-                parsed = self.keys.parse(key)
-            except KeyNameError as exc:
-                raise PayloadError(str(exc)) from None
-            if not isinstance(parsed, MapKey):
-                raise PayloadError(f"{key} is not a map layer's key")
+            parsed = asked_key(self.keys, key, MapKey, "a map layer's")
             mission = parsed.mission
             with self._lock:
                 latest, whole, known = (

@@ -40,7 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.agent_state import STATES, AgentState
 from services.bus.codec import JSON_ENCODING, MAX_CONTROL_BYTES, Encoded, Messages, PayloadError, encode_message
 from services.bus.keys import AgentKey, KeyNameError, Keys, MissionKey
-from services.bus.session import Bus
+from services.bus.session import Bus, asked_key
 from services.delegation_host import MAX_DELEGATION_BYTES
 from services.store import MissionState, MissionStore, StoreError
 from tst.model import Node
@@ -271,12 +271,7 @@ class OperatorService:
         return encode_message(Submitted(mission=mission.id))
 
     def _abort(self, key: str, abort: Abort) -> Encoded:
-        try:
-            parsed = self.keys.parse(key)
-        except KeyNameError as exc:
-            raise PayloadError(str(exc)) from None
-        if not isinstance(parsed, MissionKey):
-            raise PayloadError(f"{key} is not a mission's abort key")
+        parsed = asked_key(self.keys, key, MissionKey, "a mission's abort")
         try:
             mission = self.store.advance(parsed.mission, S.ABORTED, abort.reason)
         except StoreError as exc:

@@ -17,7 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
 
 from mapping.cloud import PointCloud
 from services.bus.codec import MAX_BULK_BYTES, Bulk, Encoded, Payload, PayloadError, decode_cloud, encode_cloud
-from services.bus.keys import CloudKey, KeyNameError, Keys, RegisteredKey
+from services.bus.keys import CloudKey, Keys, RegisteredKey
+from services.bus.session import asked_key
 from services.common import describe
 
 
@@ -68,12 +69,7 @@ def chunk_meta(meta: dict[str, Any]) -> ChunkMeta:
 
 def check_chunk_key(keys: Keys, key: str, meta: ChunkMeta) -> CloudKey | RegisteredKey:
     """The parsed key of a chunk, if it names the mission, agent and seq its header says; PayloadError otherwise."""
-    try:
-        parsed = keys.parse(key)
-    except KeyNameError as exc:
-        raise PayloadError(str(exc)) from None
-    if not isinstance(parsed, CloudKey | RegisteredKey):
-        raise PayloadError(f"{key} is not a chunk's key")
+    parsed = asked_key(keys, key, (CloudKey, RegisteredKey), "a chunk's")
     said = (meta.mission, meta.agent, meta.seq)
     if (parsed.mission, parsed.agent, parsed.seq) != said:
         raise PayloadError(f"the chunk on {key} says it is mission {said[0]}, agent {said[1]}, seq {said[2]}")

@@ -10,13 +10,14 @@ would widen a subscription or a query past what was meant.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Literal, TypeVar, get_args
 
 AgentTopic = Literal["alive", "profile", "state", "delegation/bid", "delegation/delegate", "delegation/abort"]
 MissionTopic = Literal["goal", "plan", "status", "abort", "corrections"]
 MapLayer = Literal["cloud", "dem", "mesh"]
 
 DEFAULT_PREFIX = "skyfuse"
+K = TypeVar("K")
 _FORBIDDEN = frozenset("/*$#?")
 _SUBMIT = "submit"  # missions/submit is a key of its own, so no mission may be called that
 
@@ -293,19 +294,20 @@ class Keys:
             raise KeyNameError(f"key {key!r}: {exc}") from None
         raise KeyNameError(f"key {key!r} is not in the key space under {self.prefix!r}")
 
+    def parse_as(self, key: str, kind: type[K] | tuple[type, ...], what: str) -> K:
+        """`parse(key)` if it is a `kind` key; else KeyNameError saying the key is not `what` (e.g. "a map layer's")."""
+        parsed = self.parse(key)
+        if not isinstance(parsed, kind):
+            raise KeyNameError(f"key {key!r} is not {what} key")
+        return parsed  # type: ignore[return-value]
+
     def parse_cloud(self, key: str) -> CloudKey:
         """The mission, agent and seq of a cloud chunk's key."""
-        parsed = self.parse(key)
-        if not isinstance(parsed, CloudKey):
-            raise KeyNameError(f"key {key!r} is not a cloud chunk's (clouds/<mission>/<agent>/<seq>)")
-        return parsed
+        return self.parse_as(key, CloudKey, "a cloud chunk's (clouds/<mission>/<agent>/<seq>)")
 
     def parse_registered(self, key: str) -> RegisteredKey:
         """The mission, agent and seq of a registered chunk's key."""
-        parsed = self.parse(key)
-        if not isinstance(parsed, RegisteredKey):
-            raise KeyNameError(f"key {key!r} is not a registered chunk's (registered/<mission>/<agent>/<seq>)")
-        return parsed
+        return self.parse_as(key, RegisteredKey, "a registered chunk's (registered/<mission>/<agent>/<seq>)")
 
     def _relative(self, key: str) -> str:
         start = self.prefix + "/"

@@ -33,7 +33,7 @@ from services.bus.codec import (
     PayloadError,
     encode_message,
 )
-from services.bus.keys import DEFAULT_PREFIX, Keys, check_prefix
+from services.bus.keys import DEFAULT_PREFIX, KeyNameError, Keys, check_prefix
 from services.bus.mode import Mode
 from services.common import ConfigError
 
@@ -41,6 +41,7 @@ log = logging.getLogger("services.bus")
 
 T = TypeVar("T")
 E = TypeVar("E")
+K = TypeVar("K")
 Decoder = Callable[[Payload, "zenoh.Encoding | None"], T]  # codec.Messages(...).decode, codec.decode_cloud, ...
 Handler = Callable[[str, T], None]  # (the sample's key, the decoded value)
 Responder = Callable[[str, T], "Encoded | None"]  # (the query's key, its decoded payload) -> the reply, or none
@@ -294,6 +295,14 @@ class Bus:
             entity = declare(*args, **kwargs)
             self._declared.append(entity)
         return entity
+
+
+def asked_key(keys: Keys, key: str, kind: type[K] | tuple[type, ...], what: str) -> K:
+    """The parsed key a query or sample came on, if it is a `kind` key; a PayloadError for the asker otherwise."""
+    try:
+        return keys.parse_as(key, kind, what)
+    except KeyNameError as exc:
+        raise PayloadError(str(exc)) from None
 
 
 class Answer(NamedTuple, Generic[T]):
