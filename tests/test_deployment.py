@@ -14,6 +14,7 @@ import json
 import os
 import subprocess
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -90,29 +91,23 @@ def test_a_mission_flies_over_zenoh_and_mavlink_and_the_robot_gets_the_registere
     env = {"PYTHONUNBUFFERED": "1"}
 
     serve = [exe, "serve", "all", "--store", str(tmp_path / "m.db"), "-l", endpoint]
-    with peer_process(serve, logs / "serve.log", env=env):
+    with ExitStack() as running:  # every process is stopped on every way out, the failing ones too
+        running.enter_context(peer_process(serve, logs / "serve.log", env=env))
         assert wait_until(lambda: "serving" in log_tail(logs / "serve.log"), 30), log_tail(logs / "serve.log")
-        agents = []
         for agent, bias in (("rmax0", (0.0, 0.0, 0.0)), ("rmax1", BIAS_NED_M)):
             port = free_udp_port()
             lon, lat = STARTS[agent]
             sitl_config = tmp_path / f"{agent}-sitl.yaml"
             sitl_config.write_text(yaml.safe_dump(_errors(bias)))
             sitl = sitl_command(port, f"{lat},{lon},{HOME_ALT_M}", "-c", str(sitl_config), speedup=20)
-            agents.append(peer_process(sitl, logs / f"{agent}-sitl.log", env=env))
+            running.enter_context(peer_process(sitl, logs / f"{agent}-sitl.log", env=env))
             agent_cmd = [exe, "agent", "--fleet", str(fleet), "--id", agent, "--mavlink", f"udpin:127.0.0.1:{port}"]
-            agents.append(peer_process([*agent_cmd, *bus], logs / f"{agent}.log", env=env))
-        for process in agents:
-            process.__enter__()
+            running.enter_context(peer_process([*agent_cmd, *bus], logs / f"{agent}.log", env=env))
         for agent in STARTS:
             log = logs / f"{agent}.log"
             assert wait_until(lambda log=log: "ready" in log_tail(log), 60), log_tail(log)
-        try:
-            mission = _fly_and_follow(exe, bus, goal, maps, logs, env)
-            corrections = _corrections(endpoint, mission)
-        finally:
-            for process in reversed(agents):
-                process.__exit__(None, None, None)
+        mission = _fly_and_follow(exe, bus, goal, maps, logs, env)
+        corrections = _corrections(endpoint, mission)
 
     versions = sorted(maps.glob("v*"))
     numbers = [json.loads((v / "version.json").read_text())["map_version"] for v in versions]
@@ -124,7 +119,7 @@ def test_a_mission_flies_over_zenoh_and_mavlink_and_the_robot_gets_the_registere
     _assert_the_bias_was_found(corrections)
 
 
-def _fly_and_follow(exe, bus, goal, maps, logs, env) -> None:
+def _fly_and_follow(exe, bus, goal, maps, logs, env) -> str:
     submit = subprocess.Popen(
         [exe, "submit", str(goal), "--wait", "--timeout", "240", *bus],
         stdout=subprocess.PIPE,
@@ -132,18 +127,22 @@ def _fly_and_follow(exe, bus, goal, maps, logs, env) -> None:
         text=True,
         env={**os.environ, **env},
     )
-    first = submit.stdout.readline().split()
-    if first[:1] != ["mission"]:
-        submit.kill()
-        pytest.fail(f"submit said {first}: {submit.communicate()[1]}")
-    mission = first[1]
-    with peer_process(
-        [exe, "map", "follow", mission, "--out", str(maps), "--timeout", "300", *bus], logs / "follow.log", env=env
-    ) as follow:
-        out, err = submit.communicate(timeout=300)
-        assert submit.returncode == 0, f"{out}\n{err}\n{log_tail(logs / 'serve.log')}"
-        assert wait_until(lambda: follow.poll() is not None, 120), log_tail(logs / "follow.log")
-        assert follow.returncode == 0, log_tail(logs / "follow.log")
+    try:
+        first = submit.stdout.readline().split()
+        if first[:1] != ["mission"]:
+            submit.kill()
+            pytest.fail(f"submit said {first}: {submit.communicate()[1]}")
+        mission = first[1]
+        follow_cmd = [exe, "map", "follow", mission, "--out", str(maps), "--timeout", "300", *bus]
+        with peer_process(follow_cmd, logs / "follow.log", env=env) as follow:
+            out, err = submit.communicate(timeout=300)
+            assert submit.returncode == 0, f"{out}\n{err}\n{log_tail(logs / 'serve.log')}"
+            assert wait_until(lambda: follow.poll() is not None, 120), log_tail(logs / "follow.log")
+            assert follow.returncode == 0, log_tail(logs / "follow.log")
+    finally:
+        if submit.poll() is None:
+            submit.kill()
+            submit.communicate()
     return mission
 
 
