@@ -1,10 +1,12 @@
 # The two commands of the README: `make demo` and `make test`. Both set up
 # everything on a fresh machine: the system library open3d needs, the
-# virtual environment, and the project with its test extras.
+# virtual environment, and the project (`make test` with its test extras;
+# `make demo` needs only the project, which keeps a fresh clone's demo fast).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+RUN_STAMP := $(VENV)/.installed-run
 
 .PHONY: test demo bench clean system-deps
 
@@ -13,8 +15,8 @@ test: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest
 
-demo: $(STAMP)
-	$(BIN)/skyfuse plan examples/motala/goal.json --fleet examples/motala/fleet.yaml --out out/plan
+demo: $(RUN_STAMP)
+	$(BIN)/skyfuse demo --out out/demo
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/plan_scale.py --runs 3
@@ -37,7 +39,15 @@ $(STAMP): pyproject.toml | system-deps
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
-	touch $(STAMP)
+	touch $(STAMP) $(RUN_STAMP)
+
+# The project alone; an environment with the test extras has it already.
+$(RUN_STAMP): pyproject.toml | system-deps
+	@if [ -f $(STAMP) ] && [ $(STAMP) -nt pyproject.toml ]; then touch $(RUN_STAMP); else \
+		$(PYTHON) -m venv $(VENV) && \
+		$(BIN)/python -m pip install -q --upgrade pip && \
+		$(BIN)/python -m pip install -q -e . && \
+		touch $(RUN_STAMP); fi
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -44,6 +44,9 @@ app.command("submit", cls=command_for(), epilog=SUBMIT_EXIT_CODES)(submit_comman
 from services.abort_cli import ABORT_EXIT_CODES, abort_command  # noqa: E402  (typer only; the command opens the bus)
 
 app.command("abort", cls=command_for(), epilog=ABORT_EXIT_CODES)(abort_command)
+from services.demo_cli import DEMO_EXIT_CODES, demo_command  # noqa: E402  (typer only; the command runs the demo)
+
+app.command("demo", cls=command_for("services.demo.config:DemoConfig"), epilog=DEMO_EXIT_CODES)(demo_command)
 
 
 def _read_tst(path: Path):

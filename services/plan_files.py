@@ -14,7 +14,8 @@ import numpy as np
 import shapely
 
 from delegation.keep_out import keep_out_zone
-from delegation.plan import PlanResult
+from delegation.plan import AgentRow, PlanResult, default_mission_start
+from delegation.planning_frame import PlanningFrame
 from delegation.profiles import Fleet
 from mapping.atomic import replaced_together
 from mapping.geo import LonLat
@@ -37,7 +38,46 @@ def write_plan(goal: Node, result: PlanResult, fleet: Fleet, out_dir: Path) -> l
     return written
 
 
-def _goal_areas(goal: Node):
+def plan_result_from_tree(goal: Node, plan: Node, fleet: Fleet) -> PlanResult:
+    """The figures `write_plan` draws, from a delegated plan tree alone (one heard on the bus, say).
+
+    The parts are the leaves' regions, the frame the goal's scan region; each
+    agent's cost is the flight time its leaves estimate (`duration_s`), which
+    is what its bid was made of.
+    """
+    scan = next((n for _, n in goal.walk() if n.kind in ("goal", "scan-map") and hasattr(n.params, "region")), None)
+    leaves = [n for _, n in plan.walk() if n.kind == "scan-map-single" and n.agent]
+    if scan is not None:
+        frame = PlanningFrame.for_scan(scan.params.region, scan.params.no_fly)
+    else:
+        frame = PlanningFrame.around(shapely.union_all([leaf.params.region.to_shapely() for leaf in leaves]))
+    parts = {leaf.id: frame.to_metric(leaf.params.region.to_shapely()) for leaf in leaves}
+    platforms = {a.id: a.platform for a in fleet.agents}
+    rows = []
+    for agent in dict.fromkeys(leaf.agent for leaf in leaves):
+        mine = [leaf for leaf in leaves if leaf.agent == agent]
+        duration = sum(leaf.params.duration_s or 0.0 for leaf in mine)
+        rows.append(
+            AgentRow(
+                agent=agent,
+                platform=platforms.get(agent, ""),
+                leaves=len(mine),
+                sensor=mine[0].params.sensor or "",
+                altitude_m=mine[0].params.altitude_m or 0.0,
+                area_m2=sum(parts[leaf.id].area for leaf in mine),
+                path_length_m=sum(leaf.params.path_length_m or 0.0 for leaf in mine),
+                duration_s=duration,
+                cost_s=duration,
+                coverage_fraction=float("nan"),  # not known from the tree
+                keep_out_m=max(leaf.params.keep_out_m or 0.0 for leaf in mine),
+                kept_out_m2=sum(leaf.params.kept_out_m2 or 0.0 for leaf in mine),
+            )
+        )
+    start = plan.ts.earliest or default_mission_start(goal)
+    return PlanResult(True, plan, start, frame=frame, parts=parts, agents=rows)
+
+
+def goal_areas(goal: Node):
     """The goal's region and no-fly zones (lon/lat), from whichever node holds them."""
     for _, node in goal.walk():
         p = node.params
@@ -63,7 +103,7 @@ def plan_geojson(goal: Node, result: PlanResult, fleet: Fleet) -> dict:
         geom = shapely.orient_polygons(shapely.force_2d(geom), exterior_cw=False)
         features.append({"type": "Feature", "geometry": shapely.geometry.mapping(geom), "properties": props})
 
-    region, no_fly = _goal_areas(goal)
+    region, no_fly = goal_areas(goal)
     if region is not None:
         add(region, role="region", name=goal.label, kept_out_m2=round(result.kept_out_m2, 1))
     for zone in no_fly:
