@@ -27,6 +27,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -115,8 +116,15 @@ class MissionMap:
 class MapsService:
     """The maps role on `bus`, with map versions recorded in `store` when given; a context manager."""
 
-    def __init__(self, bus: Bus, config: MapsServiceConfig | None = None, store: MissionStore | None = None) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        config: MapsServiceConfig | None = None,
+        store: MissionStore | None = None,
+        listeners: Sequence[Callable[[MapVersion], None]] = (),  # also given each version, e.g. the ROS 2 topics
+    ) -> None:
         self.bus = bus
+        self._listeners = tuple(listeners)
         self.keys = bus.keys
         self.config = config or MapsServiceConfig()
         self.store = store
@@ -384,6 +392,11 @@ class MapsService:
                 publisher = self.bus.latest_publisher(key, encoded[layer].encoding)
                 self._publishers[(mission.id, layer)] = publisher
             publisher.put(encoded[layer].payload)
+        for listener in self._listeners:
+            try:
+                listener(version)
+            except Exception:  # a listener's failure costs the bus's version nothing
+                log.exception("mission %s: a map version listener failed", mission.id)
         mission.latest, mission.next_version = version, mission.next_version + 1
         meta = version.meta
         log.info(

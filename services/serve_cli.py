@@ -60,6 +60,13 @@ def serve_command(
         metavar="FILE",
         help="The maps role's MapsServiceConfig (.yaml/.json): publish interval, final grace, fusion, terrain.",
     ),
+    ros2: bool = typer.Option(
+        False,
+        "--ros2",
+        help="The maps role also publishes each version for ROS 2 robots on rmw_zenoh, no bridge: /skyfuse/map "
+        "(nav_msgs/OccupancyGrid) and /skyfuse/cloud (sensor_msgs/PointCloud2) in frame map.",
+    ),
+    ros2_domain: int = typer.Option(0, "--ros2-domain", min=0, max=232, metavar="N", help="The ROS_DOMAIN_ID."),
     mode: ModeFlag = None,
     connect: ConnectFlag = None,
     listen: ListenFlag = None,
@@ -71,6 +78,8 @@ def serve_command(
 
     Example: skyfuse serve registration -e tcp/10.0.0.1:7447 --registration-config registration.yaml
     """
+    if ros2 and not {Role.maps, Role.all} & set(roles):
+        fail("--ros2 publishes the maps role's versions; serve maps (or all) with it", code=2)
     from services.bus.flags import bus_config
     from services.bus.session import BusError, Mode, open_session
     from services.common import ConfigError, console, load_config
@@ -122,7 +131,12 @@ def serve_command(
             if Role.maps in wanted:
                 from services.maps_service import MapsService
 
-                running.enter_context(MapsService(session, mapping, store=missions))
+                listeners = []
+                if ros2:
+                    from services.ros2.publisher import Ros2MapPublisher
+
+                    listeners.append(running.enter_context(Ros2MapPublisher(session, ros2_domain)).publish)
+                running.enter_context(MapsService(session, mapping, store=missions, listeners=listeners))
             where = ", ".join(bus.listen) or ", ".join(bus.connect) or "scouting"
             console().print(f"serving {names} on {where}", markup=False)
             while not stop.wait(0.5):  # a timed wait, so the signal handler runs promptly
