@@ -194,3 +194,53 @@ def test_bad_demo_config_gives_one_line_and_starts_nothing(tmp_path, config, mes
     assert result.exit_code == 1, result.output
     assert "error:" in result.output and message in result.output and "Traceback" not in result.output
     assert not (tmp_path / "out" / "logs").exists()
+
+
+# the whole demo, on a small field
+
+
+@pytest.mark.slow
+def test_the_demo_flies_three_agents_and_judges_what_it_made(tmp_path):
+    """`skyfuse demo` on a 7 ha field with the Motala fleet's three agents and the demo's settings files: the
+    mission ends done, every product is there, the robot holds the maps service's final version, and the exit
+    code says whether every check passed."""
+    import subprocess
+
+    data = ROOT / "tests" / "data" / "demo-small"
+    config = tmp_path / "demo.json"
+    config.write_text(
+        json.dumps(
+            {
+                "goal": str(data / "goal.json"),
+                "fleet": str(data / "fleet.yaml"),
+                "settings": str(ROOT / "examples" / "motala" / "demo"),
+                "mission_timeout_s": 400,
+            }
+        )
+    )
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli", "demo", "-c", str(config), "--out", str(out)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mission"]["state"] == "done", (done.stdout, done.stderr)
+    checks = {c["name"]: c for c in summary["checks"]}
+    assert (done.returncode == 0) == all(c["ok"] for c in checks.values()), (done.returncode, checks)
+    for name in ("mission done", "robot has the latest map", "every product written"):
+        assert checks[name]["ok"], checks[name]
+    assert summary["map"]["robot_version"] == summary["map"]["final_version"] >= 1
+    agents = {a["agent"]: a for a in summary["agents"]}
+    assert agents["rmax0"]["registration_state"] == "anchor" and agents["rmax0"]["residual_after_m"] <= 0.05
+    for agent in ("fw0", "radar0"):  # the biases flown are the sitl files' (NED → ENU)
+        bias = yaml_bias(ROOT / "examples" / "motala" / "demo" / f"sitl-{agent}.yaml")
+        assert agents[agent]["gnss_bias_enu_m"] == pytest.approx(judge.bias_enu(bias).tolist(), abs=1e-3)
+        assert agents[agent]["points"] > 0 and (out / "agents" / agent / "track.geojson").is_file()
+    assert {e["kind"] for e in summary["timeline"]} >= {"delegation", "leaf-start", "leaf-done", "map-version"}
+    assert "<html" in (out / "report.html").read_text()[:500].lower()
+
+
+def yaml_bias(path: Path) -> list[float]:
+    import yaml
+
+    return yaml.safe_load(path.read_text())["errors"]["gnss_bias_m"]
