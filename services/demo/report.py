@@ -1152,6 +1152,7 @@ table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
 th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: left; vertical-align: top; }
 th { background: #f2f2f2; }
 td { font-variant-numeric: tabular-nums; }
+td:first-child { white-space: nowrap; }
 .missing { background: #fff4ce; border-left: 4px solid #d8a300; padding: 0.5em 0.8em; }
 .ok { color: #1a7f37; font-weight: 600; }
 .failed { color: #c62828; font-weight: 600; }
