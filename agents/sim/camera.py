@@ -29,6 +29,12 @@ the sigma (leaves move between images). Each point carries the expected 1σ
 vertical error of its geometry (`CameraConfig.vertical_sigma_m`, extra "sigma"):
 the part of the noise a tool knows; its tails are the part it does not.
 
+Triggering. A survey camera does not expose while the aircraft banks: its
+trigger holds off above a tilt (ArduPilot's CAM_MAX_ROLL), since a banked
+image is seen obliquely and georeferenced through a fast-changing attitude.
+With `max_tilt_deg` set, exposures whose body axis is tilted further from
+the vertical are skipped, and their ground goes to the level neighbours.
+
 Gaps. A surface seen at a steep angle (|cos| between ray and normal below
 `min_incidence_cos`: walls from a nadir camera) is not reconstructed.
 
@@ -80,6 +86,9 @@ class CameraConfig(BaseModel):
     image_height_px: int = Field(3000, ge=16, description="image height, pixels")
     focal_px: float = Field(3000.0, gt=0, description="focal length, pixels (67° × 53° field of view by default)")
     image_interval_s: float = Field(1.0, gt=0, description="time between exposures, s")
+    max_tilt_deg: float | None = Field(
+        None, gt=0, le=90, description="skip exposures tilted further from level (a fixed-wing's turns); None: none"
+    )
     pixels_per_point: int = Field(16, ge=1, description="k: one reconstructed point per k × k pixels")
     matching_sigma_px: float = Field(0.5, gt=0, description="σ of image matching (disparity), pixels")
     min_baseline_m: float = Field(1.0, gt=0, description="floor on the stereo baseline, m")
@@ -133,6 +142,14 @@ class PhotogrammetryCamera:
             )
         return times
 
+    def _level(self, trajectory: Trajectory, times: np.ndarray) -> np.ndarray:
+        """Which of `times` the trigger fires at: all, or those with the body tilted at most `max_tilt_deg`."""
+        if self.config.max_tilt_deg is None or not len(times):
+            return np.ones(len(times), dtype=bool)
+        rotations, _ = trajectory.at(times, clamp=True)
+        cos_tilt = np.abs(rotations[:, 2, 2])  # the body's vertical axis against the world's
+        return cos_tilt >= np.cos(np.radians(self.config.max_tilt_deg))
+
     def _exposure_grid(self, t0: float, t1: float, closed: bool = False) -> np.ndarray:
         step = self.config.image_interval_s
         k0, k1 = int(np.ceil(t0 / step - 1e-9)), int(np.floor(t1 / step + 1e-9))
@@ -148,6 +165,9 @@ class PhotogrammetryCamera:
         # Which exposure owns a ground point is decided among all the flight's exposures, not this capture's
         # alone: otherwise the first and last images of every chunk keep their whole footprint.
         flight = self._exposure_grid(trajectory.start, trajectory.end, closed=True)
+        flight, exposures = flight[self._level(trajectory, flight)], exposures[self._level(trajectory, exposures)]
+        if not len(exposures):  # banked throughout: the trigger held off
+            return SensorReturns(np.empty((0, 3)), np.empty(0), None, self.sensor, {"sigma": np.empty(0)})
         _, flight_centres = trajectory.at(flight)
         index = np.searchsorted(flight, exposures - 1e-9)
         baselines = self._baselines(flight_centres)[index]
