@@ -189,7 +189,7 @@ def images(page: str) -> list[bytes]:
 def test_the_report_is_one_file_that_needs_no_network(demo_folder, report):
     assert (demo_folder / "report.html").is_file()
     assert not re.search(r'(src|href)\s*=\s*["\']?\s*(https?:)?//', report, re.IGNORECASE)
-    assert "<script" not in report.lower()
+    assert "<script" not in report.lower() and "url(" not in report  # no code, no fetched style
     assert not list(demo_folder.glob(".report.html*"))  # the temporary file of the atomic write is gone
 
 
@@ -219,6 +219,8 @@ def test_the_profiles_show_the_vertical_bias_before_and_not_after(report):
         before, after = float(found[1]), float(found[2])
         assert before == pytest.approx(bias_up, abs=0.15)
         assert abs(after) < 0.1
+    # the buildings astride both borders are where the profiles cut: a horizontal shift shows there too
+    assert report.count("up a roof&#x27;s edge</td>") == 2
 
 
 def test_height_offset_measures_the_vertical_bias():
@@ -245,6 +247,12 @@ def test_a_folder_with_nothing_in_it_still_gets_a_report(tmp_path):
     page = write_report(tmp_path).read_text()
     assert "summary.json is missing" in page and "plan.geojson is missing" in page and "dem.tif is missing" in page
     assert images(page) == []
+
+
+def test_a_summary_of_the_wrong_shape_is_named(tmp_path):
+    (tmp_path / "summary.json").write_text(json.dumps({"mission": {"state": "failed"}, "agents": 3}))
+    page = write_report(tmp_path).read_text()
+    assert "no table: summary.json&#x27;s &#x27;agents&#x27; is a number, not a list" in page
 
 
 def test_damaged_summary_and_dem_are_named(demo_folder, tmp_path):

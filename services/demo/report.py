@@ -141,8 +141,12 @@ class Demo:
         summary, summary_problem = _try(lambda: _summary(root))
         plan, plan_problem = _try(lambda: _features(root, "plan.geojson"))
         agents = _agent_names(root, summary, plan)
-        crs = _map_crs(root, agents, plan)
-        return cls(root, summary, summary_problem, plan, plan_problem, agents, crs, _plot_origin(root, plan, crs))
+        try:
+            crs = _map_crs(root, agents, plan)
+            origin = _plot_origin(root, agents, plan, crs)
+        except Exception:  # a region pyproj cannot place: the map panels say they lack a CRS, the rest is drawn
+            crs, origin = None, None
+        return cls(root, summary, summary_problem, plan, plan_problem, agents, crs, origin)
 
     def colour(self, agent: str) -> str:
         index = self.agents.index(agent) if agent in self.agents else len(self.agents)
@@ -193,7 +197,7 @@ class Demo:
         for feature in self.plan:
             props = feature.get("properties") or {}
             if props.get("role") == "part" and props.get("agent"):
-                parts.setdefault(props["agent"], []).append(self.to_plot(shapely.geometry.shape(feature["geometry"])))
+                parts.setdefault(props["agent"], []).append(self.to_plot(_shape(feature, "plan.geojson")))
         return {agent: shapely.union_all(geoms) for agent, geoms in parts.items()}
 
     def axis_labels(self, ax) -> None:
@@ -221,11 +225,25 @@ def _json(root: Path, name: str) -> Any:
         raise Unavailable(f"{name} cannot be read: {exc}") from exc
 
 
+# summary.json's sections and what each must be (the demo's contract); a missing one is only missing
+SUMMARY_SECTIONS = {"mission": dict, "agents": list, "map": dict, "checks": list, "timeline": list}
+
+
 def _summary(root: Path) -> dict:
     summary = _json(root, "summary.json")
     if not isinstance(summary, dict):
-        raise Unavailable(f"summary.json holds a {type(summary).__name__}, not an object")
+        raise Unavailable(f"summary.json holds {_json_kind(summary)}, not an object")
+    for key, kind in SUMMARY_SECTIONS.items():
+        if summary.get(key) is not None and not isinstance(summary[key], kind):
+            found = _json_kind(summary[key])
+            raise Unavailable(f"summary.json's {key!r} is {found}, not {_json_kind(kind())}")
     return summary
+
+
+def _json_kind(value: Any) -> str:
+    """What a JSON value is, in JSON's words."""
+    kinds = {bool: "true or false", dict: "an object", list: "a list", str: "a string", type(None): "null"}
+    return kinds.get(type(value), "a number")
 
 
 def _features(root: Path, name: str) -> list[dict]:
@@ -233,17 +251,14 @@ def _features(root: Path, name: str) -> list[dict]:
     features = collection.get("features") if isinstance(collection, dict) else None
     if not isinstance(features, list):
         raise Unavailable(f"{name} is not a GeoJSON FeatureCollection")
-    return [f for f in features if isinstance(f, dict) and isinstance(f.get("geometry"), dict)]
+    kept = [f for f in features if isinstance(f, dict) and isinstance(f.get("geometry"), dict)]
+    return [{**f, "properties": f.get("properties") if isinstance(f.get("properties"), dict) else {}} for f in kept]
 
 
 def _agent_names(root: Path, summary: dict | None, plan: list[dict] | None) -> list[str]:
     """Every agent any input names, in the summary's order, then the plan's, then the folders'."""
     names = [row.get("agent") for row in (summary or {}).get("agents") or [] if isinstance(row, dict)]
-    names += [
-        (f.get("properties") or {}).get("agent")
-        for f in plan or []
-        if (f.get("properties") or {}).get("role") == "part"
-    ]
+    names += [f["properties"].get("agent") for f in plan or [] if f["properties"].get("role") == "part"]
     folder = root / "agents"
     names += sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
     return list(dict.fromkeys(str(n) for n in names if n))
@@ -277,25 +292,48 @@ def _map_crs(root: Path, agents: list[str], plan: list[dict] | None):
     return None
 
 
-def _region(plan: list[dict] | None):
+def _shape(feature: dict, name: str):
+    """A GeoJSON feature's geometry as shapely's; Unavailable, naming the file, when it is damaged."""
     import shapely
 
+    try:
+        return shapely.geometry.shape(feature["geometry"])
+    except Exception as exc:  # shapely raises its own kinds and ValueError, TypeError, KeyError for bad JSON
+        raise Unavailable(f"{name} holds a damaged geometry: {type(exc).__name__}: {exc}") from exc
+
+
+def _region(plan: list[dict] | None):
+
     for feature in plan or []:
-        if (feature.get("properties") or {}).get("role") == "region":
-            return shapely.geometry.shape(feature["geometry"])
+        if feature["properties"].get("role") == "region":
+            try:
+                return _shape(feature, "plan.geojson")
+            except Unavailable:  # the plan panel says so when it draws it
+                return None
     return None
 
 
-def _plot_origin(root: Path, plan: list[dict] | None, crs) -> tuple[float, float] | None:
-    """The region's south-west corner in the map CRS, rounded down to 10 m: UTM numbers are too large to read."""
-    if crs is None:
-        return None
-    region = _region(plan)
-    if region is None:
-        return None  # set from the first cloud read, if any
-    from mapping.geo import geometry_lonlat2utm
+def _plot_origin(root: Path, agents: list[str], plan: list[dict] | None, crs) -> tuple[float, float] | None:
+    """The region's south-west corner in the map CRS, else the first cloud's, rounded down to 10 m: UTM numbers
+    are too large to read on an axis. None without either (the DEM's corner will do)."""
+    import laspy
 
-    west, south, _, _ = geometry_lonlat2utm(region, crs).bounds
+    region = _region(plan)
+    west = south = math.nan
+    if region is not None and crs is not None:
+        from mapping.geo import geometry_lonlat2utm
+
+        west, south, _, _ = geometry_lonlat2utm(region, crs).bounds
+    for path in [root / "agents" / a / f"{stage}.laz" for a in agents for stage in Clouds.STAGES]:
+        if math.isfinite(west) and math.isfinite(south):
+            break
+        try:
+            with laspy.open(path) as reader:
+                west, south = (float(v) for v in reader.header.mins[:2])
+        except Exception:  # missing or damaged: the next one
+            continue
+    if not (math.isfinite(west) and math.isfinite(south)):
+        return None
     return (math.floor(west / 10.0) * 10.0, math.floor(south / 10.0) * 10.0)
 
 
@@ -421,12 +459,7 @@ class Clouds:
         try:
             with laspy.open(path) as reader:
                 count = int(reader.header.point_count)
-                if self.demo.origin is None:  # no region: the first cloud's corner is the origin
-                    self.demo.origin = (
-                        math.floor(reader.header.mins[0] / 10.0) * 10.0,
-                        math.floor(reader.header.mins[1] / 10.0) * 10.0,
-                    )
-                x0, y0 = self.demo.origin
+                x0, y0 = self.demo.origin or (0.0, 0.0)  # None only when no cloud's header could be read
                 for chunk in reader.chunk_iterator(READ_CHUNK_POINTS):
                     xyz = np.column_stack([np.asarray(chunk.x) - x0, np.asarray(chunk.y) - y0, np.asarray(chunk.z)])
                     samples.append(xyz[rng.random(len(xyz)) < fraction])
@@ -474,8 +507,6 @@ def _add_polygon(ax, geom, **style) -> None:
 
 
 def _plan_panel(demo: Demo) -> str:
-    import shapely
-
     if demo.plan is None:
         raise Unavailable(f"the plan cannot be drawn: {demo.plan_problem}")
     notes: list[str] = []
@@ -488,7 +519,11 @@ def _plan_panel(demo: Demo) -> str:
     for feature in demo.plan:
         props = feature.get("properties") or {}
         role, agent = props.get("role"), props.get("agent")
-        geom = demo.to_plot(shapely.geometry.shape(feature["geometry"]))
+        try:
+            geom = demo.to_plot(_shape(feature, "plan.geojson"))
+        except Unavailable as exc:  # one damaged feature: the others are still drawn
+            notes.append(f"{exc} (role {role!r})")
+            continue
         if role == "part" and agent:
             colour = demo.colour(agent)
             _add_polygon(ax, geom, facecolor=colour, alpha=0.22, edgecolor=colour, lw=1.0)
@@ -503,7 +538,8 @@ def _plan_panel(demo: Demo) -> str:
     for agent in demo.agents:
         path = demo.root / "agents" / agent / "track.geojson"
         try:
-            lines = [demo.to_plot(shapely.geometry.shape(f["geometry"])) for f in _features(demo.root, demo.rel(path))]
+            name = demo.rel(path)
+            lines = [demo.to_plot(_shape(f, name)) for f in _features(demo.root, name)]
         except Unavailable as exc:
             notes.append(f"{agent}'s track: {exc}")
             continue
