@@ -65,6 +65,7 @@ AGENT_COLOURS = (
 )
 NO_FLY_COLOUR = "#d62728"
 DPI = 100
+PNG_COMPRESSION = 3  # zlib level: a third of the time of the default 6, for a few per cent more bytes
 
 
 class Unavailable(Exception):
@@ -485,7 +486,7 @@ def _figure(**kwargs):
 
 def _img(fig, alt: str) -> str:
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI)
+    fig.savefig(buffer, format="png", dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESSION})
     data = base64.b64encode(buffer.getvalue()).decode("ascii")
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
 
@@ -897,7 +898,7 @@ def _profile_panel(demo: Demo, clouds: Clouds) -> str:
             for ax in row:
                 ax.set_ylim(low - pad, high + pad)
                 ax.set_xlim(0, PROFILE_LENGTH_M)
-        row[1].legend(handles=_agent_handles(demo, [profile.partner, profile.agent]), loc="upper right", fontsize=9)
+        row[1].legend(handles=_agent_handles(demo, [profile.partner, profile.agent]), loc="best", fontsize=9)
     caption = (
         "<p>Each profile cuts the two clouds across the border of two agents' parts, where both saw the ground "
         "(its line is drawn on the top views above). Before registration the agent's GNSS bias shows as two surfaces "
