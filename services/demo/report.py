@@ -407,7 +407,7 @@ class Clouds:
     def get(self, agent: str, stage: str) -> CloudSample:
         """The agent's `stage` cloud, or Unavailable saying why not."""
         self._read_all()
-        value = self._read[(agent, stage)]
+        value = self._read.get((agent, stage), f"agents/{agent}/{stage}.laz is missing")
         if isinstance(value, str):
             raise Unavailable(value)
         return value
@@ -936,19 +936,21 @@ def _terrain_panel(demo: Demo) -> str:
 
     from services.terrain_files import UNKNOWN_COLOUR
 
-    elevation, traversability, extent, pixel = _read_dem(demo)
+    elevation, traversability, extent, pixel, step = _read_dem(demo)
     finite = np.isfinite(elevation)
     if not finite.any():
         raise Unavailable("dem.tif has no cell with an elevation")
     shade = LightSource(azdeg=315, altdeg=45).hillshade(
         np.where(finite, elevation, np.nanmin(elevation)), vert_exag=1.0, dx=pixel, dy=pixel
     )
-    fig = _figure(figsize=(14, 6), layout="constrained")
+    width, height = extent[1] - extent[0], extent[3] - extent[2]
+    fig = _figure(figsize=(14, float(np.clip(6.0 * height / max(width, 1.0) + 1.3, 3.5, 9.0))), layout="constrained")
     left, right = fig.subplots(1, 2, sharex=True, sharey=True)
     left.imshow(np.where(finite, shade, np.nan), cmap="gray", extent=extent, interpolation="nearest")
     tint = left.imshow(elevation, cmap="terrain", alpha=0.35, extent=extent, interpolation="nearest")
     fig.colorbar(tint, ax=left, label="elevation (m)", shrink=0.85)
-    left.set_title(f"hillshade, {pixel:g} m cells")
+    native = pixel / step
+    left.set_title(f"hillshade, {native:g} m cells" + (f" (every {step}th drawn)" if step > 1 else ""))
     if traversability is None:
         right.text(0.5, 0.5, "dem.tif has no traversability band", ha="center", transform=right.transAxes)
     else:
@@ -974,8 +976,9 @@ def _colormap(name: str):
     return matplotlib.colormaps[name]
 
 
-def _read_dem(demo: Demo) -> tuple[np.ndarray, np.ndarray | None, tuple, float]:
-    """Elevation and traversability (NaN where nodata) decimated for drawing, their extent, the drawn cell size."""
+def _read_dem(demo: Demo) -> tuple[np.ndarray, np.ndarray | None, tuple, float, int]:
+    """Elevation and traversability (NaN where nodata) decimated for drawing, their extent, the drawn cell size,
+    and the decimation step."""
     import rasterio
 
     path = demo.root / "dem.tif"
@@ -1001,7 +1004,7 @@ def _read_dem(demo: Demo) -> tuple[np.ndarray, np.ndarray | None, tuple, float]:
     if demo.origin is None:
         demo.origin = (math.floor(west / 10.0) * 10.0, math.floor(south / 10.0) * 10.0)
     x0, y0 = demo.origin
-    return elevation, traversability, (west - x0, east - x0, south - y0, north - y0), pixel
+    return elevation, traversability, (west - x0, east - x0, south - y0, north - y0), pixel, step
 
 
 # --- tables ------------------------------------------------------------------------------------------
