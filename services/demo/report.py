@@ -950,7 +950,7 @@ def _terrain_panel(demo: Demo) -> str:
     tint = left.imshow(elevation, cmap="terrain", alpha=0.35, extent=extent, interpolation="nearest")
     fig.colorbar(tint, ax=left, label="elevation (m)", shrink=0.85)
     native = pixel / step
-    left.set_title(f"hillshade, {native:g} m cells" + (f" (every {step}th drawn)" if step > 1 else ""))
+    left.set_title(f"hillshade, {native:g} m cells" + (f" (1 in {step} drawn)" if step > 1 else ""))
     if traversability is None:
         right.text(0.5, 0.5, "dem.tif has no traversability band", ha="center", transform=right.transAxes)
     else:
