@@ -233,14 +233,22 @@ def test_height_offset_measures_the_vertical_bias():
     assert offset == pytest.approx(1.5, abs=0.05) and cells > 100
 
 
-def test_a_missing_cloud_gets_a_note_instead_of_an_exception(demo_folder, tmp_path):
+def test_missing_and_damaged_inputs_become_notes_that_name_them(demo_folder, tmp_path):
+    """The demo writes the report after a failed check too: what it cannot read is said, the rest drawn."""
     folder = shutil.copytree(demo_folder, tmp_path / "demo")
     (folder / "agents" / "radar0" / "raw.laz").unlink()
     (folder / "agents" / "fw0" / "registered.laz").write_bytes(b"LASF but not really a LAZ file")
+    (folder / "summary.json").write_text('{"mission": ')
+    (folder / "dem.tif").write_bytes(b"II*\x00 truncated")
     page = write_report(folder).read_text()
     assert re.search(r'class="missing">agents/radar0/raw\.laz is missing', page)
     assert re.search(r'class="missing">agents/fw0/registered\.laz cannot be read', page)
-    assert len(images(page)) == 5  # the other clouds are still drawn, and fw0's profile before registration
+    assert "summary.json cannot be read" in page
+    assert "dem.tif cannot be read" in page
+    # the plan, the other clouds and fw0's profile before registration are still drawn; no terrain, no timeline
+    assert len(images(page)) == 3
+    # with no summary to tell the biases, the plan's first agent is the reference
+    assert re.search(r"<td>rmax0 − fw0</td><td>-1\.[0-9]+ m", page)
 
 
 def test_a_folder_with_nothing_in_it_still_gets_a_report(tmp_path):
@@ -253,16 +261,6 @@ def test_a_summary_of_the_wrong_shape_is_named(tmp_path):
     (tmp_path / "summary.json").write_text(json.dumps({"mission": {"state": "failed"}, "agents": 3}))
     page = write_report(tmp_path).read_text()
     assert "no table: summary.json&#x27;s &#x27;agents&#x27; is a number, not a list" in page
-
-
-def test_damaged_summary_and_dem_are_named(demo_folder, tmp_path):
-    folder = shutil.copytree(demo_folder, tmp_path / "demo")
-    (folder / "summary.json").write_text('{"mission": ')
-    (folder / "dem.tif").write_bytes(b"II*\x00 truncated")
-    page = write_report(folder).read_text()
-    assert "summary.json cannot be read" in page
-    assert "dem.tif cannot be read" in page
-    assert len(images(page)) == 3  # plan, clouds, profiles: no terrain, no timeline
 
 
 def test_python_m_writes_the_report_of_a_folder(tmp_path):
