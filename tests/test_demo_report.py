@@ -114,7 +114,7 @@ def make_demo_folder(out: Path, points_per_m2: float = 0.6, seed: int = 0) -> Pa
     summary = {
         "mission": {
             "id": "m-0001",
-            "state": "succeeded",
+            "state": "done",
             "message": "",
             "duration_s": 96.4,
             "started_at": "2026-06-12T11:00:00+00:00",
@@ -132,7 +132,7 @@ def make_demo_folder(out: Path, points_per_m2: float = 0.6, seed: int = 0) -> Pa
             "robot_version": 7,
         },
         "checks": [
-            {"name": "mission-succeeded", "ok": True, "detail": "state succeeded"},
+            {"name": "mission-succeeded", "ok": True, "detail": "state done"},
             {"name": "residual-after<=0.2m", "ok": False, "detail": "radar0: 0.31 m"},
         ],
         "timeline": [
@@ -141,7 +141,7 @@ def make_demo_folder(out: Path, points_per_m2: float = 0.6, seed: int = 0) -> Pa
             *[{"t_s": 2.0 + i, "kind": "leaf-start", "agent": a, "text": "flying"} for i, a in enumerate(AGENTS)],
             *[{"t_s": 60.0 + 10 * i, "kind": "leaf-done", "agent": a, "text": "done"} for i, a in enumerate(AGENTS)],
             *[{"t_s": 15.0 + 11 * v, "kind": "map-version", "agent": None, "text": f"v{v + 1}"} for v in range(7)],
-            {"t_s": 96.4, "kind": "mission", "agent": None, "text": "succeeded"},
+            {"t_s": 96.4, "kind": "mission", "agent": None, "text": "done"},
         ],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -205,7 +205,8 @@ def test_the_tables_hold_each_agent_the_map_and_each_check(report):
         assert re.search(rf"<tr><td>.*{agent}</td><td>", report), agent
     assert "+2.00, -1.00, +1.50" in report  # fw0's bias, east, north, up
     assert "99.5 %" in report  # the map's coverage of the free region
-    assert re.search(r'class="ok">ok</span></td><td>mission-succeeded</td><td>state succeeded', report)
+    assert re.search(r'class="ok">ok</span></td><td>mission-succeeded</td><td>state done', report)
+    assert '<dt>state</dt><dd><span class="ok">done</span>' in report
     assert re.search(r'class="failed">failed</span></td><td>residual-after&lt;=0.2m</td><td>radar0: 0.31 m', report)
     assert "1 of 2 checks failed" in report
     assert 'class="missing"' not in report  # every input was there

@@ -1238,7 +1238,8 @@ def _mission_block(demo: Demo, mission: dict) -> str:
         )
     else:
         verdict = f'<span class="ok">all {len(checks)} checks passed</span>'
-    state_class = "ok" if state in ("succeeded", "done", "completed") else "failed"
+    # services.store.MissionState's ends: done, or failed and aborted; a state on the way is shown plain
+    state_class = "ok" if state == "done" else "failed" if state in ("failed", "aborted") else "plain"
     duration = mission.get("duration_s")
     items = [
         ("mission", _text(mission.get("id"))),
