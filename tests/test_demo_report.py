@@ -114,7 +114,7 @@ def make_demo_folder(out: Path, points_per_m2: float = 0.6, seed: int = 0) -> Pa
     summary = {
         "mission": {
             "id": "m-0001",
-            "state": "succeeded",
+            "state": "done",
             "message": "",
             "duration_s": 96.4,
             "started_at": "2026-06-12T11:00:00+00:00",
@@ -132,7 +132,7 @@ def make_demo_folder(out: Path, points_per_m2: float = 0.6, seed: int = 0) -> Pa
             "robot_version": 7,
         },
         "checks": [
-            {"name": "mission-succeeded", "ok": True, "detail": "state succeeded"},
+            {"name": "mission-succeeded", "ok": True, "detail": "state done"},
             {"name": "residual-after<=0.2m", "ok": False, "detail": "radar0: 0.31 m"},
         ],
         "timeline": [
@@ -141,7 +141,7 @@ def make_demo_folder(out: Path, points_per_m2: float = 0.6, seed: int = 0) -> Pa
             *[{"t_s": 2.0 + i, "kind": "leaf-start", "agent": a, "text": "flying"} for i, a in enumerate(AGENTS)],
             *[{"t_s": 60.0 + 10 * i, "kind": "leaf-done", "agent": a, "text": "done"} for i, a in enumerate(AGENTS)],
             *[{"t_s": 15.0 + 11 * v, "kind": "map-version", "agent": None, "text": f"v{v + 1}"} for v in range(7)],
-            {"t_s": 96.4, "kind": "mission", "agent": None, "text": "succeeded"},
+            {"t_s": 96.4, "kind": "mission", "agent": None, "text": "done"},
         ],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -189,7 +189,7 @@ def images(page: str) -> list[bytes]:
 def test_the_report_is_one_file_that_needs_no_network(demo_folder, report):
     assert (demo_folder / "report.html").is_file()
     assert not re.search(r'(src|href)\s*=\s*["\']?\s*(https?:)?//', report, re.IGNORECASE)
-    assert "<script" not in report.lower()
+    assert "<script" not in report.lower() and "url(" not in report  # no code, no fetched style
     assert not list(demo_folder.glob(".report.html*"))  # the temporary file of the atomic write is gone
 
 
@@ -205,7 +205,8 @@ def test_the_tables_hold_each_agent_the_map_and_each_check(report):
         assert re.search(rf"<tr><td>.*{agent}</td><td>", report), agent
     assert "+2.00, -1.00, +1.50" in report  # fw0's bias, east, north, up
     assert "99.5 %" in report  # the map's coverage of the free region
-    assert re.search(r'class="ok">ok</span></td><td>mission-succeeded</td><td>state succeeded', report)
+    assert re.search(r'class="ok">ok</span></td><td>mission-succeeded</td><td>state done', report)
+    assert '<dt>state</dt><dd><span class="ok">done</span>' in report
     assert re.search(r'class="failed">failed</span></td><td>residual-after&lt;=0.2m</td><td>radar0: 0.31 m', report)
     assert "1 of 2 checks failed" in report
     assert 'class="missing"' not in report  # every input was there
@@ -219,6 +220,8 @@ def test_the_profiles_show_the_vertical_bias_before_and_not_after(report):
         before, after = float(found[1]), float(found[2])
         assert before == pytest.approx(bias_up, abs=0.15)
         assert abs(after) < 0.1
+    # the buildings astride both borders are where the profiles cut: a horizontal shift shows there too
+    assert report.count("up a roof&#x27;s edge</td>") == 2
 
 
 def test_height_offset_measures_the_vertical_bias():
@@ -231,14 +234,22 @@ def test_height_offset_measures_the_vertical_bias():
     assert offset == pytest.approx(1.5, abs=0.05) and cells > 100
 
 
-def test_a_missing_cloud_gets_a_note_instead_of_an_exception(demo_folder, tmp_path):
+def test_missing_and_damaged_inputs_become_notes_that_name_them(demo_folder, tmp_path):
+    """The demo writes the report after a failed check too: what it cannot read is said, the rest drawn."""
     folder = shutil.copytree(demo_folder, tmp_path / "demo")
     (folder / "agents" / "radar0" / "raw.laz").unlink()
     (folder / "agents" / "fw0" / "registered.laz").write_bytes(b"LASF but not really a LAZ file")
+    (folder / "summary.json").write_text('{"mission": ')
+    (folder / "dem.tif").write_bytes(b"II*\x00 truncated")
     page = write_report(folder).read_text()
     assert re.search(r'class="missing">agents/radar0/raw\.laz is missing', page)
     assert re.search(r'class="missing">agents/fw0/registered\.laz cannot be read', page)
-    assert len(images(page)) == 5  # the other clouds are still drawn, and fw0's profile before registration
+    assert "summary.json cannot be read" in page
+    assert "dem.tif cannot be read" in page
+    # the plan, the other clouds and fw0's profile before registration are still drawn; no terrain, no timeline
+    assert len(images(page)) == 3
+    # with no summary to tell the biases, the plan's first agent is the reference
+    assert re.search(r"<td>rmax0 − fw0</td><td>-1\.[0-9]+ m", page)
 
 
 def test_a_folder_with_nothing_in_it_still_gets_a_report(tmp_path):
@@ -247,14 +258,10 @@ def test_a_folder_with_nothing_in_it_still_gets_a_report(tmp_path):
     assert images(page) == []
 
 
-def test_damaged_summary_and_dem_are_named(demo_folder, tmp_path):
-    folder = shutil.copytree(demo_folder, tmp_path / "demo")
-    (folder / "summary.json").write_text('{"mission": ')
-    (folder / "dem.tif").write_bytes(b"II*\x00 truncated")
-    page = write_report(folder).read_text()
-    assert "summary.json cannot be read" in page
-    assert "dem.tif cannot be read" in page
-    assert len(images(page)) == 3  # plan, clouds, profiles: no terrain, no timeline
+def test_a_summary_of_the_wrong_shape_is_named(tmp_path):
+    (tmp_path / "summary.json").write_text(json.dumps({"mission": {"state": "failed"}, "agents": 3}))
+    page = write_report(tmp_path).read_text()
+    assert "no table: summary.json&#x27;s &#x27;agents&#x27; is a number, not a list" in page
 
 
 def test_python_m_writes_the_report_of_a_folder(tmp_path):

@@ -65,6 +65,7 @@ AGENT_COLOURS = (
 )
 NO_FLY_COLOUR = "#d62728"
 DPI = 100
+PNG_COMPRESSION = 3  # zlib level: a third of the time of the default 6, for a few per cent more bytes
 
 
 class Unavailable(Exception):
@@ -141,8 +142,12 @@ class Demo:
         summary, summary_problem = _try(lambda: _summary(root))
         plan, plan_problem = _try(lambda: _features(root, "plan.geojson"))
         agents = _agent_names(root, summary, plan)
-        crs = _map_crs(root, agents, plan)
-        return cls(root, summary, summary_problem, plan, plan_problem, agents, crs, _plot_origin(root, plan, crs))
+        try:
+            crs = _map_crs(root, agents, plan)
+            origin = _plot_origin(root, agents, plan, crs)
+        except Exception:  # a region pyproj cannot place: the map panels say they lack a CRS, the rest is drawn
+            crs, origin = None, None
+        return cls(root, summary, summary_problem, plan, plan_problem, agents, crs, origin)
 
     def colour(self, agent: str) -> str:
         index = self.agents.index(agent) if agent in self.agents else len(self.agents)
@@ -193,7 +198,7 @@ class Demo:
         for feature in self.plan:
             props = feature.get("properties") or {}
             if props.get("role") == "part" and props.get("agent"):
-                parts.setdefault(props["agent"], []).append(self.to_plot(shapely.geometry.shape(feature["geometry"])))
+                parts.setdefault(props["agent"], []).append(self.to_plot(_shape(feature, "plan.geojson")))
         return {agent: shapely.union_all(geoms) for agent, geoms in parts.items()}
 
     def axis_labels(self, ax) -> None:
@@ -221,11 +226,25 @@ def _json(root: Path, name: str) -> Any:
         raise Unavailable(f"{name} cannot be read: {exc}") from exc
 
 
+# summary.json's sections and what each must be (the demo's contract); a missing one is only missing
+SUMMARY_SECTIONS = {"mission": dict, "agents": list, "map": dict, "checks": list, "timeline": list}
+
+
 def _summary(root: Path) -> dict:
     summary = _json(root, "summary.json")
     if not isinstance(summary, dict):
-        raise Unavailable(f"summary.json holds a {type(summary).__name__}, not an object")
+        raise Unavailable(f"summary.json holds {_json_kind(summary)}, not an object")
+    for key, kind in SUMMARY_SECTIONS.items():
+        if summary.get(key) is not None and not isinstance(summary[key], kind):
+            found = _json_kind(summary[key])
+            raise Unavailable(f"summary.json's {key!r} is {found}, not {_json_kind(kind())}")
     return summary
+
+
+def _json_kind(value: Any) -> str:
+    """What a JSON value is, in JSON's words."""
+    kinds = {bool: "true or false", dict: "an object", list: "a list", str: "a string", type(None): "null"}
+    return kinds.get(type(value), "a number")
 
 
 def _features(root: Path, name: str) -> list[dict]:
@@ -233,17 +252,14 @@ def _features(root: Path, name: str) -> list[dict]:
     features = collection.get("features") if isinstance(collection, dict) else None
     if not isinstance(features, list):
         raise Unavailable(f"{name} is not a GeoJSON FeatureCollection")
-    return [f for f in features if isinstance(f, dict) and isinstance(f.get("geometry"), dict)]
+    kept = [f for f in features if isinstance(f, dict) and isinstance(f.get("geometry"), dict)]
+    return [{**f, "properties": f.get("properties") if isinstance(f.get("properties"), dict) else {}} for f in kept]
 
 
 def _agent_names(root: Path, summary: dict | None, plan: list[dict] | None) -> list[str]:
     """Every agent any input names, in the summary's order, then the plan's, then the folders'."""
     names = [row.get("agent") for row in (summary or {}).get("agents") or [] if isinstance(row, dict)]
-    names += [
-        (f.get("properties") or {}).get("agent")
-        for f in plan or []
-        if (f.get("properties") or {}).get("role") == "part"
-    ]
+    names += [f["properties"].get("agent") for f in plan or [] if f["properties"].get("role") == "part"]
     folder = root / "agents"
     names += sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
     return list(dict.fromkeys(str(n) for n in names if n))
@@ -277,25 +293,48 @@ def _map_crs(root: Path, agents: list[str], plan: list[dict] | None):
     return None
 
 
-def _region(plan: list[dict] | None):
+def _shape(feature: dict, name: str):
+    """A GeoJSON feature's geometry as shapely's; Unavailable, naming the file, when it is damaged."""
     import shapely
 
+    try:
+        return shapely.geometry.shape(feature["geometry"])
+    except Exception as exc:  # shapely raises its own kinds and ValueError, TypeError, KeyError for bad JSON
+        raise Unavailable(f"{name} holds a damaged geometry: {type(exc).__name__}: {exc}") from exc
+
+
+def _region(plan: list[dict] | None):
+
     for feature in plan or []:
-        if (feature.get("properties") or {}).get("role") == "region":
-            return shapely.geometry.shape(feature["geometry"])
+        if feature["properties"].get("role") == "region":
+            try:
+                return _shape(feature, "plan.geojson")
+            except Unavailable:  # the plan panel says so when it draws it
+                return None
     return None
 
 
-def _plot_origin(root: Path, plan: list[dict] | None, crs) -> tuple[float, float] | None:
-    """The region's south-west corner in the map CRS, rounded down to 10 m: UTM numbers are too large to read."""
-    if crs is None:
-        return None
-    region = _region(plan)
-    if region is None:
-        return None  # set from the first cloud read, if any
-    from mapping.geo import geometry_lonlat2utm
+def _plot_origin(root: Path, agents: list[str], plan: list[dict] | None, crs) -> tuple[float, float] | None:
+    """The region's south-west corner in the map CRS, else the first cloud's, rounded down to 10 m: UTM numbers
+    are too large to read on an axis. None without either (the DEM's corner will do)."""
+    import laspy
 
-    west, south, _, _ = geometry_lonlat2utm(region, crs).bounds
+    region = _region(plan)
+    west = south = math.nan
+    if region is not None and crs is not None:
+        from mapping.geo import geometry_lonlat2utm
+
+        west, south, _, _ = geometry_lonlat2utm(region, crs).bounds
+    for path in [root / "agents" / a / f"{stage}.laz" for a in agents for stage in Clouds.STAGES]:
+        if math.isfinite(west) and math.isfinite(south):
+            break
+        try:
+            with laspy.open(path) as reader:
+                west, south = (float(v) for v in reader.header.mins[:2])
+        except Exception:  # missing or damaged: the next one
+            continue
+    if not (math.isfinite(west) and math.isfinite(south)):
+        return None
     return (math.floor(west / 10.0) * 10.0, math.floor(south / 10.0) * 10.0)
 
 
@@ -368,7 +407,7 @@ class Clouds:
     def get(self, agent: str, stage: str) -> CloudSample:
         """The agent's `stage` cloud, or Unavailable saying why not."""
         self._read_all()
-        value = self._read[(agent, stage)]
+        value = self._read.get((agent, stage), f"agents/{agent}/{stage}.laz is missing")
         if isinstance(value, str):
             raise Unavailable(value)
         return value
@@ -421,12 +460,7 @@ class Clouds:
         try:
             with laspy.open(path) as reader:
                 count = int(reader.header.point_count)
-                if self.demo.origin is None:  # no region: the first cloud's corner is the origin
-                    self.demo.origin = (
-                        math.floor(reader.header.mins[0] / 10.0) * 10.0,
-                        math.floor(reader.header.mins[1] / 10.0) * 10.0,
-                    )
-                x0, y0 = self.demo.origin
+                x0, y0 = self.demo.origin or (0.0, 0.0)  # None only when no cloud's header could be read
                 for chunk in reader.chunk_iterator(READ_CHUNK_POINTS):
                     xyz = np.column_stack([np.asarray(chunk.x) - x0, np.asarray(chunk.y) - y0, np.asarray(chunk.z)])
                     samples.append(xyz[rng.random(len(xyz)) < fraction])
@@ -452,7 +486,7 @@ def _figure(**kwargs):
 
 def _img(fig, alt: str) -> str:
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI)
+    fig.savefig(buffer, format="png", dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESSION})
     data = base64.b64encode(buffer.getvalue()).decode("ascii")
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
 
@@ -474,8 +508,6 @@ def _add_polygon(ax, geom, **style) -> None:
 
 
 def _plan_panel(demo: Demo) -> str:
-    import shapely
-
     if demo.plan is None:
         raise Unavailable(f"the plan cannot be drawn: {demo.plan_problem}")
     notes: list[str] = []
@@ -488,7 +520,11 @@ def _plan_panel(demo: Demo) -> str:
     for feature in demo.plan:
         props = feature.get("properties") or {}
         role, agent = props.get("role"), props.get("agent")
-        geom = demo.to_plot(shapely.geometry.shape(feature["geometry"]))
+        try:
+            geom = demo.to_plot(_shape(feature, "plan.geojson"))
+        except Unavailable as exc:  # one damaged feature: the others are still drawn
+            notes.append(f"{exc} (role {role!r})")
+            continue
         if role == "part" and agent:
             colour = demo.colour(agent)
             _add_polygon(ax, geom, facecolor=colour, alpha=0.22, edgecolor=colour, lw=1.0)
@@ -503,7 +539,8 @@ def _plan_panel(demo: Demo) -> str:
     for agent in demo.agents:
         path = demo.root / "agents" / agent / "track.geojson"
         try:
-            lines = [demo.to_plot(shapely.geometry.shape(f["geometry"])) for f in _features(demo.root, demo.rel(path))]
+            name = demo.rel(path)
+            lines = [demo.to_plot(_shape(f, name)) for f in _features(demo.root, name)]
         except Unavailable as exc:
             notes.append(f"{agent}'s track: {exc}")
             continue
@@ -861,7 +898,7 @@ def _profile_panel(demo: Demo, clouds: Clouds) -> str:
             for ax in row:
                 ax.set_ylim(low - pad, high + pad)
                 ax.set_xlim(0, PROFILE_LENGTH_M)
-        row[1].legend(handles=_agent_handles(demo, [profile.partner, profile.agent]), loc="upper right", fontsize=9)
+        row[1].legend(handles=_agent_handles(demo, [profile.partner, profile.agent]), loc="best", fontsize=9)
     caption = (
         "<p>Each profile cuts the two clouds across the border of two agents' parts, where both saw the ground "
         "(its line is drawn on the top views above). Before registration the agent's GNSS bias shows as two surfaces "
@@ -899,19 +936,21 @@ def _terrain_panel(demo: Demo) -> str:
 
     from services.terrain_files import UNKNOWN_COLOUR
 
-    elevation, traversability, extent, pixel = _read_dem(demo)
+    elevation, traversability, extent, pixel, step = _read_dem(demo)
     finite = np.isfinite(elevation)
     if not finite.any():
         raise Unavailable("dem.tif has no cell with an elevation")
     shade = LightSource(azdeg=315, altdeg=45).hillshade(
         np.where(finite, elevation, np.nanmin(elevation)), vert_exag=1.0, dx=pixel, dy=pixel
     )
-    fig = _figure(figsize=(14, 6), layout="constrained")
+    width, height = extent[1] - extent[0], extent[3] - extent[2]
+    fig = _figure(figsize=(14, float(np.clip(6.0 * height / max(width, 1.0) + 1.3, 3.5, 9.0))), layout="constrained")
     left, right = fig.subplots(1, 2, sharex=True, sharey=True)
     left.imshow(np.where(finite, shade, np.nan), cmap="gray", extent=extent, interpolation="nearest")
     tint = left.imshow(elevation, cmap="terrain", alpha=0.35, extent=extent, interpolation="nearest")
     fig.colorbar(tint, ax=left, label="elevation (m)", shrink=0.85)
-    left.set_title(f"hillshade, {pixel:g} m cells")
+    native = pixel / step
+    left.set_title(f"hillshade, {native:g} m cells" + (f" (1 in {step} drawn)" if step > 1 else ""))
     if traversability is None:
         right.text(0.5, 0.5, "dem.tif has no traversability band", ha="center", transform=right.transAxes)
     else:
@@ -937,8 +976,9 @@ def _colormap(name: str):
     return matplotlib.colormaps[name]
 
 
-def _read_dem(demo: Demo) -> tuple[np.ndarray, np.ndarray | None, tuple, float]:
-    """Elevation and traversability (NaN where nodata) decimated for drawing, their extent, the drawn cell size."""
+def _read_dem(demo: Demo) -> tuple[np.ndarray, np.ndarray | None, tuple, float, int]:
+    """Elevation and traversability (NaN where nodata) decimated for drawing, their extent, the drawn cell size,
+    and the decimation step."""
     import rasterio
 
     path = demo.root / "dem.tif"
@@ -964,7 +1004,7 @@ def _read_dem(demo: Demo) -> tuple[np.ndarray, np.ndarray | None, tuple, float]:
     if demo.origin is None:
         demo.origin = (math.floor(west / 10.0) * 10.0, math.floor(south / 10.0) * 10.0)
     x0, y0 = demo.origin
-    return elevation, traversability, (west - x0, east - x0, south - y0, north - y0), pixel
+    return elevation, traversability, (west - x0, east - x0, south - y0, north - y0), pixel, step
 
 
 # --- tables ------------------------------------------------------------------------------------------
@@ -1198,7 +1238,8 @@ def _mission_block(demo: Demo, mission: dict) -> str:
         )
     else:
         verdict = f'<span class="ok">all {len(checks)} checks passed</span>'
-    state_class = "ok" if state in ("succeeded", "done", "completed") else "failed"
+    # services.store.MissionState's ends: done, or failed and aborted; a state on the way is shown plain
+    state_class = "ok" if state == "done" else "failed" if state in ("failed", "aborted") else "plain"
     duration = mission.get("duration_s")
     items = [
         ("mission", _text(mission.get("id"))),
