@@ -3,7 +3,7 @@
 Every version received is written as `DIR/v<NNNN>/{dem.tif, cloud.laz,
 version.json}`, staged so that it is whole or absent (services.map_files).
 `get` asks the queryables once (the latest version, or its crop to
---bbox); `follow` subscribes to both layers through the latest publishers'
+--bbox: a storage's answer, the whole version, is cropped here); `follow` subscribes to both layers through the latest publishers'
 caches, so a robot that joins late gets the latest version at once, pairs
 cloud and dem by their map_version, and stops after writing a final one.
 
@@ -116,6 +116,11 @@ def map_get_command(
                 fail(f"the maps service kept publishing new versions of {mission} between its two layers; try again")
     except BusError as exc:
         fail(str(exc))
+    if box is not None:  # a storage (the router's, deploy/zenohd.json5) replies its whole latest sample: crop it too
+        try:
+            version = version.cropped(box)
+        except PayloadError as exc:
+            fail(str(exc), code=5)
     _write(out, version, box)
 
 

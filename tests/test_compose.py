@@ -1,22 +1,35 @@
-"""docker-compose.yml: every skyfuse command in it parses against the real CLI, and every file it names exists.
+"""docker-compose.yml and deploy/: every skyfuse command parses against the real CLI, every file it names exists,
+and the router's config (zenoh's own parser) keeps the maps in a storage.
 
-Docker is not on the test machines, so the containers are not run here; the
-deployment itself is `tests/test_deployment.py`, the same processes on loopback.
+Docker is not on the test machines, so the containers are not run here; the deployment itself is
+`tests/test_deployment.py`, the same processes on loopback. What the router's storage adds, a map that
+`skyfuse map get` still gets while the maps service is away, is run here against a stand-in for the storage.
 """
 
 from __future__ import annotations
 
+import json
 import shlex
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import pytest
 import typer
 import yaml
+import zenoh
 
 from services.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+ROUTER_CONFIG = ROOT / "deploy" / "zenohd.json5"
+WAIT_S = 60.0  # a CLI process under the load of a shared 2-core machine
 
 
 def _skyfuse_args(service: dict) -> list[str]:
@@ -60,3 +73,110 @@ def test_every_bus_process_connects_to_the_router_and_each_vehicle_to_its_agent(
             agent = args[args.index("--mavlink") + 1].split(":")[1]
             assert agent in COMPOSE["services"], (name, agent)
             assert "udpin:0.0.0.0:14550" in SKYFUSE[agent], agent
+
+
+# the router's config
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "deploy").glob("*.json5")), ids=lambda p: p.name)
+def test_each_router_config_parses_listens_without_scouting_and_stores_the_maps(path):
+    from services.bus.keys import Keys
+
+    config = zenoh.Config.from_file(str(path))  # zenoh's parser: JSON5, and every core key checked by name
+    value = lambda key: json.loads(config.get_json(key))
+    assert value("mode") == "router"
+    assert value("listen/endpoints") == ["tcp/0.0.0.0:7447"]
+    assert value("scouting/multicast/enabled") is False
+    assert value("timestamping/enabled")["router"] is True  # a storage keeps samples by their timestamps
+    manager = value("plugins/storage_manager")
+    assert manager["__required__"] is True
+    [storage] = manager["storages"].values()
+    assert storage == {"key_expr": "skyfuse/maps/**", "volume": "memory"}
+    stored = zenoh.KeyExpr(storage["key_expr"])
+    for layer in ("cloud", "dem"):
+        assert stored.includes(zenoh.KeyExpr(Keys().map("m1", layer)))
+    assert not stored.intersects(zenoh.KeyExpr(Keys().cloud("m1", "rmax0", 0)))  # only the maps: chunks pass by
+
+
+# the storage: a map version outlives the maps service
+
+
+@contextmanager
+def _storage_stand_in(bus, key_expr: str) -> Iterator[dict]:
+    """What the router's memory storage does (zenoh-plugin-storage-manager): a subscriber on `key_expr` keeps
+    each key's latest sample; a queryable replies it as it came (payload, encoding, timestamp) on its key."""
+    latest: dict[str, tuple[bytes, zenoh.Encoding, object]] = {}
+    lock = threading.Lock()
+
+    def keep(sample: zenoh.Sample) -> None:
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                latest[str(sample.key_expr)] = (sample.payload.to_bytes(), sample.encoding, sample.timestamp)
+            else:
+                latest.pop(str(sample.key_expr), None)
+
+    def reply(query: zenoh.Query) -> None:
+        with query:
+            with lock:
+                matching = [(key, kept) for key, kept in latest.items() if query.key_expr.intersects(key)]
+            for key, (payload, encoding, timestamp) in matching:
+                query.reply(key, payload, encoding=encoding, timestamp=timestamp)
+
+    declared = [bus.session.declare_subscriber(key_expr, keep), bus.session.declare_queryable(key_expr, reply)]
+    try:
+        yield latest
+    finally:
+        for entity in reversed(declared):
+            entity.undeclare()
+
+
+def test_map_get_is_answered_by_the_routers_storage_while_the_maps_service_is_away(tmp_path):
+    import pyproj
+    import rasterio
+
+    from mapping.cloud import PointCloud
+    from services.bus.codec import Raster
+    from services.bus.session import BusConfig, Mode, open_session
+    from services.map_versions import MapVersion, MapVersionMeta
+    from services.maps_service import _encoded  # the layers exactly as the maps service publishes them
+    from tests.bus_peers import CLI_ENV, router_session
+
+    crs = pyproj.CRS.from_epsg(32633)
+    rows, cols, px, west, north = 6, 8, 2.0, 500_000.0, 6_480_012.0
+    elevation = np.arange(rows * cols, dtype=np.float32).reshape(rows, cols) + 100
+    bands = {"elevation": elevation, "variance": np.full_like(elevation, 0.01), "traversability": elevation / 200}
+    rng = np.random.default_rng(3)
+    xyz = np.column_stack([west + rng.uniform(0, 16, 400), north - rng.uniform(0, 12, 400), rng.normal(100, 1, 400)])
+    meta = MapVersionMeta(mission="m-kept", map_version=7, final=True, points=400)
+    version = MapVersion(meta, PointCloud(xyz, crs), Raster(bands, (west, px, 0.0, north, 0.0, -px), crs))
+    box = (500_003.0, 6_480_003.0, 500_009.0, 6_480_009.0)
+    storages = json.loads(zenoh.Config.from_file(str(ROUTER_CONFIG)).get_json("plugins/storage_manager/storages"))
+    [key_expr] = [storage["key_expr"] for storage in storages.values()]
+
+    with router_session() as router, _storage_stand_in(router, key_expr) as kept:
+        client = BusConfig(mode=Mode.client, connect=[router.endpoint])
+        with open_session(client) as maps:  # the maps service: its two latest publishers, then it goes away
+            for layer in ("cloud", "dem"):
+                encoded = _encoded(version, layer)
+                maps.latest_publisher(maps.keys.map(meta.mission, layer), encoded.encoding).put(encoded.payload)
+            deadline = time.monotonic() + WAIT_S
+            while len(kept) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+        assert sorted(kept) == ["skyfuse/maps/m-kept/cloud", "skyfuse/maps/m-kept/dem"]
+        assert all(timestamp is not None for *_, timestamp in kept.values())  # the router stamped them
+        asked = subprocess.run(
+            [sys.executable, "-m", "services.cli", "map", "get", "m-kept", "--out", str(tmp_path),
+             "--bbox", ",".join(map(str, box)), "-m", "client", "-e", router.endpoint],
+            capture_output=True, text=True, env=CLI_ENV, cwd=ROOT, timeout=WAIT_S,
+        )  # fmt: skip
+    assert asked.returncode == 0, asked.stderr
+    assert "map version 7 (final)" in asked.stdout, asked.stdout
+    # The storage holds the whole version; the client crops it to --bbox, as the maps service would have.
+    expected = version.cropped(box)
+    written = json.loads((tmp_path / "v0007" / "version.json").read_text())
+    assert (written["points"], written["dem_shape"]) == (len(expected.cloud), list(expected.dem.shape))
+    crop_west, _, _, crop_north, _, _ = expected.dem.geotransform
+    with rasterio.open(tmp_path / "v0007" / "dem.tif") as tif:
+        np.testing.assert_array_equal(tif.read(1), expected.dem.bands["elevation"])
+        assert tuple(tif.transform)[:6] == (px, 0.0, crop_west, 0.0, -px, crop_north)
+    assert 0 < written["points"] < 400 and expected.dem.shape[0] < rows and expected.dem.shape[1] < cols
