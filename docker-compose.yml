@@ -1,27 +1,39 @@
-# The services as separate containers around a Zenoh router (DESIGN.md): they
-# share nothing but the bus. Each skyfuse process is a Zenoh client of zenohd.
+# The system as separate containers around a Zenoh router (DESIGN.md): they share nothing but the bus.
+# Every skyfuse process is a Zenoh client of zenohd (-m client -e tcp/zenohd:7447), and each vehicle's
+# MAVLink link goes to its own agent only.
 #
-#   docker compose up -d                    # router, services, two simulated vehicles and their agents
-#   docker compose run --rm submit          # submit the Motala goal and follow it to the end
-#   docker compose run --rm robot           # a ground robot: every map version into ./out/robot
+#   docker compose up -d                     # router, services, three simulated vehicles and their agents
+#   docker compose run --rm submit           # submit the Motala goal and follow it to the end
+#   mkdir -p out/robot && MISSION=MID docker compose run --rm robot   # every map version into ./out/robot
 #
-# The vehicles are `skyfuse sitl` at the fleet's starts (examples/motala/fleet.yaml),
-# one home altitude for both: the simulated world's ground is there.
+# The router (deploy/zenohd.json5) keeps the latest map of each mission in a memory storage, so
+# `skyfuse map get` is answered while the maps service restarts. The mission store is the volume
+# `missions` (the operator's), the maps the volume `maps` (the maps service's own store: its version files
+# and numbering survive a restart); no other container mounts either.
+#
+# The vehicles are `skyfuse sitl` at the starts of examples/motala/fleet-radar.yaml, one home altitude for
+# all: the simulated world's ground is there. The LiDAR helicopter flies with an RTK-grade GNSS bias
+# (a few cm), the camera and radar vehicles with biases of 1–3 m.
 x-skyfuse: &skyfuse
   build: .
+  image: skyfuse:0.1.0
   depends_on: [zenohd]
   stop_signal: SIGTERM
+  restart: on-failure
 
 services:
   zenohd:
-    image: eclipse/zenoh:1.10.2
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    image: eclipse/zenoh:1.10.2 # the eclipse-zenoh Python package's version
+    command: ["-c", "/etc/zenoh/zenohd.json5"]
+    volumes: ["./deploy/zenohd.json5:/etc/zenoh/zenohd.json5:ro"]
     ports: ["7447:7447"]
+    restart: on-failure
 
   operator:
     <<: *skyfuse
-    command: ["skyfuse", "serve", "operator", "--store", "/data/missions.db", "-m", "client", "-e", "tcp/zenohd:7447"]
-    volumes: ["./out/operator:/data"]
+    command: ["skyfuse", "serve", "operator", "--store", "/data/missions/missions.db",
+              "-m", "client", "-e", "tcp/zenohd:7447"]
+    volumes: ["missions:/data/missions"]
 
   delegation:
     <<: *skyfuse
@@ -33,39 +45,60 @@ services:
 
   maps:
     <<: *skyfuse
-    command: ["skyfuse", "serve", "maps", "-m", "client", "-e", "tcp/zenohd:7447"]
+    command: ["skyfuse", "serve", "maps", "--store", "/data/maps/maps.db", "-m", "client", "-e", "tcp/zenohd:7447"]
+    volumes: ["maps:/data/maps"]
 
   sitl-rmax0:
     <<: *skyfuse
-    depends_on: []
+    depends_on: [agent-rmax0] # its agent's name resolves once that container runs
     command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-rmax0:14550", "--speedup", "10",
-              "--home", "58.5295,14.9990,100"]
+              "--platform", "rmax", "--sysid", "1", "--home", "58.5295,14.9990,100", "--gnss-bias", "0.02,-0.02,0.03"]
 
   agent-rmax0:
     <<: *skyfuse
-    command: ["skyfuse", "agent", "--fleet", "examples/motala/fleet.yaml", "--id", "rmax0",
-              "--mavlink", "udpin:0.0.0.0:14550", "-m", "client", "-e", "tcp/zenohd:7447"]
+    command: ["skyfuse", "agent", "--fleet", "examples/motala/fleet-radar.yaml", "--id", "rmax0",
+              "-c", "examples/motala/demo/agent-lidar.yaml", "--mavlink", "udpin:0.0.0.0:14550",
+              "--heartbeat-timeout", "60", "-m", "client", "-e", "tcp/zenohd:7447"]
 
   sitl-fw0:
     <<: *skyfuse
-    depends_on: []
-    command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-fw0:14550", "--speedup", "10", "--platform", "techpod",
-              "--home", "58.5395,15.0250,100", "--sysid", "2"]
+    depends_on: [agent-fw0]
+    command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-fw0:14550", "--speedup", "10",
+              "--platform", "techpod", "--sysid", "2", "--home", "58.5395,15.0250,100", "--gnss-bias", "1.6,-1.2,0.5"]
 
   agent-fw0:
     <<: *skyfuse
-    command: ["skyfuse", "agent", "--fleet", "examples/motala/fleet.yaml", "--id", "fw0",
-              "--mavlink", "udpin:0.0.0.0:14550", "-m", "client", "-e", "tcp/zenohd:7447"]
+    command: ["skyfuse", "agent", "--fleet", "examples/motala/fleet-radar.yaml", "--id", "fw0",
+              "-c", "examples/motala/demo/agent-camera.yaml", "--mavlink", "udpin:0.0.0.0:14550",
+              "--heartbeat-timeout", "60", "-m", "client", "-e", "tcp/zenohd:7447"]
+
+  sitl-radar0:
+    <<: *skyfuse
+    depends_on: [agent-radar0]
+    command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-radar0:14550", "--speedup", "10",
+              "--platform", "quad", "--sysid", "3", "--home", "58.5290,15.0080,100", "--gnss-bias", "-1.1,2.3,-0.4"]
+
+  agent-radar0:
+    <<: *skyfuse
+    command: ["skyfuse", "agent", "--fleet", "examples/motala/fleet-radar.yaml", "--id", "radar0",
+              "-c", "examples/motala/demo/agent-radar.yaml", "--mavlink", "udpin:0.0.0.0:14550",
+              "--heartbeat-timeout", "60", "-m", "client", "-e", "tcp/zenohd:7447"]
 
   submit:
     <<: *skyfuse
     profiles: [clients]
+    restart: "no"
     command: ["skyfuse", "submit", "examples/motala/goal.json", "--wait", "--timeout", "1800",
               "-m", "client", "-e", "tcp/zenohd:7447"]
 
   robot:
     <<: *skyfuse
     profiles: [clients]
+    restart: "no"
     command: ["sh", "-c", "exec skyfuse map follow \"$$MISSION\" --out /robot -m client -e tcp/zenohd:7447"]
     environment: ["MISSION"]
     volumes: ["./out/robot:/robot"]
+
+volumes:
+  missions:
+  maps:

@@ -1,5 +1,6 @@
-"""docker-compose.yml and deploy/: every skyfuse command parses against the real CLI, every file it names exists,
-and the router's config (zenoh's own parser) keeps the maps in a storage.
+"""docker-compose.yml and deploy/: every command parses against the real CLI, every bus process is a client of the
+router, every image is built or pinned, the router's config (zenoh's own parser) keeps the maps in a storage,
+every file a command names exists in the image, and no two containers share a volume.
 
 Docker is not on the test machines, so the containers are not run here; the deployment itself is
 `tests/test_deployment.py`, the same processes on loopback. What the router's storage adds, a map that
@@ -8,7 +9,9 @@ Docker is not on the test machines, so the containers are not run here; the depl
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
+import re
 import shlex
 import subprocess
 import sys
@@ -24,11 +27,18 @@ import typer
 import yaml
 import zenoh
 
+from delegation.profiles import Fleet
 from services.cli import app
+from services.inputs import read_model
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+SERVICES: dict[str, dict] = COMPOSE["services"]
+ROUTER = "zenohd"
 ROUTER_CONFIG = ROOT / "deploy" / "zenohd.json5"
+ROUTER_ENDPOINT = "tcp/zenohd:7447"
+DOCKERFILE = (ROOT / "Dockerfile").read_text()
+DEMO_CONFIGS = "examples/motala/demo/"  # the agents' AgentConfig files, written with `skyfuse demo`
 WAIT_S = 60.0  # a CLI process under the load of a shared 2-core machine
 
 
@@ -40,7 +50,17 @@ def _skyfuse_args(service: dict) -> list[str]:
     return command[1:]
 
 
-SKYFUSE = {name: _skyfuse_args(s) for name, s in COMPOSE["services"].items() if name != "zenohd"}
+SKYFUSE = {name: _skyfuse_args(s) for name, s in SERVICES.items() if name != ROUTER}
+
+
+def _option(args: list[str], *flags: str) -> str | None:
+    for flag in flags:
+        if flag in args:
+            return args[args.index(flag) + 1]
+    return None
+
+
+# the commands
 
 
 @pytest.mark.parametrize("name", sorted(SKYFUSE))
@@ -57,22 +77,101 @@ def test_each_service_command_parses_with_the_cli(name):
     assert path == args[: len(path)] and not context.args, (path, context.args)
 
 
+def _copied_into_the_image(relative: str) -> bool:
+    top = relative.split("/")[0]
+    return re.search(rf"^COPY {re.escape(top)} {re.escape(top)}$", DOCKERFILE, re.MULTILINE) is not None
+
+
 @pytest.mark.parametrize("name", sorted(SKYFUSE))
 def test_files_a_service_reads_exist_in_the_image(name):
     for arg in SKYFUSE[name]:
-        if arg.startswith("examples/"):
-            assert (ROOT / arg).is_file(), (name, arg)
+        if not arg.startswith(("examples/", "deploy/")):
+            continue
+        assert _copied_into_the_image(arg), f"{name}: {arg} is not copied into the image"
+        if arg.startswith(DEMO_CONFIGS) and not (ROOT / arg).exists():
+            pytest.skip(f"{arg} comes with `skyfuse demo`, not in this checkout yet")
+        assert (ROOT / arg).is_file(), (name, arg)
+        if arg.startswith(DEMO_CONFIGS):
+            from agents.agent import AgentConfig
+
+            config = read_model(ROOT / arg, AgentConfig)  # a file the agent accepts, not only one that exists
+            assert config.sensor == Path(arg).stem.removeprefix("agent-"), (name, arg, config.sensor)
 
 
-def test_every_bus_process_connects_to_the_router_and_each_vehicle_to_its_agent():
-    for name, args in SKYFUSE.items():
-        if args[0] in ("serve", "agent", "submit", "map"):
-            assert args[args.index("-e") + 1] == "tcp/zenohd:7447", name
+def test_every_bus_process_is_a_client_of_the_router_and_each_vehicle_talks_to_its_agent_only():
     for name, args in SKYFUSE.items():
         if args[0] == "sitl":
-            agent = args[args.index("--mavlink") + 1].split(":")[1]
-            assert agent in COMPOSE["services"], (name, agent)
-            assert "udpin:0.0.0.0:14550" in SKYFUSE[agent], agent
+            continue
+        assert _option(args, "-m", "--mode") == "client", name
+        assert _option(args, "-e", "--connect") == ROUTER_ENDPOINT, name
+        assert _option(args, "-l", "--listen") is None, name  # a client listens on nothing: all goes by the router
+        assert ROUTER in SERVICES[name]["depends_on"], name
+    for name, args in SKYFUSE.items():
+        if args[0] == "sitl":
+            agent = _option(args, "--mavlink").split(":")[1]
+            assert agent == name.replace("sitl-", "agent-") and agent in SERVICES, (name, agent)
+            assert _option(SKYFUSE[agent], "--mavlink") == "udpin:0.0.0.0:14550", agent
+    router = SERVICES[ROUTER]
+    assert router["command"] == ["-c", "/etc/zenoh/zenohd.json5"]
+    assert "./deploy/zenohd.json5:/etc/zenoh/zenohd.json5:ro" in router["volumes"]
+
+
+def test_every_image_is_built_or_pinned_and_the_router_is_the_python_packages_zenoh():
+    for name, service in SERVICES.items():
+        image = service.get("image")
+        if "build" not in service:
+            assert image and re.fullmatch(r"[\w./-]+:\d[\w.-]*", image), f"{name}: image {image!r} is not pinned"
+        assert image is None or not image.endswith(":latest"), name
+    assert SERVICES[ROUTER]["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
+    project = SERVICES["operator"]["image"]
+    assert project == f"skyfuse:{importlib.metadata.version('skyfuse')}"
+    assert {s["image"] for n, s in SERVICES.items() if n != ROUTER} == {project}  # one Dockerfile, one image
+
+
+def test_no_two_containers_share_a_volume_and_the_stores_are_the_operators_and_the_maps_services():
+    owners: dict[str, list[str]] = {}
+    for name, service in SERVICES.items():
+        assert not set(service) & {"volumes_from", "network_mode", "ipc", "pid"}, name  # nothing shared beside
+        for volume in service.get("volumes", []):
+            owners.setdefault(volume.split(":")[0], []).append(name)
+    assert {source: names for source, names in owners.items() if len(names) > 1} == {}
+    assert owners["missions"] == ["operator"] and owners["maps"] == ["maps"]
+    assert set(COMPOSE["volumes"]) == {"missions", "maps"}
+    for role, volume in (("operator", "missions"), ("maps", "maps")):
+        store = _option(SKYFUSE[role], "--store")
+        mounted = [v.split(":")[1] for v in SERVICES[role]["volumes"] if v.startswith(f"{volume}:")]
+        assert Path(store).parent == Path(mounted[0]), role  # the store is on the volume, not in the container
+
+
+def test_three_vehicles_at_the_radar_fleets_starts_one_home_altitude_rtk_only_for_the_lidar():
+    fleet = read_model(ROOT / "examples/motala/fleet-radar.yaml", Fleet)
+    airframes = {"rotary-wing": "rmax", "fixed-wing": "techpod", "multicopter": "quad"}
+    sensors = {"rmax0": "lidar", "fw0": "camera", "radar0": "radar"}
+    altitudes, sysids = set(), set()
+    for profile in fleet.agents:
+        agent, sitl = SKYFUSE[f"agent-{profile.id}"], SKYFUSE[f"sitl-{profile.id}"]
+        assert _option(agent, "--fleet") == "examples/motala/fleet-radar.yaml" and _option(agent, "--id") == profile.id
+        assert _option(agent, "-c", "--config") == f"{DEMO_CONFIGS}agent-{sensors[profile.id]}.yaml"
+        assert profile.sensors[0].type == sensors[profile.id]
+        lat, lon, alt = (float(v) for v in _option(sitl, "--home").split(","))
+        assert (lat, lon) == (profile.start.lat, profile.start.lon), profile.id
+        assert _option(sitl, "--platform") == airframes[profile.platform], profile.id
+        altitudes.add(alt)
+        sysids.add(_option(sitl, "--sysid"))
+        bias = np.linalg.norm([float(v) for v in _option(sitl, "--gnss-bias").split(",")])
+        assert bias <= 0.05 if profile.id == "rmax0" else 1.0 <= bias <= 3.0, (profile.id, bias)
+    assert len(fleet.agents) == 3 and len(altitudes) == 1 and len(sysids) == 3
+    assert sum(args[0] == "sitl" for args in SKYFUSE.values()) == 3
+
+
+def test_the_dockerfile_installs_the_project_without_its_test_extra_and_runs_as_another_user():
+    assert re.search(r"^FROM python:3\.11-slim-\w+$", DOCKERFILE, re.MULTILINE)  # pyproject: requires-python >= 3.11
+    assert re.search(r"pip install --no-cache-dir \.( |$)", DOCKERFILE, re.MULTILINE)  # `.`, not `.[test]`
+    assert "libusb-1.0-0" in DOCKERFILE  # open3d's libOpen3D links it
+    user = re.findall(r"^USER (\S+)$", DOCKERFILE, re.MULTILINE)
+    assert user and user[-1] not in ("root", "0")
+    for package in ("tst", "delegation", "agents", "mapping", "registration", "services"):  # pyproject's packages
+        assert _copied_into_the_image(package), package
 
 
 # the router's config
