@@ -12,8 +12,10 @@
 # and numbering survive a restart); no other container mounts either.
 #
 # The vehicles are `skyfuse sitl` at the starts of examples/motala/fleet-radar.yaml, one home altitude for
-# all: the simulated world's ground is there. The LiDAR helicopter flies with an RTK-grade GNSS bias
-# (a few cm), the camera and radar vehicles with biases of 1–3 m.
+# all: the simulated world's ground is there. Each process reads the settings `skyfuse demo` flies with
+# (examples/motala/demo/): sitl-<agent>.yaml the vehicle's GNSS bias (RTK-grade for the LiDAR helicopter,
+# 1–3 m for the camera and radar vehicles), agent-<sensor>.yaml the agent's, registration.yaml and maps.yaml
+# the services'.
 x-skyfuse: &skyfuse
   build: .
   image: skyfuse:0.1.0
@@ -41,18 +43,21 @@ services:
 
   registration:
     <<: *skyfuse
-    command: ["skyfuse", "serve", "registration", "-m", "client", "-e", "tcp/zenohd:7447"]
+    command: ["skyfuse", "serve", "registration", "--registration-config", "examples/motala/demo/registration.yaml",
+              "-m", "client", "-e", "tcp/zenohd:7447"]
 
   maps:
     <<: *skyfuse
-    command: ["skyfuse", "serve", "maps", "--store", "/data/maps/maps.db", "-m", "client", "-e", "tcp/zenohd:7447"]
+    command: ["skyfuse", "serve", "maps", "--store", "/data/maps/maps.db",
+              "--maps-config", "examples/motala/demo/maps.yaml", "-m", "client", "-e", "tcp/zenohd:7447"]
     volumes: ["maps:/data/maps"]
 
   sitl-rmax0:
     <<: *skyfuse
     depends_on: [agent-rmax0] # its agent's name resolves once that container runs
     command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-rmax0:14550", "--speedup", "10",
-              "--platform", "rmax", "--sysid", "1", "--home", "58.5295,14.9990,100", "--gnss-bias", "0.02,-0.02,0.03"]
+              "--platform", "rmax", "--sysid", "1", "--home", "58.5295,14.9990,100",
+              "-c", "examples/motala/demo/sitl-rmax0.yaml"]
 
   agent-rmax0:
     <<: *skyfuse
@@ -64,7 +69,8 @@ services:
     <<: *skyfuse
     depends_on: [agent-fw0]
     command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-fw0:14550", "--speedup", "10",
-              "--platform", "techpod", "--sysid", "2", "--home", "58.5395,15.0250,100", "--gnss-bias", "1.6,-1.2,0.5"]
+              "--platform", "techpod", "--sysid", "2", "--home", "58.5395,15.0250,100",
+              "-c", "examples/motala/demo/sitl-fw0.yaml"]
 
   agent-fw0:
     <<: *skyfuse
@@ -76,7 +82,8 @@ services:
     <<: *skyfuse
     depends_on: [agent-radar0]
     command: ["skyfuse", "sitl", "--mavlink", "udpout:agent-radar0:14550", "--speedup", "10",
-              "--platform", "quad", "--sysid", "3", "--home", "58.5290,15.0080,100", "--gnss-bias", "-1.1,2.3,-0.4"]
+              "--platform", "quad", "--sysid", "3", "--home", "58.5290,15.0080,100",
+              "-c", "examples/motala/demo/sitl-radar0.yaml"]
 
   agent-radar0:
     <<: *skyfuse

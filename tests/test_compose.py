@@ -38,7 +38,7 @@ ROUTER = "zenohd"
 ROUTER_CONFIG = ROOT / "deploy" / "zenohd.json5"
 ROUTER_ENDPOINT = "tcp/zenohd:7447"
 DOCKERFILE = (ROOT / "Dockerfile").read_text()
-DEMO_CONFIGS = "examples/motala/demo/"  # the agents' AgentConfig files, written with `skyfuse demo`
+DEMO_SETTINGS = "examples/motala/demo/"  # the settings `skyfuse demo` flies with (services.demo.config)
 WAIT_S = 60.0  # a CLI process under the load of a shared 2-core machine
 
 
@@ -82,20 +82,41 @@ def _copied_into_the_image(relative: str) -> bool:
     return re.search(rf"^COPY {re.escape(top)} {re.escape(top)}$", DOCKERFILE, re.MULTILINE) is not None
 
 
+def _settings_model(path: str):
+    """The pydantic model the command reads a settings file of examples/motala/demo/ into (services.demo.config)."""
+    from agents.agent import AgentConfig
+    from agents.sitl.config import SitlConfig
+    from services.maps_service import MapsServiceConfig
+    from services.registration_service import RegistrationServiceConfig
+
+    name = Path(path).name
+    if name.startswith("agent-"):
+        return AgentConfig
+    if name.startswith("sitl-"):
+        return SitlConfig
+    return {"registration.yaml": RegistrationServiceConfig, "maps.yaml": MapsServiceConfig}[name]
+
+
 @pytest.mark.parametrize("name", sorted(SKYFUSE))
-def test_files_a_service_reads_exist_in_the_image(name):
+def test_files_a_service_reads_exist_in_the_image_and_load(name):
+    from services.common import load_config
+
     for arg in SKYFUSE[name]:
         if not arg.startswith(("examples/", "deploy/")):
             continue
         assert _copied_into_the_image(arg), f"{name}: {arg} is not copied into the image"
-        if arg.startswith(DEMO_CONFIGS) and not (ROOT / arg).exists():
+        if arg.startswith(DEMO_SETTINGS) and not (ROOT / arg).exists():
             pytest.skip(f"{arg} comes with `skyfuse demo`, not in this checkout yet")
         assert (ROOT / arg).is_file(), (name, arg)
-        if arg.startswith(DEMO_CONFIGS):
-            from agents.agent import AgentConfig
-
-            config = read_model(ROOT / arg, AgentConfig)  # a file the agent accepts, not only one that exists
-            assert config.sensor == Path(arg).stem.removeprefix("agent-"), (name, arg, config.sensor)
+        if not arg.startswith(DEMO_SETTINGS):
+            continue
+        settings = load_config(_settings_model(arg), ROOT / arg)  # a file the command accepts, not only one there
+        stem = Path(arg).stem
+        if stem.startswith("agent-"):
+            assert settings.sensor == stem.removeprefix("agent-"), (name, arg, settings.sensor)
+        if stem.startswith("sitl-"):  # the LiDAR helicopter's GNSS is RTK-grade; the others fly 1-3 m off
+            bias = float(np.linalg.norm(settings.errors.gnss_bias_m))
+            assert bias <= 0.05 if stem == "sitl-rmax0" else 1.0 <= bias <= 3.0, (arg, bias)
 
 
 def test_every_bus_process_is_a_client_of_the_router_and_each_vehicle_talks_to_its_agent_only():
@@ -143,7 +164,7 @@ def test_no_two_containers_share_a_volume_and_the_stores_are_the_operators_and_t
         assert Path(store).parent == Path(mounted[0]), role  # the store is on the volume, not in the container
 
 
-def test_three_vehicles_at_the_radar_fleets_starts_one_home_altitude_rtk_only_for_the_lidar():
+def test_three_vehicles_at_the_radar_fleets_starts_with_one_home_altitude_each_with_its_settings():
     fleet = read_model(ROOT / "examples/motala/fleet-radar.yaml", Fleet)
     airframes = {"rotary-wing": "rmax", "fixed-wing": "techpod", "multicopter": "quad"}
     sensors = {"rmax0": "lidar", "fw0": "camera", "radar0": "radar"}
@@ -151,15 +172,14 @@ def test_three_vehicles_at_the_radar_fleets_starts_one_home_altitude_rtk_only_fo
     for profile in fleet.agents:
         agent, sitl = SKYFUSE[f"agent-{profile.id}"], SKYFUSE[f"sitl-{profile.id}"]
         assert _option(agent, "--fleet") == "examples/motala/fleet-radar.yaml" and _option(agent, "--id") == profile.id
-        assert _option(agent, "-c", "--config") == f"{DEMO_CONFIGS}agent-{sensors[profile.id]}.yaml"
+        assert _option(agent, "-c", "--config") == f"{DEMO_SETTINGS}agent-{sensors[profile.id]}.yaml"
         assert profile.sensors[0].type == sensors[profile.id]
         lat, lon, alt = (float(v) for v in _option(sitl, "--home").split(","))
         assert (lat, lon) == (profile.start.lat, profile.start.lon), profile.id
         assert _option(sitl, "--platform") == airframes[profile.platform], profile.id
+        assert _option(sitl, "-c", "--config") == f"{DEMO_SETTINGS}sitl-{profile.id}.yaml", profile.id
         altitudes.add(alt)
         sysids.add(_option(sitl, "--sysid"))
-        bias = np.linalg.norm([float(v) for v in _option(sitl, "--gnss-bias").split(",")])
-        assert bias <= 0.05 if profile.id == "rmax0" else 1.0 <= bias <= 3.0, (profile.id, bias)
     assert len(fleet.agents) == 3 and len(altitudes) == 1 and len(sysids) == 3
     assert sum(args[0] == "sitl" for args in SKYFUSE.values()) == 3
 
