@@ -101,12 +101,14 @@ def _settings_model(path: str):
 def test_files_a_service_reads_exist_in_the_image_and_load(name):
     from services.common import load_config
 
+    missing = []
     for arg in SKYFUSE[name]:
         if not arg.startswith(("examples/", "deploy/")):
             continue
         assert _copied_into_the_image(arg), f"{name}: {arg} is not copied into the image"
         if arg.startswith(DEMO_SETTINGS) and not (ROOT / arg).exists():
-            pytest.skip(f"{arg} comes with `skyfuse demo`, not in this checkout yet")
+            missing.append(arg)
+            continue
         assert (ROOT / arg).is_file(), (name, arg)
         if not arg.startswith(DEMO_SETTINGS):
             continue
@@ -117,6 +119,8 @@ def test_files_a_service_reads_exist_in_the_image_and_load(name):
         if stem.startswith("sitl-"):  # the LiDAR helicopter's GNSS is RTK-grade; the others fly 1-3 m off
             bias = float(np.linalg.norm(settings.errors.gnss_bias_m))
             assert bias <= 0.05 if stem == "sitl-rmax0" else 1.0 <= bias <= 3.0, (arg, bias)
+    if missing:
+        pytest.skip(f"{', '.join(missing)} come(s) with `skyfuse demo`, not in this checkout yet")
 
 
 def test_every_bus_process_is_a_client_of_the_router_and_each_vehicle_talks_to_its_agent_only():
