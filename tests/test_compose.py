@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -149,7 +150,7 @@ def test_every_image_is_built_or_pinned_and_the_router_is_the_python_packages_ze
         assert image is None or not image.endswith(":latest"), name
     assert SERVICES[ROUTER]["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
     project = SERVICES["operator"]["image"]
-    assert project == f"skyfuse:{importlib.metadata.version('skyfuse')}"
+    assert project == f"skyfuse:{tomllib.loads((ROOT / 'pyproject.toml').read_text())['project']['version']}"
     assert {s["image"] for n, s in SERVICES.items() if n != ROUTER} == {project}  # one Dockerfile, one image
 
 
