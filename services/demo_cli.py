@@ -10,8 +10,8 @@ from services.cli_help import config_option
 from services.common import fail
 
 DEMO_EXIT_CODES = (
-    "Exit codes: 0 the mission succeeded and every product and check passed, 1 a check failed (each one named) "
-    "or bad input, 2 bad usage, 130 Ctrl-C."
+    "Exit codes: 0 the mission succeeded and every product is there (the goals, registration residuals, coverage "
+    "and time, are reported met or not), 1 a check failed (each one named) or bad input, 2 bad usage, 130 Ctrl-C."
 )
 
 

@@ -203,7 +203,7 @@ def test_bad_demo_config_gives_one_line_and_starts_nothing(tmp_path, config, mes
 def test_the_demo_flies_three_agents_and_judges_what_it_made(tmp_path):
     """`skyfuse demo` on a 7 ha field with the Motala fleet's three agents and the demo's settings files: the
     mission ends done, every product is there, the robot holds the maps service's final version, and the exit
-    code says whether every check passed."""
+    code says whether every check passed (the goals are measured, not required here)."""
     import subprocess
 
     data = ROOT / "tests" / "data" / "demo-small"
@@ -226,7 +226,9 @@ def test_the_demo_flies_three_agents_and_judges_what_it_made(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mission"]["state"] == "done", (done.stdout, done.stderr)
     checks = {c["name"]: c for c in summary["checks"]}
-    assert (done.returncode == 0) == all(c["ok"] for c in checks.values()), (done.returncode, checks)
+    # the exit code follows the checks; the goals (residuals, coverage, time) are reported, met or not
+    assert (done.returncode == 0) == all(c["ok"] for c in checks.values() if not c["goal"]), (done.returncode, checks)
+    assert {n for n, c in checks.items() if c["goal"]} >= {"fw0 registration", "radar0 registration", "coverage"}
     for name in ("mission done", "robot has the latest map", "every product written"):
         assert checks[name]["ok"], checks[name]
     assert summary["map"]["robot_version"] == summary["map"]["final_version"] >= 1

@@ -134,6 +134,7 @@ def make_demo_folder(out: Path, points_per_m2: float = 0.6, seed: int = 0) -> Pa
         "checks": [
             {"name": "mission-succeeded", "ok": True, "detail": "state done"},
             {"name": "residual-after<=0.2m", "ok": False, "detail": "radar0: 0.31 m"},
+            {"name": "coverage", "ok": False, "detail": "98.2 % of the cells", "goal": True},
         ],
         "timeline": [
             {"t_s": 0.0, "kind": "mission", "agent": None, "text": "submitted"},
@@ -205,10 +206,14 @@ def test_the_tables_hold_each_agent_the_map_and_each_check(report):
         assert re.search(rf"<tr><td>.*{agent}</td><td>", report), agent
     assert "+2.00, -1.00, +1.50" in report  # fw0's bias, east, north, up
     assert "99.5 %" in report  # the map's coverage of the free region
-    assert re.search(r'class="ok">ok</span></td><td>mission-succeeded</td><td>state done', report)
+    assert re.search(r'class="ok">ok</span></td><td>check</td><td>mission-succeeded</td><td>state done', report)
     assert '<dt>state</dt><dd><span class="ok">done</span>' in report
-    assert re.search(r'class="failed">failed</span></td><td>residual-after&lt;=0.2m</td><td>radar0: 0.31 m', report)
+    assert re.search(
+        r'class="failed">failed</span></td><td>check</td><td>residual-after&lt;=0.2m</td><td>radar0: 0.31 m', report
+    )
     assert "1 of 2 checks failed" in report
+    assert re.search(r'class="failed">not met</span></td><td>goal</td><td>coverage</td><td>98.2 %', report)
+    assert "1 of 1 goals not met" in report
     assert 'class="missing"' not in report  # every input was there
 
 

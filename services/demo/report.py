@@ -1095,13 +1095,16 @@ def _checks(demo: Demo) -> str:
     if not checks:
         return _note("summary.json lists no check")
     rows = []
-    for check in checks:
-        ok = check.get("ok") is True
-        verdict = '<span class="ok">ok</span>' if ok else '<span class="failed">failed</span>'
+    for check in sorted(checks, key=lambda c: c.get("goal") is True):  # the checks, then the goals
+        ok, goal = check.get("ok") is True, check.get("goal") is True
+        word = ("met" if ok else "not met") if goal else ("ok" if ok else "failed")
+        verdict = f'<span class="{"ok" if ok else "failed"}">{word}</span>'
+        kind = "goal" if goal else "check"
         rows.append(
-            f"<tr><td>{verdict}</td><td>{_text(check.get('name'))}</td><td>{_text(check.get('detail'))}</td></tr>"
+            f"<tr><td>{verdict}</td><td>{kind}</td><td>{_text(check.get('name'))}</td>"
+            f"<td>{_text(check.get('detail'))}</td></tr>"
         )
-    head = "<thead><tr><th></th><th>check</th><th>detail</th></tr></thead>"
+    head = "<thead><tr><th></th><th></th><th>name</th><th>detail</th></tr></thead>"
     return f'<table class="checks">\n{head}\n<tbody>\n' + "\n".join(rows) + "\n</tbody>\n</table>"
 
 
@@ -1228,7 +1231,9 @@ def _mission_block(demo: Demo, mission: dict) -> str:
     if demo.summary is None:
         return _note(f"no mission record: {demo.summary_problem}")
     state = str(mission.get("state"))
-    checks = [c for c in demo.summary.get("checks") or [] if isinstance(c, dict)]
+    every = [c for c in demo.summary.get("checks") or [] if isinstance(c, dict)]
+    checks = [c for c in every if c.get("goal") is not True]
+    goals = [c for c in every if c.get("goal") is True]
     failed = [str(c.get("name")) for c in checks if c.get("ok") is not True]
     if not checks:
         verdict = "no checks recorded"
@@ -1238,6 +1243,14 @@ def _mission_block(demo: Demo, mission: dict) -> str:
         )
     else:
         verdict = f'<span class="ok">all {len(checks)} checks passed</span>'
+    missed = [str(c.get("name")) for c in goals if c.get("ok") is not True]
+    if goals:
+        verdict += (
+            f'; <span class="failed">{len(missed)} of {len(goals)} goals not met</span>: '
+            + html.escape(", ".join(missed))
+            if missed
+            else f'; <span class="ok">all {len(goals)} goals met</span>'
+        )
     # services.store.MissionState's ends: done, or failed and aborted; a state on the way is shown plain
     state_class = "ok" if state == "done" else "failed" if state in ("failed", "aborted") else "plain"
     duration = mission.get("duration_s")

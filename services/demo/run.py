@@ -57,9 +57,9 @@ class DemoRun:
     started: float = field(default_factory=time.monotonic)
     mission_s: float | None = None  # start-up to the final map
 
-    def check(self, name: str, ok: bool, detail: str) -> None:
-        """Record a check; a later one of the same name (a product written again) replaces it."""
-        self.checks = [c for c in self.checks if c.name != name] + [Check(name, bool(ok), detail)]
+    def check(self, name: str, ok: bool, detail: str, goal: bool = False) -> None:
+        """Record a check (or a goal); a later one of the same name (a product written again) replaces it."""
+        self.checks = [c for c in self.checks if c.name != name] + [Check(name, bool(ok), detail, goal)]
 
 
 def demo_agents(config: DemoConfig, fleet) -> list[DemoAgent]:
@@ -409,6 +409,7 @@ def _summary(run: DemoRun, recorder, goal, plan_tree, agents: list[DemoAgent], f
             residual <= config.max_residual_m,
             f"{records[-1]['registration_state']}: residual {residual:.3f} m against the truth "
             f"(goal ≤ {config.max_residual_m:g} m; its bias was {np.linalg.norm(bias):.2f} m)",
+            goal=True,
         )
 
     map_record = {"versions": len(recorder_versions(timeline)), "final_version": None, "points": None}
@@ -424,6 +425,7 @@ def _summary(run: DemoRun, recorder, goal, plan_tree, agents: list[DemoAgent], f
             share >= config.min_coverage,
             f"{share:.2%} of the free region's {cell_m:g} m cells hold a fused point "
             f"(goal ≥ {config.min_coverage:.0%})",
+            goal=True,
         )
     robot = [int(p.name[1:]) for p in sorted((out / "robot").glob("v[0-9][0-9][0-9][0-9]"))]
     map_record["robot_version"] = robot[-1] if robot else None
@@ -432,6 +434,7 @@ def _summary(run: DemoRun, recorder, goal, plan_tree, agents: list[DemoAgent], f
             "mission time",
             run.mission_s <= config.mission_budget_s,
             f"start-up to final map in {run.mission_s:.1f} s (goal ≤ {config.mission_budget_s:g} s)",
+            goal=True,
         )
     ended = datetime.now(UTC)
     return {
@@ -477,19 +480,26 @@ def _clear(out: Path) -> None:
 
 
 def _verdict(run: DemoRun) -> int:
-    """Print the checks; 0 when all passed."""
+    """Print the checks and goals; 0 when every check passed (the goals are reported, met or not)."""
     from rich.table import Table
 
     table = Table(title=f"skyfuse demo: {run.out}", title_justify="left")
-    for column in ("check", "", "detail"):
+    for column in ("", "", "", "detail"):
         table.add_column(column)
-    for check in run.checks:
-        table.add_row(check.name, "[green]ok[/]" if check.ok else "[bold red]FAILED[/]", check.detail)
+    for check in sorted(run.checks, key=lambda c: c.goal):
+        verdict = (
+            ("[green]met[/]" if check.ok else "[yellow]not met[/]")
+            if check.goal
+            else ("[green]ok[/]" if check.ok else "[bold red]FAILED[/]")
+        )
+        table.add_row("goal" if check.goal else "check", check.name, verdict, check.detail)
     out = console()
     out.print(table)
-    failed = [c.name for c in run.checks if not c.ok]
+    failed = [c.name for c in run.checks if not c.ok and not c.goal]
+    missed = [c.name for c in run.checks if not c.ok and c.goal]
     if failed:
         console(stderr=True).print(f"[bold red]error:[/] the demo failed: {', '.join(failed)}", soft_wrap=True)
         return 1
-    out.print(f"the demo passed every check; open {run.out / 'report.html'}", markup=False)
+    goals = f"; goals not met: {', '.join(missed)}" if missed else "; every goal met"
+    out.print(f"the mission succeeded and every product is there{goals}; open {run.out / 'report.html'}", markup=False)
     return 0

@@ -30,12 +30,16 @@ from services.bus.codec import Raster
 
 @dataclass(frozen=True)
 class Check:
+    """One verdict. A check (the mission done, every product there) decides the exit code; a goal (issue 13's
+    numbers: registration residuals, coverage, time) is measured and shown, met or not, and does not."""
+
     name: str
     ok: bool
     detail: str
+    goal: bool = False
 
     def as_dict(self) -> dict:
-        return {"name": self.name, "ok": self.ok, "detail": self.detail}
+        return {"name": self.name, "ok": self.ok, "detail": self.detail, "goal": self.goal}
 
 
 def bias_enu(bias_ned_m) -> np.ndarray:
