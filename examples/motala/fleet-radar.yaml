@@ -11,6 +11,7 @@ agents:
     max_altitude_m: 150
     survey_altitude_m: 48
     start: {lon: 14.9990, lat: 58.5295}
+    positioning: rtk  # RTK-grade GNSS (bias ≤ 0.05 m): the map's absolute anchor
   - id: fw0
     platform: fixed-wing
     sensors:

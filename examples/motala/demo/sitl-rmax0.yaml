@@ -1,0 +1,14 @@
+# SitlConfig for rmax0's vehicle (`skyfuse sitl -c`): RTK-grade (positioning: rtk in fleet-radar.yaml): no bias; the map's anchor.
+errors:
+  gnss_bias_m: [0.0, 0.0, 0.0]  # north, east, down (m)
+  # RTK-grade noise on top of the bias, as tests/test_deployment.py's vehicles: centimetres of noise and wander,
+  # so what registration must remove is the constant bias alone.
+  gnss_noise_m: 0.02
+  gnss_noise_vertical_m: 0.03
+  gnss_walk_m: 0.01
+  attitude_noise_rad: 0.0005
+  position_noise_m: 0.01
+# The vehicle's own cost per simulated second (pure Python), which --speedup multiplies: 3 vehicles at 25× on 2 cores.
+physics_rate_hz: 10  # kinematics at 10 Hz: 0.6–1.2 m per step at 6–12 m/s, within the 2 m waypoint acceptance
+telemetry_rate_hz: 5  # pose and SIM_STATE at 5 Hz: a pose every 1.2–2.4 m, interpolated for the capture
+raw_sensors: false  # no HIGHRES_IMU / GPS_RAW_INT: the agents georeference with the autopilot's estimate
