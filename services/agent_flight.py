@@ -261,7 +261,9 @@ class AgentFlight:
         try:
             self._wait_landed(job.mission)
             home = self.bridge.home or self.bridge.wait_position()
+            started = time.monotonic()
             world = world_for_region(mission_region(job.plan), home.alt_amsl_m, seed=self.config.seed)
+            log.info("agent %s: world built in %.1f s", self.id, time.monotonic() - started)
             agent = Agent(self.profile, config=self.config, world=world)
 
             def progress(p: FlightProgress) -> None:

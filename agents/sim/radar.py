@@ -115,6 +115,9 @@ class FmcwRadar:
     def __init__(self, config: RadarSensorConfig | None = None):
         self.config = config or RadarSensorConfig()
         self._chain = self.config.chain or RawChainConfig.from_radar_config(self.config.radar)
+        radar = self.config.radar  # the on-chip mode's per-frame constants, derived once (each is a computed property)
+        self._onchip_gain_db = integration_gain_db(radar) + 10.0 * np.log10(radar.num_virtual)
+        self._azimuth_channels = max(len(radar.virtual_array.azimuth_channels), 1)
 
     def frame_times(self, trajectory: Trajectory, t0: float, t1: float) -> np.ndarray:
         """The timestamp of each frame starting in [t0, t1) whose time lies on the trajectory."""
@@ -138,8 +141,11 @@ class FmcwRadar:
             )
         extrinsic = self.config.mount.pose()
         frames = []
-        for k, t in enumerate(times):  # a frame is one ADC cube: per-frame work is the signal chain itself
-            positions, amplitude, velocity = self.scatterers(world, trajectory, float(t), rng)
+        scenes = self._scenes(
+            world, trajectory, times, rng
+        )  # one raycast for all the frames: per-frame calls cost more
+        for k, (t, (positions, amplitude, velocity)) in enumerate(zip(times, scenes)):
+            # a frame is one ADC cube: per-frame work is the signal chain itself
             if self.config.mode == "raw":
                 found = self._raw(positions, amplitude, velocity, k, rng)
             else:
@@ -161,54 +167,67 @@ class FmcwRadar:
 
     def scatterers(self, world: World, trajectory: Trajectory, t: float, rng: np.random.Generator):
         """(positions in TI's sensor frame K×3, amplitudes K, radial velocities K) of what the radar sees at `t`."""
+        return self._scenes(world, trajectory, np.array([t], dtype=np.float64), rng)[0]
+
+    def _scenes(self, world: World, trajectory: Trajectory, times: np.ndarray, rng: np.random.Generator):
+        """`scatterers` at each of `times`, the rays of all frames cast together (one raycast, one pose lookup)."""
         c, radar = self.config, self.config.radar
-        r_wb, t_wb = trajectory.at(np.array([t]))
+        times = np.asarray(times, dtype=np.float64)
+        r_wb, t_wb = trajectory.at(times)
         extrinsic = c.mount.pose()
-        r_ws = r_wb[0] @ extrinsic.rotation_matrix
-        origin = r_wb[0] @ extrinsic.translation + t_wb[0]
-        velocity_world = _velocity(trajectory, t)
+        r_ws = r_wb @ extrinsic.rotation_matrix  # F×3×3
+        origins = r_wb @ extrinsic.translation + t_wb  # F×3
+        velocities = _velocities(trajectory, times)
         max_range = c.max_range_fraction * radar.max_range_m
 
-        # Distributed scatterers: a jittered grid of rays in (ux, uz) over the field of view.
+        # Distributed scatterers: per frame, a jittered grid of rays in (ux, uz) over the field of view.
         s = np.sin(np.radians(c.fov_half_angle_deg))
         step = 2 * s / c.scatter_rays
         g = -s + step * (np.arange(c.scatter_rays) + 0.5)
-        ux, uz = (a.ravel() + rng.uniform(-step / 2, step / 2, a.size) for a in np.meshgrid(g, g))
-        inside = ux**2 + uz**2 <= s**2
-        ux, uz = ux[inside], uz[inside]
-        uy = np.sqrt(1.0 - ux**2 - uz**2)
-        d_sensor = np.column_stack([ux, uy, uz])
-        hits = world.raycast(np.tile(origin, (len(d_sensor), 1)), d_sensor @ r_ws.T, max_range)
+        grid = [a.ravel() for a in np.meshgrid(g, g)]
+        d_sensor, frame_of = [], []
+        for k in range(len(times)):
+            ux, uz = (a + rng.uniform(-step / 2, step / 2, a.size) for a in grid)
+            inside = ux**2 + uz**2 <= s**2
+            ux, uz = ux[inside], uz[inside]
+            d_sensor.append(np.column_stack([ux, np.sqrt(1.0 - ux**2 - uz**2), uz]))
+            frame_of.append(np.full(len(ux), k))
+        d_sensor, frame_of = np.vstack(d_sensor), np.concatenate(frame_of)
+        hits = world.raycast(origins[frame_of], np.einsum("nij,nj->ni", r_ws[frame_of], d_sensor), max_range)
         hit = hits.hit
         r = hits.distance[hit]
-        solid_angle = step * step / uy[hit]
+        solid_angle = step * step / d_sensor[hit, 1]
         gain = np.where(np.isin(hits.kind[hit], (CAR, LAMPPOST)), c.metal_gain, 1.0)
         # σ0 per unit area with a cos-incidence law over the patch r²Ω / cos i: the cosines cancel.
         sigma = c.sigma0 * gain * r**2 * solid_angle
-        positions = [r[:, None] * d_sensor[hit]]
-        rcs = [sigma]
-
-        # Point scatterers with a line of sight.
+        hit_frame = frame_of[hit]
+        hit_positions = r[:, None] * d_sensor[hit]
         points, point_rcs = world.point_scatterers()
-        if len(points):
-            rel = points - origin
-            rng_m = np.linalg.norm(rel, axis=1)
-            u_s = (rel @ r_ws) / np.maximum(rng_m, 1e-9)[:, None]
-            seen = (u_s[:, 1] >= np.cos(np.radians(c.fov_half_angle_deg))) & (rng_m <= max_range) & (rng_m > 0.1)
-            if seen.any():
-                idx = np.flatnonzero(seen)
-                los = world.raycast(np.tile(origin, (len(idx), 1)), rel[idx], max_range)
-                clear = ~los.hit | (los.distance >= rng_m[idx] - 0.5)
-                idx = idx[clear]
-                positions.append(rng_m[idx, None] * u_s[idx])
-                rcs.append(point_rcs[idx])
-        positions = np.vstack(positions)
-        rcs = np.concatenate(rcs)
-        ranges = np.linalg.norm(positions, axis=1)
-        amplitude = np.sqrt(rcs) * (c.reference_range_m / ranges) ** 2
-        u_world = (positions / ranges[:, None]) @ r_ws.T
-        radial = -(u_world @ velocity_world)
-        return positions, amplitude, radial
+
+        scenes = []
+        for k in range(len(times)):
+            mine = hit_frame == k
+            positions, rcs = [hit_positions[mine]], [sigma[mine]]
+            if len(points):  # point scatterers with a line of sight
+                rel = points - origins[k]
+                rng_m = np.linalg.norm(rel, axis=1)
+                u_s = (rel @ r_ws[k]) / np.maximum(rng_m, 1e-9)[:, None]
+                seen = (u_s[:, 1] >= np.cos(np.radians(c.fov_half_angle_deg))) & (rng_m <= max_range) & (rng_m > 0.1)
+                if seen.any():
+                    idx = np.flatnonzero(seen)
+                    los = world.raycast(np.tile(origins[k], (len(idx), 1)), rel[idx], max_range)
+                    clear = ~los.hit | (los.distance >= rng_m[idx] - 0.5)
+                    idx = idx[clear]
+                    positions.append(rng_m[idx, None] * u_s[idx])
+                    rcs.append(point_rcs[idx])
+            positions = np.vstack(positions)
+            rcs = np.concatenate(rcs)
+            ranges = np.linalg.norm(positions, axis=1)
+            amplitude = np.sqrt(rcs) * (c.reference_range_m / ranges) ** 2
+            u_world = (positions / ranges[:, None]) @ r_ws[k].T
+            radial = -(u_world @ velocities[k])
+            scenes.append((positions, amplitude, radial))
+        return scenes
 
     # ---- the two modes ------------------------------------------------------------------------
 
@@ -232,14 +251,13 @@ class FmcwRadar:
         cell_power = np.bincount(cell, power, len(cells))
         ux = np.bincount(cell, power * u[:, 0], len(cells)) / cell_power
         uz = np.bincount(cell, power * u[:, 2], len(cells)) / cell_power
-        gain = integration_gain_db(radar) + 10.0 * np.log10(radar.num_virtual)
-        snr = 10.0 * np.log10(cell_power) + c.snr_db + gain
+        snr = 10.0 * np.log10(cell_power) + c.snr_db + self._onchip_gain_db
         detected = snr >= c.cfar_threshold_db
         order = np.flatnonzero(detected)[np.argsort(-snr[detected], kind="stable")][: c.max_points_per_frame]
         n = len(order)
         cell_range = (cells[order] // n_dop) * radar.range_bin_m
         cell_velocity = ((cells[order] % n_dop) - n_dop // 2) * radar.velocity_resolution_mps
-        n_az = max(len(radar.virtual_array.azimuth_channels), 1)
+        n_az = self._azimuth_channels
         grid = 2.0 / 64  # the demo's 64-point azimuth FFT, in ux
         ux_m = np.rint((ux[order] + rng.normal(0.0, c.angle_noise_fraction * 2.0 / n_az, n)) / grid) * grid
         uz_m = uz[order] + rng.normal(0.0, c.elevation_sigma_u, n)
@@ -250,10 +268,12 @@ class FmcwRadar:
         )
 
 
-def _velocity(trajectory: Trajectory, t: float, h: float = 0.02) -> np.ndarray:
-    """The body's world velocity at `t`, a central difference on the trajectory (one-sided at its ends)."""
-    a, b = max(t - h, trajectory.start), min(t + h, trajectory.end)
-    if b <= a:
-        return np.zeros(3)
-    _, p = trajectory.at(np.array([a, b]))
-    return (p[1] - p[0]) / (b - a)
+def _velocities(trajectory: Trajectory, times: np.ndarray, h: float = 0.02) -> np.ndarray:
+    """The body's world velocity at each of `times` (F×3), a central difference on the trajectory (one-sided at
+    its ends)."""
+    a, b = np.maximum(times - h, trajectory.start), np.minimum(times + h, trajectory.end)
+    _, p = trajectory.at(np.concatenate([a, b]))
+    span = b - a
+    out = (p[len(times) :] - p[: len(times)]) / np.where(span > 0, span, 1.0)[:, None]
+    out[span <= 0] = 0.0
+    return out

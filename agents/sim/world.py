@@ -503,6 +503,11 @@ class World:
 
     def point_scatterers(self) -> tuple[np.ndarray, np.ndarray]:
         """(K×3 local positions, K radar cross-sections m²): corner reflectors and lamp heads (1 m² each)."""
+        if "_scatterers" not in self.__dict__:  # asked once per radar frame: the lamp's seat costs a ground query
+            self.__dict__["_scatterers"] = self._point_scatterers()
+        return self.__dict__["_scatterers"]
+
+    def _point_scatterers(self) -> tuple[np.ndarray, np.ndarray]:
         positions = [np.asarray(r.position, dtype=np.float64) for r in self.reflectors]
         rcs = [r.rcs_m2 for r in self.reflectors]
         for post in self.site.lampposts:
