@@ -1,9 +1,9 @@
 # AgentConfig for fw0 (`skyfuse agent -c`): the photogrammetric camera at 100 m, decimated.
 sensor: camera
 sensor_config:
-  # One point per 40 × 40 pixels: 1.3 m apart at 100 m (GSD 3.3 cm), still more than one per 2 m DEM cell;
-  # ~1100 points per vehicle second, 1.4 M for the leaf (16 px gave 7 M).
-  pixels_per_point: 40
+  # One point per 32 × 32 pixels: 1.07 m apart at 100 m (GSD 3.3 cm), ~3.5 per 2 m DEM cell;
+  # ~1500 points per vehicle second, 1.8 M for the leaf (16 px gave 7 M).
+  pixels_per_point: 32
   # An exposure every 3 s: 36 m baseline at 12 m/s, so the stereo depth noise is 0.05 m instead of 0.14 m
   # (σ = 0.5 px · r² / (B · f)), and a third of the rays are cast (each ground point is kept from one exposure).
   image_interval_s: 3

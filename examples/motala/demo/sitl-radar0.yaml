@@ -9,6 +9,6 @@ errors:
   attitude_noise_rad: 0.0005
   position_noise_m: 0.01
 # The vehicle's own cost per simulated second (pure Python), which --speedup multiplies: 3 vehicles at 25× on 2 cores.
-physics_rate_hz: 10  # kinematics at 10 Hz: 0.6–1.2 m per step at 6–12 m/s, within the 2 m waypoint acceptance
-telemetry_rate_hz: 5  # pose and SIM_STATE at 5 Hz: a pose every 1.2–2.4 m, interpolated for the capture
+physics_rate_hz: 20  # kinematics at 20 Hz: 10 Hz ran 15-20x but covered only 95 % (50 Hz: 99.98 %, but 5-9x)
+telemetry_rate_hz: 10  # pose and SIM_STATE at the default 10 Hz: a pose every 0.6-1.2 m
 raw_sensors: false  # no HIGHRES_IMU / GPS_RAW_INT: the agents georeference with the autopilot's estimate
