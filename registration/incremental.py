@@ -232,6 +232,11 @@ class IncrementalRegistrar:
         """Every agent heard, by id."""
         return {agent: a.correction for agent, a in self._agents.items()}
 
+    @property
+    def holding(self) -> frozenset[str]:
+        """The agents some of whose chunks are held here, not yet in the map (a rejected registration holds them too)."""
+        return frozenset(agent for agent, a in self._agents.items() if a.held)
+
     def add(
         self, agent: str, seq: int, cloud: PointCloud, anchor: bool = False, tag: Any = None, last: bool = False
     ) -> list[Placed]:

@@ -87,13 +87,16 @@ class CorrectionsMessage(BaseModel):
 CORRECTIONS = Messages(CorrectionsMessage)
 
 
-def corrections_message(mission: str, corrections: dict[str, AgentCorrection]) -> CorrectionsMessage:
-    """The wire form of a registrar's corrections."""
+def corrections_message(
+    mission: str, corrections: dict[str, AgentCorrection], holding: frozenset[str] = frozenset()
+) -> CorrectionsMessage:
+    """The wire form of a registrar's corrections. An agent whose chunks are still `holding` (held back) is pending
+    on the wire even after a rejected registration: the maps service's final version waits for what is held."""
     return CorrectionsMessage(
         mission=mission,
         agents={
             agent: AgentCorrectionEntry(
-                state=c.state,
+                state="pending" if agent in holding and c.state == "unregistered" else c.state,
                 matrix=c.matrix.tolist(),
                 translation_m=[float(v) for v in c.translation_m],
                 rotation_deg=c.rotation_deg,
@@ -290,7 +293,7 @@ class RegistrationService:
     # --- publishing -------------------------------------------------------------------------------------------
 
     def _publish_corrections(self, mission: str, registrar: IncrementalRegistrar) -> None:
-        message = corrections_message(mission, registrar.corrections)
+        message = corrections_message(mission, registrar.corrections, registrar.holding)
         text = message.model_dump_json()
         if self._published.get(mission) == text:
             return

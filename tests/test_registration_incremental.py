@@ -128,6 +128,12 @@ def test_a_registration_below_the_thresholds_is_rejected_and_the_agent_stays_unr
     assert "inlier RMSE" in gnss.reason and "at most 0.05 m" in gnss.reason
     assert not any(agent == "gnss" for agent, _ in placed)
     assert any("registration rejected" in note for note in registrar.notes)
+    # its chunks are still held: on the wire it is pending, so the maps service's final version waits for them
+    from services.registration_service import corrections_message
+
+    assert registrar.holding == {"gnss"}
+    wire = corrections_message("m", registrar.corrections, registrar.holding)
+    assert wire.agents["gnss"].state == "pending" and "inlier RMSE" in wire.agents["gnss"].reason
 
 
 def test_a_reference_cloud_seeds_the_map_so_no_agent_becomes_the_anchor():
