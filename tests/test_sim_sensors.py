@@ -215,6 +215,17 @@ def test_a_camera_captured_in_chunks_gives_the_same_cloud_as_one_capture(flat):
     assert len(times) == len(np.unique(times))  # no exposure taken twice at a chunk boundary
 
 
+def test_a_window_on_the_flight_shorter_than_the_image_interval_is_empty_and_one_off_it_an_error(flat):
+    # A leaf's last chunk can be shorter than the interval: it holds no image, and the flight goes on (a demo
+    # run's fw0 failed its whole mission on it).
+    trajectory = flight([40.0, 60.0, 80.0], [12.0, 0.0, 0.0], 8.0)
+    camera = PhotogrammetryCamera(SMALL_CAMERA.model_copy(update={"image_interval_s": 3.0}))
+    assert len(camera.capture(flat, trajectory, 3.5, 5.5, rng=0)) == 0
+    assert len(camera.capture(flat, trajectory, 2.5, 3.5, rng=0)) > 0
+    with pytest.raises(CameraError, match="no exposure"):
+        camera.capture(flat, trajectory, 20.0, 21.0, rng=0)
+
+
 def test_lidar_and_radar_points_carry_their_expected_vertical_sigma(flat, radar_field):
     trajectory = flight([60.0, 60.0, 40.0], [7.0, 0.0, 0.0], 1.0)
     lidar = LineScanLidar(LidarConfig()).capture(flat, trajectory, 0.0, 1.0, rng=0)

@@ -123,11 +123,12 @@ class PhotogrammetryCamera:
 
     def exposure_times(self, trajectory: Trajectory, t0: float, t1: float) -> np.ndarray:
         """The exposures in [t0, t1): whole multiples of the interval on the trajectory's clock, so that
-        consecutive captures (an agent's chunks) neither repeat nor skip an image."""
+        consecutive captures (an agent's chunks) neither repeat nor skip an image. A window on the trajectory
+        shorter than the interval may hold none; one off the trajectory is an error."""
         if not t1 > t0:
             raise CameraError(f"capture needs t1 > t0, got t0 {t0}, t1 {t1}")
         times = self._exposure_grid(max(t0, trajectory.start), min(t1, trajectory.end), closed=t1 > trajectory.end)
-        if len(times) == 0:
+        if len(times) == 0 and (t1 <= trajectory.start or t0 >= trajectory.end):
             raise CameraError(
                 f"no exposure of [{t0}, {t1}) falls on the trajectory [{trajectory.start}, {trajectory.end}]"
             )
@@ -145,6 +146,8 @@ class PhotogrammetryCamera:
         c = self.config
         rng = np.random.default_rng(rng)  # a Generator is returned as it is
         exposures = self.exposure_times(trajectory, t0, t1)
+        if len(exposures) == 0:  # a window on the flight shorter than the interval (a leaf's last chunk): no image
+            return SensorReturns(np.empty((0, 3)), np.empty(0), None, self.sensor, {"sigma": np.empty(0)})
         # Which exposure owns a ground point is decided among all the flight's exposures, not this capture's
         # alone: otherwise the first and last images of every chunk keep their whole footprint.
         flight = self._exposure_grid(trajectory.start, trajectory.end, closed=True)
