@@ -141,7 +141,7 @@ def run_demo(config: DemoConfig, out: Path, *, keep_running: bool = False) -> in
         for child in children:
             processes.wait_for(child, "ready", config.start_timeout_s)
         err.print(f"all up in {time.monotonic() - run.started:.1f} s; submitting {config.goal}")
-        _fly(run, processes, endpoint, goal, fleet, agents)
+        _fly(run, processes, endpoint, goal, fleet, agents, keep_running)
         if keep_running:
             err.print(f"--keep-running: the system stays up on {endpoint} until Ctrl-C")
             try:
@@ -149,12 +149,18 @@ def run_demo(config: DemoConfig, out: Path, *, keep_running: bool = False) -> in
                     time.sleep(1.0)
             except KeyboardInterrupt:
                 pass
-        err.print("stopping every process")
+            err.print("stopping every process")
     return _verdict(run)
 
 
-def _fly(run: DemoRun, processes: ProcessGroup, endpoint: str, goal, fleet, agents: list[DemoAgent]) -> None:
-    """Submit, follow to the final map, then write and judge the products (even after a failure: what exists)."""
+def _fly(
+    run: DemoRun, processes: ProcessGroup, endpoint: str, goal, fleet, agents: list[DemoAgent], keep_running: bool
+) -> None:
+    """Submit, follow to the final map, then write and judge the products (even after a failure: what exists).
+
+    The processes stop before the products are written, unless `keep_running`: idle vehicles still simulate
+    at the full speedup, and the products need only what was heard and what the robot wrote.
+    """
     from services.bus.session import BusConfig, Mode, open_session
     from services.demo.recorder import MissionRecorder
 
@@ -178,7 +184,10 @@ def _fly(run: DemoRun, processes: ProcessGroup, endpoint: str, goal, fleet, agen
             run.mission_s = time.monotonic() - run.started
             _wait_for_robot(run, bus, processes, robot, final)
             _settle(recorder)
-        _products(run, recorder, goal, fleet, agents, final, bus)
+        if not keep_running:
+            console(stderr=True).print("stopping every process; writing the products")
+            processes.close()
+        _products(run, recorder, goal, fleet, agents, final)
 
 
 def _submit(bus, goal) -> str:
@@ -291,7 +300,7 @@ def _settle(recorder, timeout_s: float = 30.0) -> None:
         time.sleep(0.5)
 
 
-def _products(run: DemoRun, recorder, goal, fleet, agents: list[DemoAgent], final, bus) -> None:
+def _products(run: DemoRun, recorder, goal, fleet, agents: list[DemoAgent], final) -> None:
     from services.demo import products
     from services.operator import leaf_agents
     from tst.validate import parse_tst
@@ -309,20 +318,29 @@ def _products(run: DemoRun, recorder, goal, fleet, agents: list[DemoAgent], fina
     if final is not None:
         attempt("final map", lambda: products.copy_final_map(out, out / "robot", final.map_version))
     summary = attempt("summary", lambda: _summary(run, recorder, goal, plan_tree, agents, final))
+    flew = set(leaf_agents(plan_tree)) if plan_tree is not None else set()
     if summary is not None:
         _write_json(out / "summary.json", summary)
+    _check_products(run, agents, flew, expect=[n for n in PRODUCTS if n != "report.html"])
+    if summary is not None:  # with every check so far: the report shows them
+        summary["checks"] = [c.as_dict() for c in run.checks]
+        _write_json(out / "summary.json", summary)
     attempt("report", lambda: _report(out))
-    missing = [name for name in PRODUCTS if not (out / name).is_file()]
-    flew = set(leaf_agents(plan_tree)) if plan_tree is not None else set()
+    if not (out / "report.html").is_file():  # the one product the report cannot list itself
+        _check_products(run, agents, flew, expect=list(PRODUCTS))
+        if summary is not None:
+            summary["checks"] = [c.as_dict() for c in run.checks]
+            _write_json(out / "summary.json", summary)
+
+
+def _check_products(run: DemoRun, agents: list[DemoAgent], flew: set[str], expect: list[str]) -> None:
+    out = run.out
+    missing = [name for name in expect if not (out / name).is_file()]
     for agent in (a for a in agents if a.id in flew):
         for name in ("track.geojson", "raw.laz", "registered.laz"):
             if not (out / "agents" / agent.id / name).is_file():
                 missing.append(f"agents/{agent.id}/{name}")
     run.check("every product written", not missing, "missing: " + ", ".join(missing) if missing else f"in {out}")
-    if summary is not None:  # the checks made after summary.json, in it too
-        summary["checks"] = [c.as_dict() for c in run.checks]
-        _write_json(out / "summary.json", summary)
-        attempt("report", lambda: _report(out))
 
 
 class _Attempt:

@@ -97,7 +97,8 @@ def covered_area_m2(cloud: PointCloud, cell_m: float) -> float:
         return 0.0
     xy = cloud.world_xyz[:, :2]
     cells = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
-    return float(len(np.unique(cells, axis=0)) * cell_m * cell_m)
+    keys = cells[:, 1] * (int(cells[:, 0].max()) + 1) + cells[:, 0]  # one integer per cell: a 1-D unique is fast
+    return float(len(np.unique(keys)) * cell_m * cell_m)
 
 
 def ground_errors(dem: Raster, world, area: shapely.Geometry) -> np.ndarray:
