@@ -13,7 +13,8 @@ RUN_STAMP := $(VENV)/.installed-run
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile -m "not serial"
+	$(BIN)/python -m pytest -m serial
 
 demo: $(RUN_STAMP)
 	$(BIN)/skyfuse demo --out out/demo
