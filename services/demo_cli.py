@@ -40,6 +40,8 @@ def demo_command(
 
     Example: skyfuse demo --out out/demo --speedup 25
     """
+    import signal
+
     from services.common import ConfigError, load_config
     from services.demo.config import DemoConfig
     from services.demo.processes import ProcessError
@@ -47,6 +49,10 @@ def demo_command(
     from services.inputs import InputError
     from tst.validate import TSTValidationError
 
+    def interrupted(*_):  # SIGTERM leaves through the `with` blocks as Ctrl-C does, stopping every child
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupted)
     try:
         settings = load_config(DemoConfig, config, flags={"speedup": speedup}, flag_names={"speedup": "--speedup"})
         code = run_demo(settings, out, keep_running=keep_running)

@@ -3,7 +3,8 @@
 These fly a simulated vehicle through MAVLink against the clock (a `skyfuse
 sitl` at a speedup, capture windows cut by mission events, timeouts): a busy
 neighbour on a 2-core machine makes a late message look like a wrong one, so
-they run alone. `python -m pytest` alone runs every module in one process.
+they run alone, as does the operator's flight-following test, which
+missed a status once under that load. `python -m pytest` alone runs every module in one process.
 """
 
 import pytest
@@ -20,6 +21,7 @@ SERIAL_MODULES = {
     "test_mavlink_mavproxy",
     "test_mavlink_signing",
     "test_mavlink_sitl",
+    "test_operator",  # its flight statuses once stayed `planned` for 30 s while another module ran beside it
     "test_sitl",
     "test_sitl_mavsdk_server",
 }

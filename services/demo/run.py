@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import shutil
 import socket
+import subprocess
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -278,7 +279,7 @@ def _wait_for_robot(run: DemoRun, bus, processes: ProcessGroup, robot, final) ->
 
     try:
         robot.process.wait(timeout=30.0)
-    except Exception:
+    except subprocess.TimeoutExpired:
         processes.stop(robot)
     answers = bus.ask(bus.keys.map_version(final.mission), None, MAP_VERSIONS.decode, 5.0)
     latest = max((a.value.map_version for a in answers if a.value is not None), default=None)
@@ -371,7 +372,7 @@ def _summary(run: DemoRun, recorder, goal, plan_tree, agents: list[DemoAgent], f
     from mapping.io import read_cloud
     from services.common import load_config
     from services.demo import summary as judge
-    from services.demo.products import agent_cloud, read_raster
+    from services.demo.products import agent_cloud, read_raster, robot_versions
     from services.maps_service import MapsServiceConfig
     from services.plan_files import goal_areas
 
@@ -430,7 +431,8 @@ def _summary(run: DemoRun, recorder, goal, plan_tree, agents: list[DemoAgent], f
             goal=True,
         )
 
-    map_record = {"versions": len(recorder_versions(timeline)), "final_version": None, "points": None}
+    versions = [e for e in timeline if e["kind"] == "map-version"]
+    map_record = {"versions": len(versions), "final_version": None, "points": None}
     if final is not None:
         map_record.update(final_version=final.map_version, points=final.points)
     if dem is not None and free is not None:
@@ -445,7 +447,7 @@ def _summary(run: DemoRun, recorder, goal, plan_tree, agents: list[DemoAgent], f
             f"(goal ≥ {config.min_coverage:.0%})",
             goal=True,
         )
-    robot = [int(p.name[1:]) for p in sorted((out / "robot").glob("v[0-9][0-9][0-9][0-9]"))]
+    robot = robot_versions(out / "robot")
     map_record["robot_version"] = robot[-1] if robot else None
     if run.mission_s is not None:
         run.check(
@@ -471,10 +473,6 @@ def _summary(run: DemoRun, recorder, goal, plan_tree, agents: list[DemoAgent], f
         "checks": [c.as_dict() for c in run.checks],
         "timeline": timeline,
     }
-
-
-def recorder_versions(timeline: list[dict]) -> list[dict]:
-    return [e for e in timeline if e["kind"] == "map-version"]
 
 
 def _rounded(value: float | None, digits: int = 3) -> float | None:
